@@ -23,6 +23,7 @@ import numpy as np
 import zmq
 
 from ffloop import bus
+from ffloop.auth import ClientKeys
 
 __all__ = [
     "Client",
@@ -44,6 +45,17 @@ def _plain(obj: Any) -> Any:
 def _check_timeout(timeout_s: float) -> None:
     if not (isinstance(timeout_s, (int, float)) and 0 < timeout_s < float("inf")):
         raise ValueError(f"timeout_s must be a positive number of seconds, got {timeout_s!r}")
+
+
+def _key_hint(curve: ClientKeys | None) -> str:
+    # ZeroMQ tells a client refused at the handshake nothing: say what to check.
+    if curve is None:
+        return ""
+    return (
+        "; is the daemon running? if so, it may not accept this key: check that this client's "
+        "public key is in the daemon's allowed_clients_dir (then restart it) and that the "
+        "server key is the daemon's public key"
+    )
 
 
 class ClientError(Exception):
@@ -90,6 +102,10 @@ class Client:
         if only its reply was lost, so keep 0 for non-idempotent commands.
     ctx : zmq.Context, optional
         Defaults to the process-wide instance.
+    curve : ClientKeys, optional
+        Connect as a CurveZMQ client (``ffloop.auth.client_keys`` reads the key files). A
+        daemon that does not accept the key, or that needs one when none is given, does not
+        answer at all: the call times out.
 
     Notes
     -----
@@ -103,6 +119,7 @@ class Client:
         *,
         retries: int = 0,
         ctx: zmq.Context | None = None,
+        curve: ClientKeys | None = None,
     ) -> None:
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
@@ -111,7 +128,9 @@ class Client:
         self.endpoint = endpoint
         self.timeout_s = timeout_s
         self.retries = retries
-        self._ctx = ctx if ctx is not None else zmq.Context.instance()
+        self.curve = curve
+        ctx = ctx if ctx is not None else zmq.Context.instance()
+        self._ctx = ctx if curve is None else curve.context(ctx)
         self._sock: zmq.Socket | None = None
         self._next_id = 1
 
@@ -194,7 +213,7 @@ class Client:
         attempts = self.retries + 1
         raise ClientTimeout(
             f"no reply to {cmd!r} from {self.endpoint} within {self.timeout_s} s "
-            f"({attempts} attempt{'s' if attempts > 1 else ''})"
+            f"({attempts} attempt{'s' if attempts > 1 else ''}){_key_hint(self.curve)}"
         )
 
     # -- lifetime ---------------------------------------------------------------------------
@@ -266,6 +285,9 @@ class TelemetrySubscriber:
         Receive queue length before ZeroMQ drops messages.
     ctx : zmq.Context, optional
         Defaults to the process-wide instance.
+    curve : ClientKeys, optional
+        Subscribe as a CurveZMQ client, for a daemon with ``secure_telemetry``; a refused
+        subscriber receives nothing.
 
     Notes
     -----
@@ -281,12 +303,16 @@ class TelemetrySubscriber:
         timeout_s: float | None = None,
         rcvhwm: int = 100,
         ctx: zmq.Context | None = None,
+        curve: ClientKeys | None = None,
     ) -> None:
         if timeout_s is not None:
             _check_timeout(timeout_s)
         self.endpoint = endpoint
         self.timeout_s = timeout_s
+        self.curve = curve
         ctx = ctx if ctx is not None else zmq.Context.instance()
+        if curve is not None:
+            ctx = curve.context(ctx)
         self._sock = bus.make_sub(ctx, endpoint, topics, rcvhwm)
         self._poller = zmq.Poller()
         self._poller.register(self._sock, zmq.POLLIN)
@@ -315,7 +341,9 @@ class TelemetrySubscriber:
             else:
                 wait_ms = max(0, round((deadline - time.monotonic()) * 1000))
             if not self._poller.poll(wait_ms):
-                raise ClientTimeout(f"no telemetry from {self.endpoint} within {timeout_s} s")
+                raise ClientTimeout(
+                    f"no telemetry from {self.endpoint} within {timeout_s} s{_key_hint(self.curve)}"
+                )
             try:
                 message = bus.recv(self._sock, zmq.NOBLOCK)
             except zmq.Again:

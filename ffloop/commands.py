@@ -33,8 +33,10 @@ from pydantic import (
     model_validator,
 )
 from pydantic_core import PydanticCustomError
+from zmq.utils.monitor import recv_monitor_message
 
 from ffloop import bus
+from ffloop.auth import AuthFailureLog, ServerKeys
 
 __all__ = [
     "COMMANDS",
@@ -69,6 +71,11 @@ ERROR_TYPES = (
 )
 
 _READ_ONLY = frozenset({"status", "get"})
+_REFUSAL_EVENTS = (
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH
+    | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL
+    | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+)
 _ERROR_TYPE_RE = re.compile(r"[a-z][a-z0-9_]{0,39}")
 _REQUEST_KEYS = frozenset({"cmd", "args", "id"})
 
@@ -99,7 +106,7 @@ class SetArgs(CommandArgs):
     filter : {"adaptive", "none"}, optional
         Temporal filter.
     n_stack : int, optional
-        Frames summed per iteration, >= 1.
+        Frames summed per iteration, 1 to 1000.
     frame_rate_hz : float, optional
         Camera frame rate, > 0.
     """
@@ -113,7 +120,8 @@ class SetArgs(CommandArgs):
     filter: Literal["adaptive", "none"] | None = Field(
         None, description="one of 'adaptive', 'none'"
     )
-    n_stack: int | None = Field(None, ge=1, description="an integer >= 1")
+    # The bound of ff.n_stack in the configuration: a huge stack would silently stop the loop.
+    n_stack: int | None = Field(None, ge=1, le=1000, description="an integer, 1 <= n_stack <= 1000")
     frame_rate_hz: float | None = Field(None, gt=0, description="a number > 0")
 
     @model_validator(mode="after")
@@ -530,10 +538,16 @@ class CommandServer:
         (inproc) get an ``oversize`` error.
     poll_interval_s : float
         How often the loop checks for ``stop``.
+    curve : ServerKeys, optional
+        Make the socket a CurveZMQ server with these keys; an ``ffloop.auth.Authenticator``
+        must run on ``ctx`` (it holds the allow-list of client keys).
 
     Notes
     -----
     A handler may call ``request_stop`` (e.g. for ``shutdown``): its reply is still sent.
+    Peers refused at the handshake (unknown key, no key, wrong server key, not ZMTP) never
+    reach the dispatcher; a socket monitor counts them in ``auth_failures`` and
+    ``handshake_failures`` and logs them, at most every 10 s.
     """
 
     def __init__(
@@ -545,8 +559,10 @@ class CommandServer:
         max_msg_size: int = DEFAULT_MAX_REQUEST_BYTES,
         poll_interval_s: float = 0.05,
         log: Any = None,
+        curve: ServerKeys | None = None,
     ) -> None:
         self.dispatcher = dispatcher
+        self._curve = curve
         self._requested_endpoint = endpoint
         self._ctx = ctx if ctx is not None else zmq.Context.instance()
         self._max_msg_size = max_msg_size
@@ -558,6 +574,7 @@ class CommandServer:
         self._start_error: BaseException | None = None
         self._endpoint: str | None = None
         self._counts = {"requests": 0, "multipart": 0, "send_failed": 0}
+        self._refusals = AuthFailureLog(self._log, endpoint)
 
     @property
     def endpoint(self) -> str:
@@ -568,8 +585,14 @@ class CommandServer:
 
     @property
     def counters(self) -> dict[str, int]:
-        """Server counters (requests, multipart garbage, failed sends) and dispatcher counters."""
-        return {**self._counts, **self.dispatcher.counters}
+        """Server counters (requests, multipart garbage, failed sends, handshake refusals) and
+        dispatcher counters."""
+        return {
+            **self._counts,
+            "auth_failures": self._refusals.auth_failures,
+            "handshake_failures": self._refusals.handshake_failures,
+            **self.dispatcher.counters,
+        }
 
     @property
     def running(self) -> bool:
@@ -636,22 +659,28 @@ class CommandServer:
 
     def _run(self) -> None:
         try:
-            sock = bus.make_router(
-                self._ctx, self._requested_endpoint, max_msg_size=self._max_msg_size
-            )
+            ctx = self._ctx if self._curve is None else self._curve.context(self._ctx)
+            sock = bus.make_router(ctx, self._requested_endpoint, max_msg_size=self._max_msg_size)
         except BaseException as exc:  # noqa: BLE001 - re-raised by start() on the caller
             self._start_error = exc
             self._ready.set()
             return
+        monitor = sock.get_monitor_socket(_REFUSAL_EVENTS)
         try:
-            self._endpoint = bus.last_endpoint(sock)
+            self._endpoint = self._refusals.endpoint = bus.last_endpoint(sock)
             self._ready.set()
             poller = zmq.Poller()
             poller.register(sock, zmq.POLLIN)
+            poller.register(monitor, zmq.POLLIN)
             while not self._stop.is_set():
-                if poller.poll(self._poll_ms):
+                events = dict(poller.poll(self._poll_ms))
+                if sock in events:
                     self._serve_one(sock)
+                if monitor in events:
+                    self._refusals.event(recv_monitor_message(monitor)["event"])
         finally:
+            sock.disable_monitor()
+            monitor.close(linger=0)
             sock.close(linger=0)
             self._log.info("command server stopped")
 

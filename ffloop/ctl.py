@@ -6,6 +6,7 @@
     ffloop ctl set gain=0.3 n_stack=2
     ffloop ctl save-reference night1/ref.fits
     ffloop ctl --endpoint tcp://bench-pc:7600 stop
+    ffloop ctl --key keys/alice.key_secret --server-key keys/server.key status
 
 Arguments are ``NAME=VALUE`` with TOML values (``0.3``, ``2``, ``true``, ``"ptt"`` or bare
 ``ptt``); ``save-reference`` and ``load-reference`` also take the path alone. Exit status: 0 on
@@ -17,9 +18,12 @@ from __future__ import annotations
 import json
 import math
 import sys
-from typing import Any, TextIO
+from typing import TYPE_CHECKING, Any, TextIO
 
 from ffloop.config import parse_value
+
+if TYPE_CHECKING:
+    from ffloop.auth import ClientKeys
 
 __all__ = ["EXIT_NO_REPLY", "EXIT_REFUSED", "format_result", "parse_args", "run_ctl"]
 
@@ -88,10 +92,12 @@ def run_ctl(
     *,
     as_json: bool = False,
     timeout_s: float = 5.0,
+    curve: ClientKeys | None = None,
     out: TextIO | None = None,
     err: TextIO | None = None,
 ) -> int:
-    """Send ``cmd`` with ``items`` to ``endpoint``, print the result; returns the exit status."""
+    """Send ``cmd`` with ``items`` to ``endpoint`` (as a CurveZMQ client if ``curve``), print
+    the result; returns the exit status."""
     from ffloop.client import Client, ClientError, ClientTimeout, CommandError
 
     out = sys.stdout if out is None else out
@@ -102,7 +108,7 @@ def run_ctl(
         print(f"ffloop ctl: {exc}", file=err)
         return EXIT_USAGE
     try:
-        with Client(endpoint, timeout_s=timeout_s) as client:
+        with Client(endpoint, timeout_s=timeout_s, curve=curve) as client:
             result = client.call(cmd, **args)
     except CommandError as exc:
         if as_json:
@@ -113,11 +119,17 @@ def run_ctl(
         print(f"ffloop ctl: {cmd} refused ({exc.type}): {exc.message}", file=err)
         return EXIT_REFUSED
     except ClientTimeout:
-        print(
-            f"ffloop ctl: no reply from {endpoint} within {timeout_s} s "
-            "(is the daemon running? is the endpoint right?)",
-            file=err,
-        )
+        if curve is None:
+            hint = (
+                "is the daemon running? is the endpoint right? a daemon with [control.auth] "
+                "answers only clients with keys: --key and --server-key"
+            )
+        else:
+            hint = (
+                "is the daemon running? is the endpoint right? does the daemon accept this key "
+                "(its public key in allowed_clients_dir) and is --server-key the daemon's?"
+            )
+        print(f"ffloop ctl: no reply from {endpoint} within {timeout_s} s ({hint})", file=err)
         return EXIT_NO_REPLY
     except (ClientError, ValueError) as exc:
         print(f"ffloop ctl: {exc}", file=err)

@@ -315,3 +315,53 @@ class TestTelemetrySubscriber:
     def test_default_endpoint(self, ctx):
         with TelemetrySubscriber(ctx=ctx) as sub:
             assert sub.endpoint == "tcp://127.0.0.1:7601"
+
+
+class TestHandshakeRefusals:
+    def test_a_peer_refused_at_the_handshake_is_counted_and_the_server_keeps_serving(
+        self, ctx, server
+    ):
+        host, port = server.endpoint.removeprefix("tcp://").rsplit(":", 1)
+        with socket.create_connection((host, int(port)), timeout=2) as raw:
+            # A ZMTP 3.1 greeting asking for a mechanism the server does not use.
+            greeting = b"\xff" + b"\x00" * 8 + b"\x7f" + b"\x03\x01" + b"PLAIN".ljust(20, b"\x00")
+            raw.sendall(greeting + b"\x00" * 32)
+            raw.settimeout(2)
+            try:
+                while raw.recv(4096):  # ZeroMQ closes the connection
+                    pass
+            except (ConnectionResetError, TimeoutError):
+                pass
+        deadline = threading.Event()
+        for _ in range(100):
+            if server.counters["handshake_failures"]:
+                break
+            deadline.wait(0.02)
+        assert server.counters["handshake_failures"] == 1
+        assert server.counters["auth_failures"] == 0
+        assert server.counters["requests"] == 0
+        with Client(server.endpoint, timeout_s=2.0, ctx=ctx) as c:
+            assert c.status() == {"cmd": "status"}
+
+    def test_timeouts_of_a_curve_client_point_at_the_keys(self, ctx, tmp_path):
+        from ffloop import auth
+
+        for name in ("server", "alice"):
+            auth.keygen(name, tmp_path)
+        keys = auth.ClientKeys.load(tmp_path / "alice.key_secret", tmp_path / "server.key")
+        with (
+            Client(free_tcp_endpoint(), timeout_s=0.05, ctx=ctx, curve=keys) as c,
+            pytest.raises(ClientTimeout, match="allowed_clients_dir"),
+        ):
+            c.status()
+        with (
+            TelemetrySubscriber(free_tcp_endpoint(), ctx=ctx, curve=keys) as sub,
+            pytest.raises(ClientTimeout, match="may not accept this key"),
+        ):
+            sub.recv(timeout_s=0.05)
+        with (
+            Client(free_tcp_endpoint(), timeout_s=0.05, ctx=ctx) as c,
+            pytest.raises(ClientTimeout) as plain,
+        ):
+            c.status()
+        assert "key" not in str(plain.value)  # node-to-node clients: no misleading hint

@@ -9,10 +9,12 @@ import msgpack
 import numpy as np
 import pytest
 import zmq
+from fuzzing import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ffloop import bus
+from ffloop.client import Client
 from ffloop.commands import (
     COMMANDS,
     ERROR_TYPES,
@@ -170,7 +172,8 @@ class TestDispatch:
             ({"epsilon": 0}, ["epsilon", "> 0"]),
             ({"epsilon": float("inf")}, ["epsilon"]),
             ({"filter": "kalman"}, ["filter", "'adaptive', 'none'"]),
-            ({"n_stack": 0}, ["n_stack", "integer >= 1"]),
+            ({"n_stack": 0}, ["n_stack", "1 <= n_stack <= 1000"]),
+            ({"n_stack": 10**9}, ["n_stack", "1 <= n_stack <= 1000"]),
             ({"n_stack": 2.0}, ["n_stack", "integer"]),
             ({"frame_rate_hz": -5}, ["frame_rate_hz", "> 0"]),
             ({"gian": 0.5}, ["unexpected argument 'gian'", "allowed: gain, leak, basis"]),
@@ -352,20 +355,33 @@ _requests = st.fixed_dictionaries(
 )
 
 
+def test_soak_runs_ask_for_more_examples(monkeypatch):
+    monkeypatch.delenv("FFLOOP_FUZZ_EXAMPLES", raising=False)
+    assert examples(800) == 800
+    monkeypatch.setenv("FFLOOP_FUZZ_EXAMPLES", "100000")
+    assert examples(800) == 100000
+    for bad in ("0", "many"):
+        monkeypatch.setenv("FFLOOP_FUZZ_EXAMPLES", bad)
+        with pytest.raises(ValueError, match="FFLOOP_FUZZ_EXAMPLES"):
+            examples(800)
+
+
 class TestFuzz:
-    @settings(max_examples=300, deadline=None)
+    @settings(max_examples=examples(800), deadline=None)
     @given(raw=st.binary(max_size=256))
     def test_random_bytes_always_get_a_well_formed_reply(self, raw, tmp_path_factory):
         d = Dispatcher(echo_handlers(), reference_dir=tmp_path_factory.getbasetemp())
         assert_well_formed(d.dispatch(raw))
 
-    @settings(max_examples=300, deadline=None)
+    @settings(max_examples=examples(800), deadline=None)
     @given(obj=_objects)
     def test_random_msgpack_objects_always_get_a_well_formed_reply(self, obj, tmp_path_factory):
         d = Dispatcher(echo_handlers(), reference_dir=tmp_path_factory.getbasetemp())
         assert_well_formed(d.dispatch(msgpack.packb(obj)))
 
-    @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+    @settings(
+        max_examples=examples(1200), deadline=None, suppress_health_check=[HealthCheck.too_slow]
+    )
     @given(req=_requests)
     def test_request_shaped_objects_always_get_a_well_formed_reply(self, req, tmp_path_factory):
         d = Dispatcher(echo_handlers(), reference_dir=tmp_path_factory.getbasetemp())
@@ -490,3 +506,85 @@ class TestCommandServer:
     def test_endpoint_before_start_is_an_error(self, ctx, dispatcher):
         with pytest.raises(RuntimeError, match="not started"):
             _ = CommandServer(dispatcher, "tcp://127.0.0.1:0", ctx=ctx).endpoint
+
+
+# Frames as a misbehaving DEALER peer would send them: any number of parts, empty ones
+# (routing delimiters) among them, bodies from garbage to well-formed requests.
+_bodies = (
+    st.binary(max_size=300)
+    | _requests.map(lambda req: msgpack.packb(req))
+    | st.sampled_from([b"", msgpack.packb({"cmd": "status", "id": 7})])
+).filter(lambda body: len(body) <= 1024)  # larger parts are cut off by MAXMSGSIZE: no reply
+_multipart = st.lists(_bodies, min_size=1, max_size=6)
+
+
+@pytest.fixture
+def fuzzed_server(ctx, tmp_path):
+    d = Dispatcher(echo_handlers(), reference_dir=tmp_path, max_request_bytes=256)
+    with CommandServer(d, "tcp://127.0.0.1:0", ctx=ctx, max_msg_size=1024) as server:
+        yield server
+
+
+def expected_reply_frames(frames):
+    """What a DEALER gets back: the routing parts up to the first empty one, then one reply."""
+    end = next((i for i, frame in enumerate(frames) if frame == b""), -1)
+    return frames[: end + 1]
+
+
+class TestSocketFuzz:
+    @settings(
+        max_examples=examples(1000),
+        deadline=None,
+        suppress_health_check=[HealthCheck.function_scoped_fixture],
+    )
+    @given(frames=_multipart)
+    def test_random_multipart_messages_always_get_one_reply(self, ctx, fuzzed_server, frames):
+        before = fuzzed_server.counters
+        sock = raw_client(ctx, fuzzed_server.endpoint, zmq.DEALER)
+        try:
+            sock.send_multipart(frames)
+            reply = sock.recv_multipart()
+        finally:
+            sock.close()
+        envelope = expected_reply_frames(frames)
+        assert reply[:-1] == envelope
+        decoded = assert_well_formed(reply[-1])
+        after = fuzzed_server.counters
+        assert after["requests"] == before["requests"] + 1
+        outcomes = ("ok", "multipart", *ERROR_TYPES)
+        assert sum(after[k] for k in outcomes) == sum(before[k] for k in outcomes) + 1
+        if len(frames) - len(envelope) != 1:
+            assert decoded["error"]["type"] == "malformed"
+            assert after["multipart"] == before["multipart"] + 1
+
+    def test_flood_of_mixed_requests_and_oversize_peers_is_all_answered(self, ctx, fuzzed_server):
+        n = 2000
+        valid = msgpack.packb({"cmd": "status"})
+        kinds = [valid, b"\xc1garbage", b"", msgpack.packb({"cmd": "rm -rf"}), b"x" * 300]
+        sock = raw_client(ctx, fuzzed_server.endpoint, zmq.DEALER)
+        oversize = []
+        try:
+            for i in range(n):  # pipelined: no waiting for replies
+                sock.send_multipart([b"", kinds[i % len(kinds)]])
+                if i % 500 == 0:  # peers ZeroMQ cuts off at MAXMSGSIZE, mid-flood
+                    big = raw_client(ctx, fuzzed_server.endpoint, zmq.DEALER)
+                    big.send_multipart([b"", b"\x00" * 5000])
+                    oversize.append(big)
+            replies = [msgpack.unpackb(sock.recv_multipart()[-1]) for _ in range(n)]
+            for big in oversize:
+                big.setsockopt(zmq.RCVTIMEO, 100)
+                with pytest.raises(zmq.Again):
+                    big.recv_multipart()
+        finally:
+            sock.close()
+            for big in oversize:
+                big.close()
+        assert sum(r["ok"] for r in replies) == n // len(kinds)
+        counters = fuzzed_server.counters
+        assert counters["requests"] == n  # the oversize messages never reached the server
+        assert counters["ok"] == n // len(kinds)
+        assert counters["malformed"] == 2 * n // len(kinds)  # garbage and the empty body
+        assert counters["unknown_command"] == n // len(kinds)
+        assert counters["oversize"] == n // len(kinds)  # 300 bytes: under MAXMSGSIZE, over 256
+        with Client(fuzzed_server.endpoint, 2.0, ctx=ctx) as client:
+            assert client.status() == "done"  # still serving

@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 import zmq
 
 from ffloop import logs
+from ffloop.auth import ServerKeys
 from ffloop.commands import CommandFailed, CommandServer, Dispatcher, Handler, NoArgs
 from ffloop.daemon.mailbox import Mailbox
 
@@ -45,6 +46,8 @@ class Node(abc.ABC):
         Called by the ``shutdown`` command: stop the process this node runs in.
     summary_interval_s : float
         Seconds between two summary lines in the log.
+    commands_curve : ffloop.auth.ServerKeys, optional
+        Make the command server a CurveZMQ server (the control node with ``[control.auth]``).
     """
 
     name: ClassVar[str]
@@ -60,11 +63,13 @@ class Node(abc.ABC):
         on_failure: FailureCallback | None = None,
         on_shutdown: Callable[[], None] | None = None,
         summary_interval_s: float = 5.0,
+        commands_curve: ServerKeys | None = None,
     ) -> None:
         self.ctx = ctx
         self.log = logs.get_logger(node=self.name)
         self.mailbox = Mailbox(self.log)
         self._commands_endpoint = commands_endpoint
+        self._commands_curve = commands_curve
         self._reference_dir = reference_dir
         self._on_failure = on_failure
         self._on_shutdown = on_shutdown
@@ -108,7 +113,11 @@ class Node(abc.ABC):
                 quiet=self.quiet_commands,
             )
             self.server = CommandServer(
-                dispatcher, self._commands_endpoint, ctx=self.ctx, log=self.log
+                dispatcher,
+                self._commands_endpoint,
+                ctx=self.ctx,
+                log=self.log,
+                curve=self._commands_curve,
             )
             try:
                 self.server.start()

@@ -16,6 +16,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from ffloop.auth import KeyFileError, add_client_key_args, client_keys_from_args
 from ffloop.bus import DEFAULT_COMMAND_ENDPOINT, DEFAULT_TELEMETRY_ENDPOINT, BusError
 from ffloop.config import ConfigError
 
@@ -59,6 +60,10 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     from ffloop.record.recorder import ConfigSnapshot, Recorder, RecordingWriter, daemon_config
 
+    try:
+        curve = client_keys_from_args(args)
+    except KeyFileError as exc:
+        return _fail(str(exc))
     config: Any
     if args.config is not None:
         try:
@@ -66,7 +71,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         except OSError as exc:
             return _fail(f"cannot read {args.config}: {exc}")
     else:
-        config = daemon_config(args.command_endpoint)
+        config = daemon_config(args.command_endpoint, curve=curve)
     endpoints = args.endpoint or [DEFAULT_TELEMETRY_ENDPOINT]
     topics = args.topic or [""]
     console = Console(stderr=True)
@@ -80,7 +85,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     )
     try:
         try:
-            recorder = Recorder(writer, endpoints, topics)
+            recorder = Recorder(writer, endpoints, topics, curve=curve)
         except (ValueError, BusError) as exc:
             return _fail(str(exc))
         with recorder, _stop_on_signals() as stop:
@@ -233,8 +238,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_watch(args: argparse.Namespace) -> int:
     from ffloop.record.watch import watch
 
+    try:
+        curve = client_keys_from_args(args)
+    except KeyFileError as exc:
+        return _fail(str(exc))
     with _stop_on_signals() as stop:
-        watch(args.endpoint, duration_s=args.duration, stop=stop)
+        watch(args.endpoint, duration_s=args.duration, stop=stop, curve=curve)
     return 0
 
 
@@ -391,6 +400,7 @@ def add_commands(sub: Any) -> None:
         help="daemon command socket asked for its configuration "
         f"(default {DEFAULT_COMMAND_ENDPOINT})",
     )
+    add_client_key_args(p)
     p.set_defaults(func=cmd_record)
 
     p = sub.add_parser("replay", help="feed a recording through F&F offline with other parameters")
@@ -420,6 +430,7 @@ def add_commands(sub: Any) -> None:
         metavar="S",
         help="stop after S seconds (default: at Ctrl-C)",
     )
+    add_client_key_args(p)
     p.set_defaults(func=cmd_watch)
 
     p = sub.add_parser("report", help="write PNG figures of a recording (needs ffloop[plots])")

@@ -26,11 +26,14 @@ from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 from types import TracebackType
-from typing import Self
+from typing import TYPE_CHECKING, Self
 
 import zmq
 
 from ffloop import bus
+
+if TYPE_CHECKING:
+    from ffloop.auth import ClientKeys
 from ffloop.record.fitsio import RecordingInfo, write_segment
 from ffloop.record.recording import segment_name
 from ffloop.record.segment import Segment, SequenceTracker, sequence_field, tracker_key
@@ -80,15 +83,17 @@ ConfigProvider = Callable[[], ConfigSnapshot | None]
 
 
 def daemon_config(
-    endpoint: str = bus.DEFAULT_COMMAND_ENDPOINT, timeout_s: float = 0.5
+    endpoint: str = bus.DEFAULT_COMMAND_ENDPOINT,
+    timeout_s: float = 0.5,
+    curve: ClientKeys | None = None,
 ) -> ConfigProvider:
     """A provider asking the daemon on ``endpoint`` for its running configuration (``get``),
-    as JSON; ``None`` when it does not answer."""
+    as JSON; ``None`` when it does not answer. ``curve``: CurveZMQ client keys."""
     from ffloop.client import Client, ClientError
 
     def provide() -> ConfigSnapshot | None:
         try:
-            with Client(endpoint, timeout_s=timeout_s) as client:
+            with Client(endpoint, timeout_s=timeout_s, curve=curve) as client:
                 result = client.get()
             return ConfigSnapshot(json.dumps(result), "json", endpoint)
         except (ClientError, TypeError, ValueError):
@@ -334,6 +339,8 @@ class Recorder:
         Receive queue length: how far the recorder may fall behind before messages drop.
     ctx : zmq.Context, optional
         Defaults to the process-wide instance.
+    curve : ClientKeys, optional
+        Subscribe as a CurveZMQ client (a daemon with ``secure_telemetry``).
     """
 
     def __init__(
@@ -344,6 +351,7 @@ class Recorder:
         *,
         rcvhwm: int = DEFAULT_RCVHWM,
         ctx: zmq.Context | None = None,
+        curve: ClientKeys | None = None,
     ) -> None:
         endpoints = list(endpoints)
         if not endpoints:
@@ -351,6 +359,8 @@ class Recorder:
         self.writer = writer
         self.endpoints = endpoints
         ctx = ctx if ctx is not None else zmq.Context.instance()
+        if curve is not None:
+            ctx = curve.context(ctx)
         self._sock = bus.make_sub(ctx, endpoints[0], list(topics), rcvhwm)
         try:
             for endpoint in endpoints[1:]:

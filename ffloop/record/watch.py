@@ -252,8 +252,10 @@ def watch(
     refresh_per_second: float = 4.0,
     duration_s: float | None = None,
     stop: threading.Event | None = None,
+    curve: Any = None,
 ) -> WatchState:
-    """Show the telemetry of ``endpoint`` until ``duration_s`` passes or ``stop`` is set."""
+    """Show the telemetry of ``endpoint`` until ``duration_s`` passes or ``stop`` is set;
+    ``curve``: ``ffloop.auth.ClientKeys`` for a daemon with ``secure_telemetry``."""
     from ffloop.client import ClientTimeout, TelemetrySubscriber
 
     state = WatchState()
@@ -261,7 +263,7 @@ def watch(
     period = 1.0 / refresh_per_second
     deadline = None if duration_s is None else time.monotonic() + duration_s
     with (
-        TelemetrySubscriber(endpoint, topics, rcvhwm=10_000) as sub,
+        TelemetrySubscriber(endpoint, topics, rcvhwm=10_000, curve=curve) as sub,
         Live(
             render(state, endpoint=endpoint),
             console=console,
