@@ -6,6 +6,12 @@ the F&F step), so the socket is drained while the worker computes. The ring's pi
 camera's, learnt from the first frame; its shape must be the F&F frame. Every frame lost is
 counted: gaps in ``frame_number`` (lost before the worker: in the camera, or by ZeroMQ at a
 high-water mark) and frames the ring's overflow policy dropped or refused.
+
+A frame that must not drive a step never enters the ring: it is counted in ``rejected`` by
+reason (:mod:`ffloop.daemon.frame_checks`: shape, dtype, NaN/inf, saturated, no flux) and so are
+frame numbers that do not increase (``duplicate``, ``out_of_order``). A number going back to
+0 or 1 is a camera that started counting again (a restarted camera process or driver run): it
+is accepted and counted in ``frame_number_resets``.
 """
 
 from __future__ import annotations
@@ -15,18 +21,29 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import zmq
 
 from ffloop import bus
+from ffloop.daemon.frame_checks import FRAME_REJECT_REASONS, FrameChecker, ReasonCounts
 from ffloop.ringbuffer import OverflowPolicy, RingBuffer, RingClosed, RingFull
 
 __all__ = ["FrameReceiver"]
 
 POLL_MS = 250
+RESTART_FRAME_NUMBER = 1  # a camera counting again starts at 0 or 1
 
 
 class _WrongTopic(Exception):
     """A message on the frame socket whose topic is not this camera's."""
+
+
+class _Rejected(Exception):
+    """A well-formed frame that must not reach the loop."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason = reason
 
 
 def readable(sock: zmq.Socket) -> bool:
@@ -42,7 +59,7 @@ class FrameReceiver:
     topic : str
         Exact topic of the frames (a SUB prefix match may deliver others).
     frame_shape : tuple of int
-        The F&F frame; frames of another shape are refused (``mismatch``).
+        The frame the ring holds; frames of another shape are rejected (``shape``).
     capacity : int
         Unread frames the ring holds.
     policy : OverflowPolicy or str
@@ -78,7 +95,11 @@ class FrameReceiver:
         self._thread: threading.Thread | None = None
         self.received = 0  # committed to the ring
         self.lost_upstream = 0  # gaps in frame_number
-        self.frame_number_resets = 0
+        self.frame_number_resets = 0  # the camera started counting again
+        self.rejected = ReasonCounts(FRAME_REJECT_REASONS)
+        self.checker: FrameChecker | None = None  # made with the ring
+        self.last_frame_ns = 0  # monotonic time of the last frame message, used or not
+        self._last_number: int | None = None
         self.malformed = 0
         self.malformed_by_reason: dict[str, int] = {}
         self.latency_ns = 0  # camera node read-out to committed, last frame
@@ -110,7 +131,6 @@ class FrameReceiver:
     def _run(self, sock: zmq.Socket) -> None:
         poller = zmq.Poller()
         poller.register(sock, zmq.POLLIN)
-        last_number: int | None = None
         try:
             while not self._stop.is_set():
                 if not poller.poll(POLL_MS):
@@ -118,20 +138,15 @@ class FrameReceiver:
                 # EVENTS, not a NOBLOCK receive that fails: a slot is taken only for a frame.
                 while readable(sock):
                     try:
-                        number = self._receive_one(sock)
+                        self._receive_one(sock)
                     except zmq.Again:
                         break
                     except bus.MalformedMessage as exc:
                         self._count_malformed(exc.reason)
-                        continue
+                    except _Rejected as exc:
+                        self.rejected.count(exc.reason, str(exc))
                     except (_WrongTopic, RingFull):
-                        continue
-                    if last_number is not None:
-                        if number > last_number + 1:
-                            self.lost_upstream += number - last_number - 1
-                        elif number <= last_number:
-                            self.frame_number_resets += 1
-                    last_number = number
+                        pass
         except RingClosed:
             pass  # the worker closed the ring: the receiver's job is over
         except BaseException as exc:  # noqa: BLE001 - reported to the process, then it exits
@@ -140,34 +155,66 @@ class FrameReceiver:
         finally:
             sock.close(linger=0)
 
-    def _receive_one(self, sock: zmq.Socket) -> int:
+    def _receive_one(self, sock: zmq.Socket) -> None:
         ring = self.ring
         if ring is None:
             self._make_ring(sock)
             raise zmq.Again  # the first frame only sized the ring
         try:
             with ring.write_slot() as slot:
-                message = bus.recv_into(sock, slot.data, zmq.NOBLOCK)
+                message = bus.recv(sock, zmq.NOBLOCK)
                 header = message.header
                 if message.topic != self.topic:
                     raise _WrongTopic
                 if header["kind"] != bus.KIND_FRAME:
                     raise bus.MalformedMessage("kind", f"expected a frame, got {header['kind']!r}")
+                if len(message.arrays) != 1:
+                    raise bus.MalformedMessage(
+                        "mismatch", f"expected one array, got {len(message.arrays)}"
+                    )
+                now = time.monotonic_ns()
+                self.last_frame_ns = now
+                number: int = header["frame_number"]
+                self._sequence(number)
+                frame = message.arrays[0]
+                if frame.shape != self.frame_shape:
+                    raise _Rejected(
+                        "shape",
+                        f"frame {number} is {list(frame.shape)}, not {list(self.frame_shape)}",
+                    )
+                if frame.dtype != ring.dtype:
+                    raise _Rejected(
+                        "dtype", f"frame {number} is {frame.dtype.str}, not {ring.dtype.str}"
+                    )
+                assert self.checker is not None  # made with the ring
+                reason = self.checker.check(frame, header["saturated"])
+                if reason is not None:
+                    raise _Rejected(reason, f"frame {number}")
+                np.copyto(slot.data, frame, casting="no")
                 # host_ns: the camera node's monotonic clock, comparable with applied times.
                 host_ns = header.get("host_ns", header["timestamp_ns"])
                 slot.set_meta(
-                    header["frame_number"],
-                    host_ns,
-                    header["exposure_s"],
-                    header["saturated"],
-                    header["command_id"],
+                    number, host_ns, header["exposure_s"], header["saturated"], header["command_id"]
                 )
         except RingFull:
             sock.recv_multipart(zmq.NOBLOCK, copy=False)  # the reject policy: drop it here
             raise
         self.received += 1
         self.latency_ns = time.monotonic_ns() - host_ns
-        return int(header["frame_number"])
+
+    def _sequence(self, number: int) -> None:
+        """Count gaps; refuse a number that does not increase unless the camera restarted."""
+        last = self._last_number
+        if last is not None:
+            if number > last + 1:
+                self.lost_upstream += number - last - 1
+            elif number == last:
+                raise _Rejected("duplicate", f"frame {number} again")
+            elif number < last:
+                if number > RESTART_FRAME_NUMBER:
+                    raise _Rejected("out_of_order", f"frame {number} after {last}")
+                self.frame_number_resets += 1
+        self._last_number = number
 
     def _make_ring(self, sock: zmq.Socket) -> None:
         message = bus.recv(sock, zmq.NOBLOCK)
@@ -177,15 +224,15 @@ class FrameReceiver:
             self._count_malformed("kind")
             return
         frame = message.arrays[0]
+        self.last_frame_ns = time.monotonic_ns()
         if frame.shape != self.frame_shape:
-            self._count_malformed("mismatch")
-            if self.malformed_by_reason["mismatch"] == 1:
-                self.last_error = (
-                    f"the camera sends {list(frame.shape)} frames, F&F expects "
-                    f"{list(self.frame_shape)} (camera.fov_px)"
-                )
-                self.log.error("frame shape mismatch", error=self.last_error)
+            self.last_error = (
+                f"the camera sends {list(frame.shape)} frames, F&F expects "
+                f"{list(self.frame_shape)} (camera.fov_px)"
+            )
+            self.rejected.count("shape", self.last_error)
             return
+        self.checker = FrameChecker(frame.dtype)
         self.ring = RingBuffer(self.capacity, self.frame_shape, frame.dtype, self.policy)
         self.ready.set()
         self.log.info(

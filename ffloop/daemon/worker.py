@@ -16,13 +16,20 @@ Commands that change the loop run in the loop thread between two frames (the mai
 change never lands inside a step. Metrics go out per iteration once the correction is applied,
 with the stage latencies; frames and corrections go out decimated; state changes as events.
 The loop's own state is ``open`` (no corrections), ``closed`` or ``paused`` (closed, holding).
+
+Faults: frames that must not drive a step are refused by the receiver and counted by reason;
+a refused step (the engine found no usable flux) holds the last command. No frame for
+``stall_timeout_s`` with the loop closed pauses it (``paused_reason = camera_stalled``) until
+frames come back; the divergence watchdog (:mod:`ffloop.daemon.watchdog`) and a driver error
+on the actuator open it (``opened_reason``), the former after sending back the last good
+command. Counts are reported by the loop thread, rate-limited (:class:`ReasonCounts`).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from enum import Enum
 from pathlib import Path
 from typing import Any
@@ -32,6 +39,7 @@ import zmq
 
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
+from ffloop.daemon.frame_checks import ReasonCounts
 from ffloop.daemon.gate import Verdict, classify
 from ffloop.daemon.node import Node
 from ffloop.daemon.receiver import FrameReceiver, readable
@@ -42,6 +50,7 @@ from ffloop.daemon.references import (
     load_reference,
     save_reference,
 )
+from ffloop.daemon.watchdog import Divergence, DivergenceWatchdog, WatchdogSettings
 from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ringbuffer import RingBuffer, RingClosed
@@ -52,6 +61,9 @@ FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands 
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
+STEP_REJECT_REASONS = ("no_flux", "low_flux", "invalid")
+# refused_reason of an ``applied`` message (the actuator node's); "error" is a driver failure.
+REFUSED_REASONS = ("stale", "shape", "rejected", "error", "unknown")
 
 
 class LoopState(Enum):
@@ -117,6 +129,13 @@ class Worker(Node):
         Least time between two decimated frames / corrections on telemetry (0: every one).
     autostart : bool
         Start with the loop closed instead of open.
+    stall_timeout_s : float
+        No frame for this long with the loop closed pauses it until frames come back (0: never).
+    open_on_refusal : bool
+        Open the loop when the actuator refuses a correction (a limit under the ``refuse``
+        policy); a driver error always opens it.
+    watchdog : WatchdogSettings, optional
+        The divergence watchdog (default: ``WatchdogSettings()``).
     engine : object, optional
         An engine to use instead of building ``FastAndFurious(geometry, settings)`` (tests).
     **kwargs
@@ -144,6 +163,9 @@ class Worker(Node):
         telemetry_frame_interval_s: float = 0.2,
         telemetry_correction_interval_s: float = 0.2,
         autostart: bool = False,
+        stall_timeout_s: float = 2.0,
+        open_on_refusal: bool = False,
+        watchdog: WatchdogSettings | None = None,
         engine: Any = None,
         binner: FrameBinner | None = None,
         **kwargs: Any,
@@ -188,6 +210,13 @@ class Worker(Node):
 
         # Closed from the start if asked: the first step waits for frames and the actuator.
         self.state = LoopState.CLOSED if autostart else LoopState.OPEN
+        self.paused_reason: str | None = None  # "user" or "camera_stalled"
+        self.opened_reason: str | None = None  # why the loop last opened
+        self._stall_timeout_ns = round(stall_timeout_s * 1e9)
+        self._closed_ns = 0  # when the loop last closed: a stall is timed from here at most
+        self._stalled_ns = 0
+        self._open_on_refusal = open_on_refusal
+        self.watchdog = DivergenceWatchdog(watchdog or WatchdogSettings(), self.command_shape)
         self.iteration = 0
         self.applied_command_id: int | None = None  # None: nothing heard from the actuator yet
         self._usable_from_ns = 0
@@ -210,10 +239,16 @@ class Worker(Node):
         self.frames_skipped_ahead = 0  # exposed under a command not yet reported applied
         self.frames_unused = 0  # loop open or paused, or a stack restarted
         self.steps_rejected = 0  # engine refused the image: the command is held
+        self.steps_rejected_by = ReasonCounts(STEP_REJECT_REASONS)
         self.commands_sent = 0
         self.commands_confirmed = 0
         self.commands_refused = 0
+        self.commands_refused_by = ReasonCounts(REFUSED_REASONS)
+        self.clipped = ReasonCounts(("clipped",))  # corrections the actuator had to limit
         self.applied_timeouts = 0
+        self.stalls = 0
+        self.divergences = 0
+        self._frame_number_resets_seen = 0
         self.last_frame_number = -1
         self.last_error: str | None = None
         self.strehl_estimate = float("nan")
@@ -240,6 +275,7 @@ class Worker(Node):
 
     def _setup(self) -> None:
         self._warm_up()
+        self._closed_ns = time.monotonic_ns()
         self._pub = bus.make_pub(self.ctx, self._publish_endpoint, self._hwm)
         try:
             self._applied_sub = bus.make_sub(
@@ -261,6 +297,7 @@ class Worker(Node):
     def _teardown(self) -> None:
         if self.state is not LoopState.OPEN:
             self.state = LoopState.OPEN
+            self.opened_reason = "shutdown"
             self._event("stopped", reason="shutdown")
         self._stopping.set()
         self.receiver.stop()
@@ -274,9 +311,16 @@ class Worker(Node):
         self.mailbox.run_pending()
         now = time.monotonic_ns()
         if now >= self._next_state_ns:
-            self._event("state", **self._state_fields())
+            self._event(
+                "state",
+                **self._state_fields(),
+                paused_reason=self.paused_reason,
+                opened_reason=self.opened_reason,
+            )
             self._next_state_ns = now + self._heartbeat_ns
         self._summarise()
+        self._report_faults()
+        self._watch_frames(now)
         self._drain_applied()
         if self._pending is not None:
             self._await_applied()
@@ -354,6 +398,7 @@ class Worker(Node):
         except ValueError as exc:
             # An unusable image (no flux, too noisy): hold the last command.
             self.steps_rejected += 1
+            self.steps_rejected_by.count(_step_reason(str(exc)), str(exc))
             self.last_error = f"step rejected: {exc}"
             self._stacked = 0
             return
@@ -365,6 +410,10 @@ class Worker(Node):
         residual = self._residual_rms(engine.settings)
         self.strehl_estimate = strehl
         self.residual_estimate_rad = residual
+        divergence = self.watchdog.observe(self.iteration, strehl, residual, self._applied)
+        if divergence is not None:
+            self._diverged(divergence)
+            return
         command_id = self._send_command(self.iteration)
         sent_ns = time.monotonic_ns()
         self._pending = _Pending(
@@ -385,6 +434,134 @@ class Worker(Node):
             else -1,
         )
         self._iteration_times[self.iteration % RATE_HISTORY] = sent_ns / 1e9
+
+    # -- faults -------------------------------------------------------------------------------
+
+    def _open(self, reason: str) -> None:
+        """Open the loop because of a fault (the caller says what it sends, if anything)."""
+        self._restart_stack()
+        self.state = LoopState.OPEN
+        self.paused_reason = None
+        self.opened_reason = reason
+        self._event("stopped", **self._state_fields(), reason=reason)
+
+    def _diverged(self, divergence: Divergence) -> None:
+        """The watchdog fired: open the loop, send back the last good command."""
+        self.divergences += 1
+        np.copyto(self._correction, self.watchdog.last_good_command())
+        self._open("diverged")
+        command_id = self._send_command(self.iteration)
+        self._await(command_id)
+        fields = divergence.fields()
+        self.last_error = (
+            f"diverged ({divergence.test}): Strehl estimate {divergence.strehl_estimate:.3f}, "
+            f"best {divergence.best_strehl_estimate:.3f} at iteration {divergence.best_iteration}"
+        )
+        self.log.error(
+            "loop diverged: opened, last good command sent back",
+            restored_command_id=command_id,
+            iteration=self.iteration,
+            **fields,
+        )
+        self._event("diverged", **fields, restored_command_id=command_id, iteration=self.iteration)
+
+    def _actuator_failed(self, command_id: int, error: str | None) -> None:
+        """The driver failed on a correction: open the loop, send nothing more."""
+        what = f"command {command_id} failed in the actuator driver"
+        reason = f"actuator_error: {error or what}"
+        self.last_error = reason
+        if self.state is LoopState.OPEN:
+            self.opened_reason = reason  # e.g. the watchdog's restore command failed too
+        else:
+            self._open(reason)
+        self.log.error("actuator error: loop opened", command_id=command_id, error=error or what)
+        self._event("actuator_error", command_id=command_id, error=error or what, loop="open")
+
+    def _watch_frames(self, now: int) -> None:
+        """Pause on a camera stall; resume when frames come back (not after a user pause)."""
+        last_frame_ns = self.receiver.last_frame_ns
+        if self._stall_timeout_ns <= 0 or last_frame_ns == 0:
+            return  # off, or no frame yet (status says ``waiting_for: frames``)
+        if self.state is LoopState.CLOSED:
+            silent_ns = now - max(last_frame_ns, self._closed_ns)
+            if silent_ns >= self._stall_timeout_ns:
+                self._restart_stack()
+                self.state = LoopState.PAUSED
+                self.paused_reason = "camera_stalled"
+                self._stalled_ns = now
+                self.stalls += 1
+                self.last_error = f"no frame for {silent_ns / 1e9:.1f} s"
+                self.log.warning(
+                    "camera stalled: loop paused",
+                    silent_s=round(silent_ns / 1e9, 3),
+                    last_frame_number=self.last_frame_number,
+                )
+                self._event(
+                    "stalled",
+                    **self._state_fields(),
+                    silent_s=silent_ns / 1e9,
+                    stall_timeout_s=self._stall_timeout_ns / 1e9,
+                    last_frame_number=self.last_frame_number,
+                )
+        elif (
+            self.state is LoopState.PAUSED
+            and self.paused_reason == "camera_stalled"
+            and last_frame_ns > self._stalled_ns
+        ):
+            # The corrector held still through the stall: no diversity links the next image
+            # to the last one, so F&F starts afresh.
+            self._close_afresh()
+            self.log.info("frames are back: loop resumed", stalled_s=(now - self._stalled_ns) / 1e9)
+            self._event(
+                "resumed",
+                **self._state_fields(),
+                reason="frames_back",
+                stalled_s=(now - self._stalled_ns) / 1e9,
+            )
+            self._republish_applied()
+
+    def _close_afresh(self) -> None:
+        self.engine.reset()
+        self.watchdog.reset()
+        self._stacked = 0
+        self.state = LoopState.CLOSED
+        self.paused_reason = None
+        self.opened_reason = None
+        self._closed_ns = time.monotonic_ns()
+
+    def _report_faults(self) -> None:
+        """Rate-limited log lines and events for what was refused (counted on any thread)."""
+        self.receiver.rejected.report(self._report_frames)
+        self.steps_rejected_by.report(self._report_steps)
+        self.commands_refused_by.report(self._report_refused)
+        self.clipped.report(self._report_clipped)
+        resets = self.receiver.frame_number_resets
+        if resets != self._frame_number_resets_seen:
+            self._frame_number_resets_seen = resets
+            self.log.info("camera frame numbers started again", resets=resets)
+            self._event("frame_numbers_restarted", resets=resets)
+
+    def _report_frames(self, reason: str, new: int, total: int, first: bool, detail: str) -> None:
+        self.log.warning("frames rejected", reason=reason, count=new, total=total, last=detail)
+        self._event(
+            "frames_rejected", reason=reason, count=new, total=total, first=first, detail=detail
+        )
+
+    def _report_steps(self, reason: str, new: int, total: int, first: bool, detail: str) -> None:
+        self.log.warning("steps rejected", reason=reason, count=new, total=total, last=detail)
+        self._event(
+            "steps_rejected", reason=reason, count=new, total=total, first=first, detail=detail
+        )
+
+    def _report_refused(self, reason: str, new: int, total: int, first: bool, detail: str) -> None:
+        self.log.warning("corrections refused", reason=reason, count=new, total=total, last=detail)
+        self._event(
+            "corrections_refused", reason=reason, count=new, total=total, first=first, detail=detail
+        )
+
+    def _report_clipped(self, reason: str, new: int, total: int, first: bool, detail: str) -> None:
+        self.log.warning("corrections clipped by the actuator limits", count=new, total=total)
+        self._event("corrections_clipped", count=new, total=total, first=first, detail=detail)
 
     def _residual_rms(self, settings: FFSettings) -> float:
         # The reconstructed wavefront: command = (1 - leak) applied - gain correction.
@@ -481,18 +658,33 @@ class Worker(Node):
         if command_id == pending.command_id:
             self.commands_confirmed += 1
             self._pending = None
+            clipped = bool(header.get("clipped", False))
+            if clipped:
+                self.clipped.count("clipped", f"command {command_id}")
             if pending.metrics:
-                self._publish_metrics(pending, applied_ns)
+                self._publish_metrics(pending, applied_ns, clipped)
         elif header.get("refused_command_id") == pending.command_id:
             self.commands_refused += 1
             self._pending = None
-            self.last_error = (
-                f"command {pending.command_id} refused: {header.get('refused_reason')}"
+            reason = header.get("refused_reason")
+            if reason not in REFUSED_REASONS:
+                reason = "unknown"
+            error = header.get("refused_error")
+            error = error if isinstance(error, str) else None
+            self.commands_refused_by.count(
+                reason, f"command {pending.command_id}" + (f": {error}" if error else "")
             )
+            self.last_error = f"command {pending.command_id} refused: {reason}"
+            if reason == "error":
+                self._actuator_failed(pending.command_id, error)
+            elif (
+                reason == "rejected" and self._open_on_refusal and self.state is not LoopState.OPEN
+            ):
+                self._open(f"actuator_refused: {reason}")
 
     # -- telemetry ----------------------------------------------------------------------------
 
-    def _publish_metrics(self, pending: _Pending, applied_ns: int) -> None:
+    def _publish_metrics(self, pending: _Pending, applied_ns: int, clipped: bool) -> None:
         frame_to_applied_us = (applied_ns - pending.frame_host_ns) / 1e3
         self._latencies_us[self._latency_count % LATENCY_HISTORY] = frame_to_applied_us
         self._latency_count += 1
@@ -519,6 +711,9 @@ class Worker(Node):
             "frames_received": self.frames_received,
             "frames_dropped": self.frames_dropped,
             "frames_skipped": self.frames_skipped,
+            "frames_rejected": self.receiver.rejected.total,
+            "clipped": clipped,
+            "commands_clipped": self.clipped.total,
             "loop": self.state.value,
             "gain": s.gain,
             "leak": s.leak,
@@ -644,7 +839,9 @@ class Worker(Node):
             "frames_dropped": self.frames_dropped,
             "frames_skipped": self.frames_skipped,
             "frames_used": self.frames_used,
+            "frames_rejected": self.receiver.rejected.total,
             "steps_rejected": self.steps_rejected,
+            "commands_clipped": self.clipped.total,
             "strehl_estimate": round(self.strehl_estimate, 4),
             "iteration_rate_hz": round(self.iteration_rate_hz(), 2),
             "frame_to_applied_median_us": round(self.latency_stats_us().get("median", 0.0), 1),
@@ -676,6 +873,8 @@ class Worker(Node):
         return {
             **self.common_status(),
             "loop": self.state.value,
+            "paused_reason": self.paused_reason if self.state is LoopState.PAUSED else None,
+            "opened_reason": self.opened_reason if self.state is LoopState.OPEN else None,
             "iteration": self.iteration,
             "strehl_estimate": self.strehl_estimate,
             "residual_estimate_rad": self.residual_estimate_rad,
@@ -688,13 +887,23 @@ class Worker(Node):
             "frames_used": self.frames_used,
             "frames_malformed": self.receiver.malformed,
             "frames_malformed_by_reason": dict(self.receiver.malformed_by_reason),
+            "frames_rejected": self.receiver.rejected.total,
+            "frames_rejected_by_reason": dict(self.receiver.rejected.by_reason),
             "frame_number_resets": self.receiver.frame_number_resets,
             "last_frame_number": self.last_frame_number,
+            "last_frame_age_s": self._last_frame_age_s(),
             "steps_rejected": self.steps_rejected,
+            "steps_rejected_by_reason": dict(self.steps_rejected_by.by_reason),
             "commands_sent": self.commands_sent,
             "commands_confirmed": self.commands_confirmed,
             "commands_refused": self.commands_refused,
+            "commands_refused_by_reason": dict(self.commands_refused_by.by_reason),
+            "commands_clipped": self.clipped.total,
             "applied_timeouts": self.applied_timeouts,
+            "stalls": self.stalls,
+            "divergences": self.divergences,
+            "stall_timeout_s": self._stall_timeout_ns / 1e9,
+            "watchdog": asdict(self.watchdog.settings),
             "applied_command_id": self.applied_command_id,
             "waiting_for": self._waiting_for(),
             "ring": None
@@ -708,6 +917,10 @@ class Worker(Node):
             "settings": self._settings(),
             "last_error": self.last_error or self.receiver.last_error,
         }
+
+    def _last_frame_age_s(self) -> float | None:
+        last = self.receiver.last_frame_ns
+        return None if last == 0 else (time.monotonic_ns() - last) / 1e9
 
     def _waiting_for(self) -> str | None:
         if self.state is not LoopState.CLOSED:
@@ -749,9 +962,7 @@ class Worker(Node):
             if self.state is not LoopState.CLOSED:
                 # F&F starts afresh from what the corrector holds: earlier images and
                 # diversities belong to another history.
-                self.engine.reset()
-                self._stacked = 0
-                self.state = LoopState.CLOSED
+                self._close_afresh()
                 self._event("started", **self._state_fields())
                 self._republish_applied()
             return self._loop_fields()
@@ -763,18 +974,25 @@ class Worker(Node):
             if self.state is not LoopState.OPEN:
                 self._restart_stack()
                 self.state = LoopState.OPEN
-                self._event("stopped", **self._state_fields())
+                self.paused_reason = None
+                self.opened_reason = "user"
+                self._event("stopped", **self._state_fields(), reason="user")
             return {**self._loop_fields(), "command_id": self.applied_command_id}
 
         return self._call(stop)
 
     def _pause(self, args: NoArgs) -> dict[str, Any]:
         def pause() -> dict[str, Any]:
+            if self.state is LoopState.PAUSED and self.paused_reason == "camera_stalled":
+                self.paused_reason = "user"  # held by the user now: no resuming by itself
+                self._event("paused", **self._state_fields(), reason="user")
+                return self._loop_fields()
             if self.state is not LoopState.CLOSED:
                 raise CommandFailed(f"the loop is {self.state.value}, not closed", "invalid_state")
             self._restart_stack()
             self.state = LoopState.PAUSED
-            self._event("paused", **self._state_fields())
+            self.paused_reason = "user"
+            self._event("paused", **self._state_fields(), reason="user")
             return self._loop_fields()
 
         return self._call(pause)
@@ -785,9 +1003,8 @@ class Worker(Node):
                 raise CommandFailed(f"the loop is {self.state.value}, not paused", "invalid_state")
             # The corrector held still meanwhile: no diversity links the next image to the
             # last one, so F&F restarts its history (the correction itself is kept).
-            self.engine.reset()
-            self.state = LoopState.CLOSED
-            self._event("resumed", **self._state_fields())
+            self._close_afresh()
+            self._event("resumed", **self._state_fields(), reason="user")
             self._republish_applied()
             return self._loop_fields()
 
@@ -796,6 +1013,7 @@ class Worker(Node):
     def _reset(self, args: NoArgs) -> dict[str, Any]:
         def reset() -> dict[str, Any]:
             self.engine.reset()
+            self.watchdog.reset()
             self._restart_stack()
             self.iteration = 0
             self._latencies_us[:] = np.nan
@@ -847,6 +1065,7 @@ class Worker(Node):
             if new_engine is not None:
                 self.geometry, self.engine = new_engine
                 self.engine.update(**engine_changes)  # settings changed since it was built
+                self.watchdog.reset()  # another basis: earlier estimates are not comparable
             elif engine_changes:
                 self.engine.update(**engine_changes)
             if "n_stack" in changes and changes["n_stack"] != self.n_stack:
@@ -924,6 +1143,7 @@ class Worker(Node):
                 self.engine.update(**engine_changes)
                 self.engine.reset()
             self._restart_stack()
+            self.watchdog.reset()
             self.n_stack = state.settings["n_stack"]
             np.copyto(self._correction, state.command_rad)
             command_id = self._send_command(self.iteration)
@@ -938,3 +1158,12 @@ class Worker(Node):
 
         self.log.info("reference loading", path=str(path))
         return self._call(apply)
+
+
+def _step_reason(error: str) -> str:
+    """The counted reason of an engine refusal (its ValueError's message)."""
+    if "no positive flux" in error:
+        return "no_flux"
+    if "flux too low" in error:
+        return "low_flux"
+    return "invalid"

@@ -36,7 +36,13 @@ class Loop:
         self.engine = SpyEngine(
             FastAndFurious(geometry, settings), worker_options.pop("step_delay_s", 0.0)
         )
-        options = {"n_stack": 1, "applied_timeout_s": 5.0, "heartbeat_s": 60.0, **worker_options}
+        options = {
+            "n_stack": 1,
+            "applied_timeout_s": 5.0,
+            "heartbeat_s": 60.0,
+            "stall_timeout_s": 60.0,  # the tests send frames when they like
+            **worker_options,
+        }
         self.worker = Worker(
             self.ctx,
             geometry,
@@ -95,6 +101,7 @@ class Loop:
         image: np.ndarray | None = None,
         number: int | None = None,
         exposure_s: float = 1e-3,
+        saturated: bool = False,
     ) -> int:
         number = self.frame_number if number is None else number
         self.frame_number = number + 1
@@ -103,7 +110,7 @@ class Loop:
             "frame_number": number,
             "timestamp_ns": host_ns,
             "exposure_s": exposure_s,
-            "saturated": False,
+            "saturated": saturated,
             "command_id": command_id,
             "host_ns": host_ns,
         }
@@ -255,9 +262,14 @@ def test_set_takes_effect_at_a_frame_boundary(tmp_path):
 
 def test_an_unusable_image_holds_the_last_command(loop):
     loop.call("start")
-    loop.frame(command_id=0, host_ns=time.monotonic_ns(), image=np.zeros_like(loop.image))
-    wait_until(lambda: loop.worker.steps_rejected == 1, 3.0, "the dark frame rejected")
+    # Positive flux, but too little over the noise for F&F to normalise: the engine refuses.
+    noise = np.random.default_rng(0).normal(0.0, 1.0, loop.image.shape)
+    faint = loop.image / loop.image.sum() * 10.0 + (noise - noise.mean())
+    loop.frame(command_id=0, host_ns=time.monotonic_ns(), image=faint)
+    wait_until(lambda: loop.worker.steps_rejected == 1, 3.0, "the faint image rejected")
     assert loop.out.nothing_within("correction", 0.2)
+    status = loop.call("status")
+    assert status["steps_rejected_by_reason"] == {"no_flux": 0, "low_flux": 1, "invalid": 0}
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
     assert loop.correction().header["command_id"] == 1
 
