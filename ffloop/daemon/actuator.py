@@ -10,6 +10,10 @@ Late joiners and reconnects: the publishing socket is an XPUB, which sees every 
 the state is republished every ``heartbeat_s`` as well, so a worker that starts, restarts or
 lost messages always learns what the actuator holds.
 
+Restarts: with a ``state_file``, the node saves what the actuator holds (at most once every
+``state_interval_s``, from a writer thread, and at stop) and, at start, re-applies the saved
+command through the driver's checked ``apply`` (``ffloop.daemon.state``, ``docs/state.md``).
+
 A correction is refused (and the current state republished with ``refused_command_id``) if it
 is malformed, not newer than the last applied id, or refused by the driver; the worker then
 stops waiting for it.
@@ -19,6 +23,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -29,6 +34,7 @@ from drivers.errors import ActuatorError, CommandRejected
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs
 from ffloop.daemon.node import Node
+from ffloop.daemon.state import ActuatorState, PeriodicWriter, read_state, set_aside
 
 __all__ = ["ActuatorNode"]
 
@@ -55,6 +61,15 @@ class ActuatorNode(Node):
         Period of the unsolicited republication of the current state.
     on_exit : {"hold", "flat"}
         What the actuator is left with when the node stops.
+    state_file : Path, optional
+        Where the applied command is saved (``.npz``) and restored from; None: neither.
+    state_interval_s : float
+        Least time between two writes of the state file.
+    restore : bool
+        Whether to re-apply the saved command at start.
+    actuator_kind : str, optional
+        ``actuator.kind`` of the configuration (a saved state of another kind is not restored);
+        the driver's class name by default.
     **kwargs
         Passed to :class:`~ffloop.daemon.node.Node`.
     """
@@ -71,6 +86,10 @@ class ActuatorNode(Node):
         hwm: int = 1000,
         heartbeat_s: float = 1.0,
         on_exit: Literal["hold", "flat"] = "hold",
+        state_file: Path | None = None,
+        state_interval_s: float = 1.0,
+        restore: bool = True,
+        actuator_kind: str | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(ctx, **kwargs)
@@ -94,6 +113,23 @@ class ActuatorNode(Node):
         self.errors = 0
         self.republished = 0
         self.last_error: str | None = None
+        self.actuator_kind = actuator_kind or type(actuator).__name__
+        self._state_file = state_file
+        self._restore_enabled = restore
+        self._writer: PeriodicWriter[Any] | None = None
+        if state_file is not None:
+            self._writer = PeriodicWriter(
+                state_file,
+                state_interval_s,
+                snapshot=lambda: self.actuator.current,  # immutable: safe from the writer thread
+                key=lambda applied: (applied.command_id, applied.timestamp_ns),
+                encode=lambda applied: ActuatorState.from_applied(
+                    applied, self.actuator_kind
+                ).encode(),
+                log=self.log,
+            )
+        # What the start-up restore did, for status: outcome, reason, command id.
+        self.restore_report: dict[str, Any] = {"outcome": "none"}
 
     @property
     def current(self) -> Applied:
@@ -121,6 +157,68 @@ class ActuatorNode(Node):
         self._poller.register(self._sub, zmq.POLLIN)
         self._poller.register(xpub, zmq.POLLIN)
         self._poller.register(self.mailbox.fileno(), zmq.POLLIN)
+        if self._state_file is not None:
+            if self._restore_enabled:
+                self._restore(self._state_file)
+            else:
+                self.restore_report = {"outcome": "disabled"}
+            assert self._writer is not None
+            self._writer.start()
+
+    def _restore(self, path: Path) -> None:
+        """Re-apply the saved command, through the driver's checks, before anything else."""
+        loaded = read_state(path, ActuatorState.decode)
+        if loaded.missing:
+            self.restore_report = {"outcome": "none", "reason": f"no state file {path}"}
+            self.log.info("no actuator state to restore", path=str(path))
+            return
+        state = loaded.state
+        problem = loaded.problem
+        aside = loaded.set_aside_to
+        if state is not None:
+            problem = state.mismatch(self.actuator.shape, self.actuator_kind)
+            if problem is None:
+                try:
+                    applied = self.actuator.apply(state.command_rad, state.command_id)
+                except CommandRejected as exc:
+                    problem = f"the driver refused the saved command: {exc}"
+                except ActuatorError as exc:
+                    self.errors += 1
+                    self.last_error = str(exc)
+                    problem = f"the actuator failed applying the saved command: {exc}"
+                except Exception as exc:  # noqa: BLE001 - a saved state must never stop start-up
+                    problem = f"the saved command could not be applied: {exc!r}"
+                else:
+                    self.restore_report = {
+                        "outcome": "restored",
+                        "command_id": applied.command_id,
+                        "clipped": applied.clipped,
+                        "saved_utc": state.saved_utc,
+                    }
+                    self.log.info(
+                        "actuator state restored",
+                        path=str(path),
+                        command_id=applied.command_id,
+                        clipped=applied.clipped,
+                        saved_utc=state.saved_utc,
+                    )
+                    self._event("state_restored", **self.restore_report)
+                    return
+            aside = set_aside(path)  # keep it: the next write would overwrite it
+        # open() left the flat on the device: nothing else is known to be safe to hold.
+        self.restore_report = {
+            "outcome": "ignored",
+            "reason": problem,
+            "set_aside_to": str(aside) if aside is not None else None,
+            "command_id": self.current.command_id,
+        }
+        self.log.error(
+            "actuator state ignored; the actuator stays flat",
+            path=str(path),
+            reason=problem,
+            set_aside_to=self.restore_report["set_aside_to"],
+        )
+        self._event("state_ignored", reason=problem, command_id=self.current.command_id)
 
     def _teardown(self) -> None:
         if self.on_exit == "flat":
@@ -132,6 +230,8 @@ class ActuatorNode(Node):
         else:
             self.log.info("actuator holds the last command", command_id=self.current.command_id)
         self._event("actuator_stopped", on_exit=self.on_exit, command_id=self.current.command_id)
+        if self._writer is not None:
+            self._writer.close()  # after on_exit: the file says what the device is left with
         if self._sub is not None:
             self._sub.close(linger=0)
         if self._xpub is not None:
@@ -220,7 +320,13 @@ class ActuatorNode(Node):
         self.commands_refused += 1
         self.log.warning("correction refused", command_id=command_id, reason=reason, error=error)
         self._event("command_refused", command_id=command_id, reason=reason, error=error)
-        self._publish(self.current, "refused", refused_command_id=command_id, refused_reason=reason)
+        self._publish(
+            self.current,
+            "refused",
+            refused_command_id=command_id,
+            refused_reason=reason,
+            refused_error=error,
+        )
 
     def _publish(self, applied: Applied, reason: str, **extra: Any) -> None:
         if self._xpub is None:
@@ -292,6 +398,22 @@ class ActuatorNode(Node):
             "command_peak_rad": float(np.abs(command).max()),
             "settle_time_s": self.actuator.settle_time_s,
             "on_exit": self.on_exit,
+            "state": self._state_status(),
+        }
+
+    def _state_status(self) -> dict[str, Any] | None:
+        writer = self._writer
+        if writer is None:
+            return None
+        return {
+            "file": str(writer.path),
+            "restore": self.restore_report,
+            "writes": writer.writes,
+            "write_errors": writer.errors,
+            "last_error": writer.last_error,
+            "last_write_age_s": round((time.monotonic_ns() - writer.last_write_ns) / 1e9, 3)
+            if writer.last_write_ns
+            else None,
         }
 
     def _get(self, args: NoArgs) -> dict[str, Any]:

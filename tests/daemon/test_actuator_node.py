@@ -4,25 +4,28 @@ from __future__ import annotations
 
 import itertools
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 from daemon_helpers import ClippingActuator, Subscriber, wait_until
 
+from drivers.actuator import Actuator
 from ffloop import bus
 from ffloop.commands import NoArgs
 from ffloop.daemon.actuator import ActuatorNode
+from ffloop.daemon.state import ActuatorState, write_atomic
 
 _names = itertools.count()
 N = 16
 
 
 class Node:
-    def __init__(self, **options) -> None:
+    def __init__(self, device=None, **options) -> None:
         self.ctx = zmq.Context()
         name = f"inproc://actuator-test-{next(_names)}"
-        self.device = ClippingActuator(n_pupil=N, settle_time_s=0.01)
+        self.device = device or ClippingActuator(n_pupil=N, settle_time_s=0.01)
         self.device.open()
         self.worker = bus.make_pub(self.ctx, f"{name}/worker", 100)
         self.node = ActuatorNode(
@@ -154,3 +157,140 @@ def test_on_exit_holds_the_last_command_or_goes_flat(on_exit):
         harness.close()
     held = harness.device.current.command_rad
     assert (held == 0.4).all() if on_exit == "hold" else not held.any()
+
+
+# -- restarts: the state file ---------------------------------------------------------------
+
+
+class RefusingActuator(ClippingActuator):
+    """Refuses, rather than clips, commands beyond its 1 rad stroke."""
+
+    def __init__(self) -> None:
+        Actuator.__init__(self, n_pupil=N, stroke_rad=1.0, limit_policy="refuse")
+        self.sent = []
+        self.fail = False
+
+
+def _saved(path, command, command_id=9, kind="ClippingActuator"):
+    write_atomic(path, ActuatorState(command, command_id, kind).encode())
+
+
+def _restore_report(harness):
+    return harness.node.handlers()["status"](NoArgs())["state"]["restore"]
+
+
+def test_the_last_command_is_saved_at_stop_and_restored_through_the_driver(tmp_path):
+    path = tmp_path / "state.npz"
+    first = Node(state_file=path)
+    try:
+        first.send(7, np.full((N, N), 0.5))
+        first.next_applied(command_id=7)
+    finally:
+        first.close()
+    assert ActuatorState.decode(path.read_bytes()).command_id == 7
+    second = Node(state_file=path)  # a new process: a fresh device, opened flat
+    try:
+        assert second.device.sent[-1] == 7  # through the driver's apply, not around it
+        np.testing.assert_array_equal(second.device.current.command_rad, np.full((N, N), 0.5))
+        assert second.welcome.header["command_id"] == 7
+        np.testing.assert_array_equal(second.welcome.arrays[0], np.full((N, N), 0.5))
+        assert _restore_report(second)["outcome"] == "restored"
+        second.send(7, np.zeros((N, N)))  # ids go on from the restored one
+        assert second.next_applied(refused_command_id=7).header["refused_reason"] == "stale"
+    finally:
+        second.close()
+
+
+def test_a_restored_command_obeys_the_limits(tmp_path):
+    path = tmp_path / "state.npz"
+    _saved(path, np.full((N, N), 3.0))
+    clipping = Node(state_file=path)
+    try:
+        assert (clipping.device.current.command_rad == 1.0).all()
+        assert _restore_report(clipping) | {"saved_utc": ""} == {
+            "outcome": "restored",
+            "command_id": 9,
+            "clipped": True,
+            "saved_utc": "",
+        }
+    finally:
+        clipping.close()
+    _saved(path, np.full((N, N), 3.0), kind="RefusingActuator")
+    refusing = Node(RefusingActuator(), state_file=path)
+    try:
+        report = _restore_report(refusing)
+        assert report["outcome"] == "ignored" and "refused" in report["reason"]
+        assert refusing.device.current.command_id == -1 and refusing.device.sent == [-1]
+        assert not refusing.device.current.command_rad.any()  # flat, as opened
+        assert Path(report["set_aside_to"]).name == "state.npz.corrupt"
+    finally:
+        refusing.close()
+
+
+@pytest.mark.parametrize(
+    ("write", "reason"),
+    [
+        (lambda p: p.write_bytes(b"not an npz"), "not a readable"),
+        (lambda p: _saved(p, np.zeros((N + 2, N + 2))), "actuator, this one is"),
+        (lambda p: _saved(p, np.zeros((N, N)), kind="sim-saxo"), "actuator.kind 'sim-saxo'"),
+    ],
+    ids=["corrupt", "other shape", "other kind"],
+)
+def test_an_unusable_state_file_is_reported_set_aside_and_the_node_starts_flat(
+    tmp_path, write, reason
+):
+    path = tmp_path / "state.npz"
+    write(path)
+    kept = path.read_bytes()
+    harness = Node(state_file=path)
+    try:
+        report = _restore_report(harness)
+        assert report["outcome"] == "ignored" and reason in report["reason"]
+        assert (tmp_path / "state.npz.corrupt").read_bytes() == kept
+        assert harness.device.current.command_id == -1 and harness.device.sent == [-1]  # the open
+        harness.send(1, np.full((N, N), 0.1))  # and it serves as usual
+        harness.next_applied(command_id=1)
+    finally:
+        harness.close()
+
+
+def test_commands_at_loop_rate_cost_no_write_until_the_interval(tmp_path):
+    path = tmp_path / "state.npz"
+    harness = Node(state_file=path, state_interval_s=3600.0)
+    try:
+        for command_id in range(1, 201):
+            harness.send(command_id, np.full((N, N), command_id / 1000))
+        harness.next_applied(command_id=200)
+        state = harness.node.handlers()["status"](NoArgs())["state"]
+        assert state["writes"] == 0 and not path.exists()
+    finally:
+        harness.close()
+    saved = ActuatorState.decode(path.read_bytes())
+    assert saved.command_id == 200 and (saved.command_rad == 0.2).all()
+    assert harness.node._writer.writes == 1
+
+
+def test_the_state_file_follows_the_applied_command_within_the_interval(tmp_path):
+    path = tmp_path / "state.npz"
+    harness = Node(state_file=path, state_interval_s=0.05)
+    try:
+        harness.send(3, np.full((N, N), 0.3))
+        harness.next_applied(command_id=3)
+        wait_until(
+            lambda: path.exists() and ActuatorState.decode(path.read_bytes()).command_id == 3,
+            5.0,
+            "the state file to hold command 3",
+        )
+    finally:
+        harness.close()
+
+
+def test_restore_can_be_turned_off(tmp_path):
+    path = tmp_path / "state.npz"
+    _saved(path, np.full((N, N), 0.5))
+    harness = Node(state_file=path, restore=False)
+    try:
+        assert _restore_report(harness) == {"outcome": "disabled"}
+        assert harness.device.current.command_id == -1
+    finally:
+        harness.close()

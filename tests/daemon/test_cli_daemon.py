@@ -1,9 +1,10 @@
-"""``ffloop ctl``, ``ffloop demo`` and the systemd unit."""
+"""``ffloop ctl``, ``ffloop demo`` and the systemd units."""
 
 from __future__ import annotations
 
 import configparser
 import io
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -88,3 +89,59 @@ def test_the_unit_names_no_user_paths(unit):
     _, text = unit
     lines = [line for line in text.splitlines() if line and not line.startswith("#")]
     assert not [line for line in lines if "/home/" in line or "/root" in line or "~" in line]
+
+
+@pytest.fixture(scope="module")
+def node_unit():
+    parser = configparser.ConfigParser(strict=False, interpolation=None)
+    parser.optionxform = str
+    text = (ROOT / "systemd" / "ffloop-node@.service").read_text()
+    parser.read_string(text)
+    return parser, text
+
+
+def test_the_node_unit_restarts_a_dead_component_and_shares_the_state_directory(node_unit):
+    parser, text = node_unit
+    service = parser["Service"]
+    assert service["Type"] == "notify" and service["Restart"] == "on-failure"
+    assert service["WatchdogSec"].endswith("s") and service["RestartSec"].endswith("s")
+    for key in ("NoNewPrivileges", "ProtectHome", "PrivateTmp", "DynamicUser"):
+        assert service[key] == "yes", key
+    # One dynamic user for every node service: they share /var/lib/ffloop and /run/ffloop.
+    assert service["User"] == "ffloop" and service["StateDirectory"] == "ffloop"
+    assert service["RuntimeDirectoryPreserve"] == "yes"
+    lines = [line for line in text.splitlines() if line and not line.startswith("#")]
+    assert not [line for line in lines if "/home/" in line or "/root" in line or "~" in line]
+
+
+def _systemd_argv(exec_start: str, instance: str, config_dir: str) -> list[str]:
+    """ExecStart as systemd would run it: specifiers and $$ expanded, then split."""
+    expanded = exec_start.replace("%i", instance).replace("%E", config_dir)
+    expanded = expanded.replace("%%", "%").replace("$$", "$")
+    return shlex.split(expanded)
+
+
+@pytest.mark.parametrize(
+    ("instance", "nodes"),
+    [("mithic:worker", ["worker"]), ("sphere:camera+actuator", ["camera", "actuator"])],
+)
+def test_the_node_unit_runs_the_nodes_of_its_instance(node_unit, tmp_path, instance, nodes):
+    parser, _ = node_unit
+    fake = tmp_path / "bin" / "ffloop"  # prints the arguments it was started with
+    fake.parent.mkdir()
+    fake.write_text('#!/bin/sh\nfor a in "$@"; do echo "$a"; done\n')
+    fake.chmod(0o755)
+    argv = _systemd_argv(parser["Service"]["ExecStart"], instance, "/etc")
+    run = subprocess.run(
+        argv,
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+        env={"PATH": f"{fake.parent}:/usr/bin:/bin"},
+    )
+    config = instance.split(":")[0]
+    expected = ["run", f"/etc/ffloop/{config}.toml"]
+    for node in nodes:
+        expected += ["--node", node]
+    assert run.stdout.splitlines() == expected

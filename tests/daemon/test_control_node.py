@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import time
 
@@ -14,6 +15,7 @@ from ffloop.client import Client, CommandError
 from ffloop.commands import CommandFailed, CommandServer, Dispatcher
 from ffloop.config import NodeEndpoints, load_config
 from ffloop.daemon.control import ControlNode
+from ffloop.daemon.state import ControlState, baseline, write_atomic
 
 _names = itertools.count()
 
@@ -21,8 +23,9 @@ _names = itertools.count()
 class FakeNode:
     """A node command server that records what it is asked and answers from a table."""
 
-    def __init__(self, ctx, endpoint, answers):
+    def __init__(self, ctx, endpoint, answers, reference_dir=None):
         self.calls = []
+        self.answers = answers
 
         def handler_for(cmd):
             def handler(args):
@@ -35,13 +38,17 @@ class FakeNode:
             return handler
 
         self.server = CommandServer(
-            Dispatcher({cmd: handler_for(cmd) for cmd in answers}), endpoint, ctx=ctx
+            Dispatcher({cmd: handler_for(cmd) for cmd in answers}, reference_dir=reference_dir),
+            endpoint,
+            ctx=ctx,
         )
         self.server.start()
 
 
-@pytest.fixture
-def control(tmp_path):
+@contextlib.contextmanager
+def control_node(tmp_path, **options):
+    """A control node on fake nodes; ``options`` go to ``ControlNode`` (no node checks by
+    default: they would add status calls to what the fakes record)."""
     ctx = zmq.Context()
     name = f"inproc://control-test-{next(_names)}"
     endpoints = {
@@ -73,8 +80,10 @@ def control(tmp_path):
                 "stop": {"loop": "open"},
                 "set": {"effective_iteration": 5, "frame_number": 40},
                 "get": settings,
+                "load-reference": {"path": "ref.npz", "command_id": 6, "settings": settings},
                 "shutdown": {"stopping": True},
             },
+            reference_dir=tmp_path,
         ),
         "camera": FakeNode(
             ctx,
@@ -107,25 +116,36 @@ def control(tmp_path):
         commands_endpoint=f"{name}/commands",
         reference_dir=tmp_path,
         on_shutdown=lambda: stopped.append(True),
+        **{"node_check_interval_s": None, **options},
     )
     node.start()
     client = Client(f"{name}/commands", timeout_s=3.0, ctx=ctx)
-    yield {
-        "client": client,
-        "nodes": nodes,
-        "node": node,
-        "ctx": ctx,
-        "name": name,
-        "publishers": publishers,
-        "stopped": stopped,
-    }
-    client.close()
-    node.stop()
-    for fake in nodes.values():
-        fake.server.stop()
-    for pub in publishers.values():
-        pub.close(linger=0)
-    ctx.destroy(linger=0)
+    try:
+        yield {
+            "client": client,
+            "nodes": nodes,
+            "node": node,
+            "ctx": ctx,
+            "name": name,
+            "publishers": publishers,
+            "stopped": stopped,
+            "endpoints": endpoints,
+        }
+    finally:
+        client.close()
+        node.stop()
+        for fake in nodes.values():
+            if fake.server.running:
+                fake.server.stop()
+        for pub in publishers.values():
+            pub.close(linger=0)
+        ctx.destroy(linger=0)
+
+
+@pytest.fixture
+def control(tmp_path):
+    with control_node(tmp_path) as harness:
+        yield harness
 
 
 def test_status_gathers_the_nodes_and_prints_as_json(control):
@@ -232,3 +252,113 @@ def test_telemetry_is_relayed_and_a_stuck_subscriber_does_not_hold_it_up(control
     assert last is not None and last.header["iteration"] > 1000
     stuck.close(linger=0)
     reader.close()
+
+
+# -- restarts and process death ---------------------------------------------------------------
+
+
+def _sets(fake):
+    return [args for cmd, args in fake.calls if cmd == "set"]
+
+
+def _event(sub, event, **match):
+    return sub.recv_topic(
+        bus.TOPIC_EVENT,
+        5.0,
+        where=lambda m: (
+            m.header["event"] == event and all(m.header.get(k) == v for k, v in match.items())
+        ),
+    ).header
+
+
+def test_run_time_changes_are_saved_and_a_refused_one_is_not(tmp_path):
+    path = tmp_path / "state.json"
+    with control_node(tmp_path, state_file=path) as control:
+        client, worker = control["client"], control["nodes"]["worker"]
+        client.set(gain=0.3, frame_rate_hz=50.0)
+        assert ControlState.decode(path.read_bytes()).settings == {
+            "gain": 0.3,
+            "frame_rate_hz": 50.0,
+        }
+        worker.answers["set"] = CommandFailed("no", "invalid_args")
+        with pytest.raises(CommandError):
+            client.set(leak=0.1)
+        assert "leak" not in ControlState.decode(path.read_bytes()).settings
+        client.load_reference("ref.npz")
+        saved = ControlState.decode(path.read_bytes())
+        # The reference's settings are the run-time settings now.
+        assert saved.reference == "ref.npz" and saved.settings["gain"] == 1.0
+        assert saved.settings["frame_rate_hz"] == 50.0
+        state = client.status()["control"]["state"]
+        assert state["reference"] == "ref.npz" and state["writes"] == 3
+
+
+def test_saved_settings_are_sent_to_the_nodes_that_own_them_at_start(tmp_path):
+    path = tmp_path / "state.json"
+    saved = ControlState(
+        {"gain": 0.3, "frame_rate_hz": 50.0}, "ref.npz", baseline(load_config(None))
+    )
+    write_atomic(path, saved.encode())
+    with control_node(tmp_path, state_file=path, node_check_interval_s=0.05) as control:
+        worker, camera = control["nodes"]["worker"], control["nodes"]["camera"]
+        wait_until(lambda: _sets(worker) and _sets(camera), 5.0, "the saved settings to go out")
+        assert _sets(worker) == [{"gain": 0.3}] and _sets(camera) == [{"frame_rate_hz": 50.0}]
+        assert control["client"].status()["control"]["state"]["restore"]["outcome"] == "restored"
+
+
+def test_settings_saved_on_another_configuration_are_not_sent(tmp_path):
+    path = tmp_path / "state.json"
+    other = baseline(load_config(None, ["ff.gain=0.5"]))
+    write_atomic(path, ControlState({"gain": 0.3}, None, other).encode())
+    with control_node(tmp_path, state_file=path, node_check_interval_s=0.05) as control:
+        worker = control["nodes"]["worker"]
+        wait_until(lambda: worker.calls, 5.0, "a node check")
+        restore = control["client"].status()["control"]["state"]["restore"]
+        assert restore["outcome"] == "ignored" and "ff" not in restore["reason"]
+        assert "gain: 0.5 -> 1.0" in restore["reason"]
+        assert (tmp_path / "state.json.corrupt").exists() and not _sets(worker)
+
+
+def test_a_node_that_dies_is_reported_lost_and_back_and_gets_the_saved_settings(tmp_path):
+    options = {"state_file": tmp_path / "state.json", "node_check_interval_s": 0.05}
+    with control_node(tmp_path, node_lost_s=0.3, **options) as control:
+        client, ctx, name = control["client"], control["ctx"], control["name"]
+        events = Subscriber(ctx, f"{name}/telemetry", bus.TOPIC_EVENT)
+        try:
+            client.set(gain=0.4)
+            worker = control["nodes"]["worker"]
+            worker.server.stop()  # the worker process dies
+            lost = _event(events, "node_lost", target="worker")
+            assert lost["last_seen_s"] >= 0.3
+            status = client.status()
+            assert status["nodes"]["worker"]["alive"] is False
+            assert "lost" in status["nodes"]["worker"]["error"]  # known dead: not asked
+            assert status["nodes"]["camera"]["alive"] is True and status["true_strehl"] == 0.93
+            assert status["loop"] == "unknown"
+            # systemd restarts it: a new process, with the configured settings.
+            control["nodes"]["worker"] = reborn = FakeNode(
+                ctx, control["endpoints"]["worker"].commands, worker.answers, tmp_path
+            )
+            back = _event(events, "node_back", target="worker")
+            assert back["silent_s"] >= 0.3
+            restored = _event(events, "state_restored", target="worker")
+            assert restored["settings"] == {"gain": 0.4} and restored["cause"] == "node_back"
+            assert _sets(reborn) == [{"gain": 0.4}]
+            wait_until(
+                lambda: client.status()["nodes"]["worker"]["alive"], 5.0, "the worker answering"
+            )
+        finally:
+            events.close()
+
+
+def test_a_node_restarted_faster_than_the_lost_time_is_noticed(tmp_path):
+    with control_node(tmp_path, node_check_interval_s=0.05) as control:
+        events = Subscriber(control["ctx"], f"{control['name']}/telemetry", bus.TOPIC_EVENT)
+        try:
+            camera = control["nodes"]["camera"]
+            camera.answers["status"]["uptime_s"] = 100.0
+            wait_until(lambda: len(camera.calls) >= 3, 5.0, "a few checks")
+            camera.answers["status"]["uptime_s"] = 0.5
+            assert _event(events, "node_restarted", target="camera")["silent_s"] == 0.0
+        finally:
+            events.close()
