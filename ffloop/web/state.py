@@ -1,0 +1,360 @@
+"""What the web view knows of the loop, folded one telemetry message at a time.
+
+:class:`LiveState` is pure bookkeeping (no sockets, no threads of its own): the latest image of
+each image stream, the loop's state and counters, and a bounded history of the metrics. It is
+locked, so that the subscriber thread can update it while HTTP threads read snapshots, and it
+wakes readers waiting for news (:meth:`LiveState.wait_newer`).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ffloop import bus
+from ffloop.record.segment import SequenceTracker, sequence_field, tracker_key
+
+__all__ = ["IMAGE_TOPICS", "MAX_IMAGE_PX", "Image", "LiveState", "shrink"]
+
+# Image streams shown, by the name of their endpoint (/api/<name>).
+IMAGE_TOPICS = {
+    bus.TOPIC_TELEMETRY_FRAME: "frame",
+    bus.TOPIC_TELEMETRY_CORRECTION: "correction",
+    bus.TOPIC_TELEMETRY_APPLIED: "applied",
+}
+# Larger images are block-averaged down for the page: a 512 px F&F frame would be 1 MB a fetch.
+MAX_IMAGE_PX = 256
+# Loop state implied by each event (docs/protocol.md, telemetry.event).
+_EVENT_STATES = {
+    "started": "closed",
+    "resumed": "closed",
+    "stopped": "open",
+    "paused": "paused",
+    "shutdown": "shut down",
+}
+_ENVELOPE = frozenset({"v", "kind", "arrays"})
+_EVENT_SKIP = _ENVELOPE | {"event", "node", "seq", "timestamp_ns"}
+_N_EVENTS = 20
+_MAX_EVENT_FIELDS = 8
+_MAX_TEXT = 80
+# Header fields of an image kept for the page (the rest is on the bus for whoever wants it).
+_IMAGE_FIELDS = ("frame_number", "iteration", "command_id", "timestamp_ns", "reason", "clipped")
+_SETTINGS = ("gain", "leak", "n_stack", "cutoff_px")
+# What a snapshot says before the first metrics message.
+_NO_METRICS: dict[str, Any] = {
+    "strehl_estimate": None,
+    "residual_estimate_rad": None,
+    "latencies_us": {},
+    "frame_to_applied_us": None,
+    "frames_received": None,
+    "frames_dropped": None,
+    "frames_skipped": None,
+    "command_id": None,
+    **dict.fromkeys(_SETTINGS),
+}
+
+
+def _num(value: Any) -> float | None:
+    """A JSON-safe number: finite floats and ints, else None (JSON has no NaN)."""
+    if type(value) in (int, float) and math.isfinite(value):
+        return value
+    return None
+
+
+def _int(value: Any) -> int | None:
+    return value if type(value) is int else None
+
+
+def _scalar(value: Any) -> Any:
+    if isinstance(value, str):
+        return value[:_MAX_TEXT]
+    if type(value) is bool or value is None:
+        return value
+    return _num(value)
+
+
+def shrink(array: np.ndarray, max_px: int = MAX_IMAGE_PX) -> np.ndarray:
+    """``array`` as float32, block-averaged by the least integer factor that brings both sides
+    to at most ``max_px`` (edge rows and columns that do not fill a block are cut)."""
+    image = np.asarray(array, dtype=np.float32)
+    factor = -(-max(image.shape) // max_px)
+    if factor <= 1:
+        return image.copy()
+    rows, cols = image.shape[0] // factor, image.shape[1] // factor
+    blocks = image[: rows * factor, : cols * factor].reshape(rows, factor, cols, factor)
+    return blocks.mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class Image:
+    """The latest image of one stream, owned (a copy, never a view of a received buffer).
+
+    Attributes
+    ----------
+    name : str
+        ``frame``, ``correction`` or ``applied``.
+    seq : int
+        How many images of this stream the view has received (changes with every image).
+    data : numpy.ndarray
+        float32 ``(rows, cols)``, possibly shrunk (:func:`shrink`).
+    source_shape : tuple of int
+        The shape as published.
+    header : dict
+        A few header fields (frame number, iteration, command id, ...).
+    received_s : float
+        Arrival time at the view (Unix epoch).
+    stats : dict
+        ``min`` and ``max`` of the finite pixels (None if there are none), ``non_finite``.
+    """
+
+    name: str
+    seq: int
+    data: np.ndarray
+    source_shape: tuple[int, ...]
+    header: dict[str, Any]
+    received_s: float
+    stats: dict[str, Any]
+
+    @classmethod
+    def make(
+        cls, name: str, seq: int, array: np.ndarray, header: dict[str, Any], received_s: float
+    ) -> Image:
+        """Copy (and shrink) ``array`` and work out its finite range once."""
+        data = shrink(array)
+        finite = data[np.isfinite(data)]
+        stats = {
+            "min": float(finite.min()) if finite.size else None,
+            "max": float(finite.max()) if finite.size else None,
+            "non_finite": int(data.size - finite.size),
+        }
+        return cls(name, seq, data, tuple(array.shape), header, received_s, stats)
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-safe description: everything but the pixels."""
+        return {
+            "name": self.name,
+            "seq": self.seq,
+            "shape": list(self.data.shape),
+            "source_shape": list(self.source_shape),
+            **self.stats,
+            "header": self.header,
+            "received_s": self.received_s,
+        }
+
+
+class LiveState:
+    """The loop as the page shows it.
+
+    Parameters
+    ----------
+    history : int
+        Metrics points kept (one per iteration received); older ones are forgotten.
+    """
+
+    def __init__(self, history: int = 600) -> None:
+        if history < 1:
+            raise ValueError(f"history must be >= 1, got {history}")
+        self._lock = threading.Condition()
+        self.version = 0  # +1 per change, for readers waiting for news
+        self.closed = False
+        self.loop = "unknown"
+        self.iteration: int | None = None
+        self.metrics: dict[str, Any] = {}
+        self.true_strehl: float | None = None
+        self.history: deque[dict[str, Any]] = deque(maxlen=history)
+        self._points = 0
+        self.events: deque[dict[str, Any]] = deque(maxlen=_N_EVENTS)
+        self.images: dict[str, Image] = {}
+        self._image_seq = dict.fromkeys(IMAGE_TOPICS.values(), 0)
+        self.messages: dict[str, int] = {}
+        self.malformed = 0
+        self.unsupported = 0  # image messages the page cannot show (not one 2-D real array)
+        self.errors = 0  # messages whose folding failed; never expected, never fatal
+        self.last_message_s: float | None = None
+        self._trackers: dict[str | tuple[str, str], SequenceTracker] = {}
+
+    # -- writing (the subscriber thread) --------------------------------------------------
+
+    def update(self, message: bus.Message, now_s: float | None = None) -> None:
+        """Fold one well-formed message in."""
+        now = time.time() if now_s is None else now_s
+        topic, header = message.topic, message.header
+        image = None
+        if topic in IMAGE_TOPICS:
+            image = self._image(IMAGE_TOPICS[topic], message, now)  # copy outside the lock
+        with self._lock:
+            self.messages[topic] = self.messages.get(topic, 0) + 1
+            self.last_message_s = now
+            self._track(topic, header)
+            kind = header["kind"]
+            if kind == bus.KIND_METRICS and topic == bus.TOPIC_METRICS:
+                self._fold_metrics(header, now)
+            elif kind == bus.KIND_EVENT:
+                self._fold_event(header, now)
+            elif kind == bus.KIND_BENCH:
+                self.true_strehl = _num(header["true_strehl"])
+            if image is not None:
+                self.images[image.name] = image
+            self._changed()
+
+    def count_malformed(self) -> None:
+        with self._lock:
+            self.malformed += 1
+
+    def count_error(self) -> None:
+        with self._lock:
+            self.errors += 1
+
+    def close(self) -> None:
+        """Wake every waiting reader for good."""
+        with self._lock:
+            self.closed = True
+            self._changed()
+
+    def _changed(self) -> None:
+        self.version += 1
+        self._lock.notify_all()
+
+    def _track(self, topic: str, header: dict[str, Any]) -> None:
+        counter = sequence_field(header["kind"], header)
+        # Decimated streams are followed by ``seq`` only: their other counters jump by design.
+        if counter is None or not (counter == "seq" or header["kind"] == bus.KIND_METRICS):
+            return
+        value = header.get(counter)
+        if type(value) is not int:
+            return
+        key = tracker_key(topic, counter, header)
+        tracker = self._trackers.get(key)
+        if tracker is None or tracker.counter != counter:
+            tracker = self._trackers[key] = SequenceTracker(topic, counter)
+        tracker.observe(value, time.time_ns())
+
+    def _fold_metrics(self, h: dict[str, Any], now: float) -> None:
+        latencies = {str(k): v for k, v in h["latencies_us"].items() if _num(v) is not None}
+        if type(h.get("true_strehl")) in (int, float):
+            self.true_strehl = _num(h["true_strehl"])
+        if isinstance(h.get("loop"), str):
+            self.loop = h["loop"][:_MAX_TEXT]
+        self.iteration = h["iteration"]
+        self.metrics = {
+            "strehl_estimate": _num(h["strehl_estimate"]),
+            "residual_estimate_rad": _num(h["residual_estimate_rad"]),
+            "latencies_us": latencies,
+            "frame_to_applied_us": latencies.get("frame_to_applied"),
+            "frames_received": h["frames_received"],
+            "frames_dropped": h["frames_dropped"],
+            "frames_skipped": _int(h.get("frames_skipped")),
+            "command_id": _int(h.get("command_id")),
+            **{name: _num(h.get(name)) for name in _SETTINGS},
+        }
+        self._points += 1
+        self.history.append(
+            {
+                "n": self._points,
+                "t_s": now,
+                "iteration": self.iteration,
+                "strehl_estimate": self.metrics["strehl_estimate"],
+                "true_strehl": self.true_strehl,
+                "frame_to_applied_us": self.metrics["frame_to_applied_us"],
+            }
+        )
+
+    def _fold_event(self, h: dict[str, Any], now: float) -> None:
+        event = h["event"][:_MAX_TEXT]
+        if event == "state" and isinstance(h.get("loop"), str):
+            self.loop = h["loop"][:_MAX_TEXT]  # the worker's heartbeat says it outright
+        else:
+            self.loop = _EVENT_STATES.get(event, self.loop)
+        if type(h.get("iteration")) is int and self.iteration is None:
+            self.iteration = h["iteration"]
+        if event == "state":
+            return  # a heartbeat, not news worth a line
+        fields = {
+            str(k): _scalar(v)
+            for k, v in list(h.items())
+            if k not in _EVENT_SKIP and (type(v) in (str, int, float, bool) or v is None)
+        }
+        node = h.get("node")
+        self.events.append(
+            {
+                "t_s": now,
+                "event": event,
+                "node": node[:_MAX_TEXT] if isinstance(node, str) else None,
+                "fields": dict(list(fields.items())[:_MAX_EVENT_FIELDS]),
+            }
+        )
+
+    def _image(self, name: str, message: bus.Message, now: float) -> Image | None:
+        arrays = message.arrays
+        if (
+            len(arrays) != 1
+            or arrays[0].ndim != 2
+            or arrays[0].size == 0
+            or arrays[0].dtype.kind not in "biuf"
+        ):
+            with self._lock:
+                self.unsupported += 1
+            return None
+        with self._lock:
+            self._image_seq[name] += 1
+            seq = self._image_seq[name]
+        header = {k: _scalar(message.header[k]) for k in _IMAGE_FIELDS if k in message.header}
+        return Image.make(name, seq, arrays[0], header, now)
+
+    # -- reading (HTTP threads) -----------------------------------------------------------
+
+    @property
+    def points(self) -> int:
+        """Metrics points received so far (the ``n`` of the newest history point)."""
+        return self._points
+
+    def image(self, name: str) -> Image | None:
+        with self._lock:
+            return self.images.get(name)
+
+    def wait_newer(self, version: int, timeout_s: float) -> int:
+        """Block until :attr:`version` differs from ``version`` (or the timeout); return it."""
+        with self._lock:
+            self._lock.wait_for(lambda: self.version != version or self.closed, timeout_s)
+            return self.version
+
+    def snapshot(self, since: int | None = None, now_s: float | None = None) -> dict[str, Any]:
+        """Everything but the pixels, JSON-safe.
+
+        Parameters
+        ----------
+        since : int, optional
+            Only the history points with ``n`` greater than this (default: all kept).
+        """
+        now = time.time() if now_s is None else now_s
+        with self._lock:
+            history = [p for p in self.history if since is None or p["n"] > since]
+            images = {name: image.describe() for name, image in self.images.items()}
+            return {
+                "now_s": now,
+                "version": self.version,
+                "loop": self.loop,
+                "iteration": self.iteration,
+                "true_strehl": self.true_strehl,
+                **_NO_METRICS,
+                **self.metrics,
+                "last_message_s": self.last_message_s,
+                "counters": {
+                    "messages": dict(self.messages),
+                    "metrics_points": self._points,
+                    "missed": sum(t.missing for t in self._trackers.values()),
+                    "malformed": self.malformed,
+                    "unsupported": self.unsupported,
+                    "errors": self.errors,
+                },
+                "images": images,
+                "events": list(self.events),
+                "history": history,
+                "history_capacity": self.history.maxlen,
+            }

@@ -1,0 +1,312 @@
+"""The web view's HTTP side, fed by a synthetic telemetry publisher (HTTP over loopback)."""
+
+from __future__ import annotations
+
+import base64
+import http.client
+import json
+import re
+import socket
+import threading
+
+import numpy as np
+import pytest
+import zmq
+from web_helpers import (
+    Publisher,
+    frame_header,
+    get_json,
+    metrics_header,
+    request,
+    wait_until,
+)
+
+from ffloop import bus
+from ffloop.config import load_config
+from ffloop.web import server as web_server
+from ffloop.web.server import WebView, start_for_daemon
+
+
+@pytest.fixture
+def ctx():
+    context = zmq.Context()
+    yield context
+    context.destroy(linger=0)
+
+
+@pytest.fixture
+def live(ctx, tmp_path):
+    """A started view on a test publisher: ``(view, publisher)``."""
+    publisher = Publisher(ctx, f"ipc://{tmp_path}/tlm")
+    view = WebView(publisher.endpoint, port=0, history=50, ctx=ctx)
+    view.start()
+    try:
+        yield view, publisher
+    finally:
+        view.close()
+        publisher.close()
+
+
+def _publish_metrics(view: WebView, publisher: Publisher, iteration: int, strehl: float) -> None:
+    publisher.send_until(
+        lambda: view.state.iteration == iteration,
+        bus.TOPIC_METRICS,
+        metrics_header(iteration, strehl, loop="closed"),
+    )
+
+
+def test_the_page_and_its_assets_are_served_with_a_strict_policy(live):
+    view, _ = live
+    status, headers, body = request(view.url, "/")
+    assert status == 200 and headers["Content-Type"].startswith("text/html")
+    assert "script-src 'self'" in headers["Content-Security-Policy"]
+    page = body.decode()
+    for element in ('id="frame-canvas"', 'id="correction-canvas"', 'id="strehl-line"'):
+        assert element in page
+    links = re.findall(r'(?:src|href)="([^"]*)"', page)
+    assert links and all(link.startswith("/") and not link.startswith("//") for link in links)
+    status, headers, body = request(view.url, "/app.js")
+    assert status == 200 and headers["Content-Type"].startswith("text/javascript")
+    assert b"EventSource" in body
+    status, headers, _ = request(view.url, "/style.css")
+    assert status == 200 and headers["Content-Type"].startswith("text/css")
+
+
+def test_state_follows_the_telemetry(live):
+    view, publisher = live
+    assert get_json(view.url, "/api/state")["iteration"] is None
+    _publish_metrics(view, publisher, 1, 0.3)
+    _publish_metrics(view, publisher, 2, 0.7)
+    state = get_json(view.url, "/api/state")
+    assert state["loop"] == "closed" and state["iteration"] == 2
+    assert state["strehl_estimate"] == 0.7 and state["frame_to_applied_us"] == 1502.0
+    assert [p["iteration"] for p in state["history"]][-1] == 2
+    newest = state["history"][-1]["n"]
+    assert get_json(view.url, f"/api/state?since={newest}")["history"] == []
+
+
+def test_images_come_back_as_published(live):
+    view, publisher = live
+    assert get_json(view.url, "/api/frame") == {"name": "frame", "available": False}
+    frame = np.random.default_rng(1).normal(size=(32, 32))
+    publisher.send_until(
+        lambda: view.state.image("frame") is not None,
+        bus.TOPIC_TELEMETRY_FRAME,
+        frame_header(5, 0),
+        frame,
+    )
+    correction = np.linspace(-1, 1, 40 * 40).reshape(40, 40)
+    header = {"kind": "correction", "command_id": 9, "timestamp_ns": 1, "iteration": 4, "seq": 0}
+    publisher.send_until(
+        lambda: view.state.image("correction") is not None,
+        bus.TOPIC_TELEMETRY_CORRECTION,
+        header,
+        correction,
+    )
+    got = get_json(view.url, "/api/frame")
+    assert got["available"] and got["shape"] == [32, 32] and got["dtype"] == "<f4"
+    pixels = np.frombuffer(base64.b64decode(got["data_b64"]), "<f4").reshape(32, 32)
+    np.testing.assert_allclose(pixels, frame, rtol=1e-6)
+    assert got["header"]["frame_number"] == 5
+    got = get_json(view.url, "/api/correction")
+    assert got["header"]["iteration"] == 4 and got["min"] == -1.0 and got["max"] == 1.0
+    assert get_json(view.url, "/api/applied")["available"] is False
+
+
+@pytest.mark.parametrize("method", ["POST", "PUT", "DELETE", "PATCH", "OPTIONS"])
+def test_nothing_can_be_written(live, method):
+    view, _ = live
+    before = view.state.version
+    status, headers, body = request(view.url, "/api/state", method, body=b'{"cmd": "start"}')
+    assert status == 405 and headers["Allow"] == "GET, HEAD"
+    assert "read-only" in json.loads(body)["error"]
+    assert view.state.version == before
+
+
+@pytest.mark.parametrize(
+    ("path", "status"),
+    [
+        ("/nope", 404),
+        ("/api/ctl", 404),
+        ("/../etc/passwd", 404),
+        ("/api/state?since=abc", 400),
+        ("/api/state?since=1&since=2", 400),
+        ("/api/state?cmd=stop", 400),
+        ("/api/state?since", 400),
+        ("/api/frame?x=1", 400),
+        ("/?a=b", 400),
+    ],
+)
+def test_bad_requests_get_a_json_error(live, path, status):
+    view, _ = live
+    got, headers, body = request(view.url, path)
+    assert got == status and headers["Content-Type"] == "application/json"
+    assert json.loads(body)["status"] == status
+
+
+def test_other_hosts_are_refused_on_loopback(live):
+    view, _ = live
+    status, _, body = request(view.url, "/api/state", headers={"Host": "evil.example:80"})
+    assert status == 403 and b"localhost" in body
+    port = view.port
+    for host in (f"localhost:{port}", f"127.0.0.1:{port}", f"[::1]:{port}"):
+        assert request(view.url, "/api/state", headers={"Host": host})[0] == 200
+
+
+def test_head_answers_without_a_body(live):
+    view, _ = live
+    status, headers, body = request(view.url, "/api/state", "HEAD")
+    assert status == 200 and headers["Content-Type"] == "application/json" and body == b""
+    assert request(view.url, "/nope", "HEAD")[0] == 404
+
+
+def _open_stream(view: WebView) -> tuple[http.client.HTTPConnection, http.client.HTTPResponse]:
+    conn = http.client.HTTPConnection("127.0.0.1", view.port, timeout=5)
+    conn.request("GET", "/api/events")
+    return conn, conn.getresponse()
+
+
+def _next_event(response: http.client.HTTPResponse) -> dict:
+    data = None
+    while True:
+        line = response.readline()
+        assert line, "the stream ended"
+        if line.startswith(b"data: "):
+            data = json.loads(line[6:])
+        elif line == b"\n" and data is not None:
+            return data
+
+
+def test_the_event_stream_sends_the_history_once_then_news(live):
+    view, publisher = live
+    _publish_metrics(view, publisher, 1, 0.3)
+    conn, response = _open_stream(view)
+    try:
+        assert response.status == 200
+        assert response.headers["Content-Type"] == "text/event-stream"
+        first = _next_event(response)
+        assert first["reset"] is True and [p["iteration"] for p in first["history"]] == [1]
+        _publish_metrics(view, publisher, 2, 0.5)
+        news = _next_event(response)
+        while news["iteration"] != 2:
+            news = _next_event(response)
+        assert news["reset"] is False and [p["iteration"] for p in news["history"]] == [2]
+    finally:
+        conn.close()
+
+
+def test_event_streams_are_capped(live, monkeypatch):
+    view, _ = live
+    monkeypatch.setattr(web_server, "MAX_STREAMS", 2)
+    opened = [_open_stream(view) for _ in range(2)]
+    try:
+        for _, response in opened:
+            assert response.status == 200
+            _next_event(response)
+        status, _, body = request(view.url, "/api/events")
+        assert status == 503 and b"at most 2" in body
+    finally:
+        for conn, _ in opened:
+            conn.close()
+
+
+def test_malformed_telemetry_is_counted_and_the_view_goes_on(live):
+    view, publisher = live
+    wait_until(
+        lambda: (
+            publisher.sock.send_multipart([b"telemetry.metrics", b"\xc1garbage"])
+            or view.state.malformed
+        ),
+        5.0,
+        "a malformed message counted",
+    )
+    _publish_metrics(view, publisher, 3, 0.9)
+    assert get_json(view.url, "/api/state")["counters"]["malformed"] >= 1
+
+
+def test_close_ends_open_streams_frees_the_port_and_joins_its_threads(ctx, tmp_path):
+    publisher = Publisher(ctx, f"ipc://{tmp_path}/tlm")
+    before = set(threading.enumerate())
+    view = WebView(publisher.endpoint, port=0, ctx=ctx)
+    view.start()
+    conn, response = _open_stream(view)
+    _next_event(response)
+    view.close()
+    try:
+        assert response.read() == b""  # the stream ended
+    finally:
+        conn.close()
+        publisher.close()
+    assert set(threading.enumerate()) <= before
+    with pytest.raises(ConnectionRefusedError):
+        socket.create_connection(("127.0.0.1", view.port), timeout=2).close()
+
+
+def test_idle_connections_neither_pile_up_nor_hold_the_close(ctx, tmp_path, monkeypatch):
+    monkeypatch.setattr(web_server, "MAX_CONNECTIONS", 2)
+    monkeypatch.setattr(web_server._Handler, "timeout", 60.0)  # idle clients would hold on
+    publisher = Publisher(ctx, f"ipc://{tmp_path}/tlm")
+    view = WebView(publisher.endpoint, port=0, ctx=ctx)
+    view.start()
+    idle = [socket.create_connection(("127.0.0.1", view.port), timeout=5) for _ in range(2)]
+    try:
+        wait_until(
+            lambda: view.refused_connections == 0 and view.open_connections == 2,
+            5.0,
+            "two idle connections",
+        )
+        with pytest.raises((ConnectionError, http.client.HTTPException)):
+            request(view.url, "/api/state")
+        assert view.refused_connections == 1
+        closing = threading.Thread(target=view.close)
+        closing.start()
+        closing.join(20.0)
+        assert not closing.is_alive()
+    finally:
+        view.close()
+        publisher.close()
+        for s in idle:
+            s.close()
+
+
+def test_a_network_address_must_be_an_explicit_choice(ctx):
+    with pytest.raises(ValueError, match="allow_remote"):
+        WebView("inproc://x", host="0.0.0.0", ctx=ctx)
+    with pytest.raises(ValueError, match="port"):
+        WebView("inproc://x", port=70000, ctx=ctx)
+    with pytest.raises(ValueError, match="endpoint"):
+        WebView("http://x", ctx=ctx)
+
+
+def test_the_config_section_validates_and_defaults_to_off():
+    web = load_config(None).web
+    assert not web.enabled and web.host == "127.0.0.1" and web.port == 8080
+    with pytest.raises(ValueError, match="allow_remote"):
+        load_config(None, ['web.host="0.0.0.0"'])
+    with pytest.raises(ValueError, match="web.host"):
+        load_config(None, ['web.host="example.org"'])
+    with pytest.raises(ValueError, match="web.hsitory: unknown key"):
+        load_config(None, ["web.hsitory=5"])
+    assert load_config(None, ['web.host="0.0.0.0"', "web.allow_remote=true"]).web.allow_remote
+
+
+def test_a_port_in_use_leaves_the_daemon_without_its_page(ctx, tmp_path):
+    class Log:
+        def __init__(self) -> None:
+            self.errors: list[tuple[str, dict]] = []
+
+        def error(self, event: str, **kw: object) -> None:
+            self.errors.append((event, kw))
+
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    try:
+        port = taken.getsockname()[1]
+        cfg = load_config(None, ["web.enabled=true", f"web.port={port}"])
+        log = Log()
+        assert start_for_daemon(cfg, [f"ipc://{tmp_path}/tlm"], ctx, log) is None
+        assert log.errors and "not started" in log.errors[0][0]
+        assert start_for_daemon(load_config(None), [f"ipc://{tmp_path}/t"], ctx, log) is None
+    finally:
+        taken.close()

@@ -1,0 +1,111 @@
+"""Helpers of the web view tests (imported by name: no package here)."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import zmq
+
+from ffloop import bus
+
+
+def wait_until(predicate: Callable[[], Any], timeout_s: float, what: str) -> Any:
+    """Poll ``predicate`` until it returns something truthy; fail naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    pause = threading.Event()
+    while True:
+        value = predicate()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        pause.wait(0.02)
+
+
+def request(
+    url: str,
+    path: str,
+    method: str = "GET",
+    headers: dict[str, str] | None = None,
+    body: bytes | None = None,
+) -> tuple[int, dict[str, str], bytes]:
+    """One HTTP request (errors are answers too): status, headers, body."""
+    host_port = url.removeprefix("http://").rstrip("/")
+    host, _, port = host_port.rpartition(":")
+    conn = http.client.HTTPConnection(host.strip("[]"), int(port), timeout=5)
+    try:
+        conn.request(method, path, body=body, headers=headers or {})
+        response = conn.getresponse()
+        return response.status, dict(response.getheaders()), response.read()
+    finally:
+        conn.close()
+
+
+def get_json(url: str, path: str) -> Any:
+    status, _, body = request(url, path)
+    assert status == 200, (status, body)
+    return json.loads(body)
+
+
+def metrics_header(iteration: int, strehl: float, **extra: Any) -> dict[str, Any]:
+    return {
+        "kind": bus.KIND_METRICS,
+        "iteration": iteration,
+        "strehl_estimate": strehl,
+        "residual_estimate_rad": 0.5,
+        "latencies_us": {"step": 300.0, "frame_to_applied": 1500.0 + iteration},
+        "frames_received": 10 * iteration,
+        "frames_dropped": 1,
+        "seq": iteration - 1,
+        **extra,
+    }
+
+
+def frame_header(frame_number: int, seq: int) -> dict[str, Any]:
+    return {
+        "kind": bus.KIND_FRAME,
+        "frame_number": frame_number,
+        "timestamp_ns": 1,
+        "exposure_s": 1e-3,
+        "saturated": False,
+        "command_id": 3,
+        "seq": seq,
+    }
+
+
+def message(topic: str, header: dict[str, Any], *arrays: np.ndarray) -> bus.Message:
+    """A message as a subscriber decodes it (through the real wire format)."""
+    frames = bus.encode(topic, header, *arrays)
+    return bus.decode([bytes(f) for f in frames])
+
+
+class Publisher:
+    """A PUB socket standing in for the daemon's telemetry."""
+
+    def __init__(self, ctx: zmq.Context, endpoint: str) -> None:
+        self.sock = bus.make_pub(ctx, endpoint, 1000)
+        self.endpoint = bus.last_endpoint(self.sock)
+
+    def send(self, topic: str, header: dict[str, Any], *arrays: np.ndarray) -> None:
+        bus.send(self.sock, topic, header, *arrays)
+
+    def send_until(
+        self, seen: Callable[[], Any], topic: str, header: dict[str, Any], *arrays: np.ndarray
+    ) -> None:
+        """Repeat one message until ``seen()`` (the subscription takes a moment to arrive)."""
+        deadline = time.monotonic() + 5.0
+        pause = threading.Event()
+        while not seen():
+            if time.monotonic() > deadline:
+                raise AssertionError(f"the view never received {topic}")
+            self.send(topic, header, *arrays)
+            pause.wait(0.02)
+
+    def close(self) -> None:
+        self.sock.close(linger=0)
