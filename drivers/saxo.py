@@ -48,7 +48,6 @@ import numpy as np
 import scipy.sparse as sp
 import zmq
 
-from drivers._files import load_array, write_array
 from drivers._validate import as_bool, as_int, as_real, positive
 from drivers.actuator import Actuator, Conversion, LimitPolicy
 from drivers.errors import ActuatorError, CommandRejected
@@ -436,6 +435,8 @@ class SaxoActuator(Actuator):
         )
         valid_mask = None
         if valid_mask_path is not None:
+            from drivers._files import load_array  # astropy only when a file is read
+
             valid_mask = load_array(valid_mask_path) != 0
         self.model = ShackHartmannModel(
             n_pupil=n_pupil,
@@ -603,6 +604,8 @@ class SaxoActuator(Actuator):
             "BUNIT": "pix",
             "MASKSHA": self.model.mask_sha256[:64],
         }
+        from drivers._files import write_array  # astropy (~0.3 s) only for the file sink
+
         data = slopes.astype(">f4")
         extra = {"VALIDMSK": self._mask_u8}
         path = self._sink_dir / f"{self._basename}.fits"

@@ -40,7 +40,6 @@ from typing import Any, Literal
 import numpy as np
 from scipy import ndimage
 
-from drivers._files import FILE_FORMATS, load_array, write_array
 from drivers._validate import as_bool, as_int, as_real, positive
 from drivers.actuator import Actuator, Conversion, LimitPolicy
 from drivers.errors import ActuatorError, MissingExtra
@@ -401,6 +400,10 @@ class SlmActuator(Actuator):
             limit_policy=limit_policy,
             settle_time_s=settle_time_s,
         )
+        # astropy (~0.3 s of start-up) loads only when a file is read or written
+        from drivers._files import FILE_FORMATS, load_array, write_array
+
+        self._write_array = write_array
         lut = None if lut_path is None else load_array(lut_path)
         flat = None
         if flat_path is not None:
@@ -535,6 +538,7 @@ class SlmActuator(Actuator):
             meta = {"ffloop.command_id": command_id, "ffloop.sequence": self._sequence}
         else:
             meta = {"CMD_ID": command_id, "SEQ": self._sequence}
+        write_array = self._write_array
         write_array(
             self._sink_dir / f"{self._basename}.{self._file_format}", grey, self._file_format, meta
         )

@@ -49,6 +49,7 @@ __all__ = [
     "TOPIC_TELEMETRY_CORRECTION",
     "TOPIC_TELEMETRY_FRAME",
     "BusError",
+    "FrameEncoder",
     "MalformedMessage",
     "Message",
     "attach",
@@ -258,6 +259,57 @@ def encode(
     if len(header_bytes) > MAX_HEADER_BYTES:
         raise ValueError(f"header is {len(header_bytes)} bytes, at most {MAX_HEADER_BYTES}")
     return [topic_bytes, header_bytes, *buffers]
+
+
+class FrameEncoder:
+    """:func:`encode` for one topic, one kind and one array layout, checked once.
+
+    The per-frame path of a producer of trusted data (the camera node): the topic, the kind and
+    the array layout are checked at construction and the header of the first call is checked
+    in full by :func:`encode`; later calls only pack the header, whose values the caller builds
+    from the same sources with the same types. An array of another layout (a new ROI) goes
+    through :func:`encode` again, fully checked. The frames are those :func:`encode` returns.
+
+    Parameters
+    ----------
+    topic : str
+        Dotted ASCII topic.
+    kind : str
+        The header kind (``KIND_FRAME``).
+    like : numpy.ndarray
+        An array of the layout to be sent.
+    """
+
+    def __init__(self, topic: str, kind: str, like: np.ndarray) -> None:
+        _check_topic(topic)
+        if kind not in HEADER_FIELDS:
+            raise ValueError(f"unknown kind {kind!r}")
+        if like.dtype.str not in ALLOWED_DTYPES or like.ndim > MAX_NDIM:
+            raise ValueError(f"cannot send arrays of dtype {like.dtype.str} and ndim {like.ndim}")
+        self.topic = topic
+        self.kind = kind
+        self._topic_bytes = topic.encode("ascii")
+        self._dtype, self._shape = like.dtype, like.shape
+        self._descriptors = [{"dtype": like.dtype.str, "shape": list(like.shape)}]
+        self._packer = msgpack.Packer(use_bin_type=True, default=_plain)
+        self._checked = False
+
+    def __call__(self, header: dict[str, Any], array: np.ndarray) -> list[bytes | memoryview]:
+        """The frames of one message; ``header`` (a fresh dict, without ``v`` and ``arrays``)
+        is completed in place."""
+        if (
+            not self._checked
+            or array.dtype != self._dtype
+            or array.shape != self._shape
+            or not array.flags.c_contiguous
+            or header.get("kind") != self.kind
+        ):
+            frames = encode(self.topic, header, array)
+            self._checked = array.dtype == self._dtype and array.shape == self._shape
+            return frames
+        header["v"] = PROTOCOL_VERSION
+        header["arrays"] = self._descriptors
+        return [self._topic_bytes, self._packer.pack(header), array.reshape(-1).view(np.uint8).data]
 
 
 def send(

@@ -507,3 +507,51 @@ class TestSockets:
         assert bus.frames_topic("cam0") == "frames.cam0"
         with pytest.raises(ValueError):
             bus.frames_topic("cam 0")
+
+
+# -- FrameEncoder: the camera's per-frame encode -----------------------------------------------
+
+
+def _frame_header(n: int) -> dict:
+    return {
+        "kind": bus.KIND_FRAME,
+        "frame_number": n,
+        "timestamp_ns": 10 * n,
+        "exposure_s": 0.001,
+        "saturated": n % 2 == 0,
+        "command_id": n - 1,
+        "host_ns": 10 * n + 3,
+    }
+
+
+def _as_bytes(frames: list) -> list[bytes]:
+    return [bytes(f) for f in frames]
+
+
+def test_frame_encoder_gives_the_frames_of_encode() -> None:
+    frame = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    encoder = bus.FrameEncoder("frames.cam0", bus.KIND_FRAME, frame)
+    for n in range(1, 4):
+        frame += 1
+        got = encoder(_frame_header(n), frame)
+        assert _as_bytes(got) == _as_bytes(bus.encode("frames.cam0", _frame_header(n), frame))
+        message = bus.decode(got)
+        np.testing.assert_array_equal(message.arrays[0], frame)
+        assert message.header["frame_number"] == n
+
+
+def test_frame_encoder_checks_the_first_header_and_any_new_layout() -> None:
+    frame = np.zeros((3, 4), dtype=np.float32)
+    encoder = bus.FrameEncoder("frames.cam0", bus.KIND_FRAME, frame)
+    bad = _frame_header(1)
+    del bad["frame_number"]
+    with pytest.raises(ValueError, match="frame_number"):
+        encoder(bad, frame)
+    encoder(_frame_header(1), frame)
+    wider = np.zeros((3, 5), dtype=np.float32)  # a new ROI: encoded and checked in full
+    message = bus.decode(encoder(_frame_header(2), wider))
+    assert message.arrays[0].shape == (3, 5)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        encoder(_frame_header(3), np.zeros((4, 3), dtype=np.float32).T)
+    with pytest.raises(ValueError, match="topic"):
+        bus.FrameEncoder("bad topic", bus.KIND_FRAME, frame)

@@ -38,7 +38,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 
-from drivers._files import load_array
 from drivers._validate import as_bool, as_int, as_real, non_negative, positive
 from drivers.actuator import Actuator, Conversion, LimitPolicy
 from drivers.errors import ActuatorError
@@ -50,6 +49,7 @@ from drivers.sim.correctors import (
     grid_coordinates,
     interpolation_matrix,
 )
+from drivers.sim.opcache import load_or_build
 from drivers.sim.shared import SimulatedBench
 from drivers.slm import SlmMapping
 
@@ -247,6 +247,8 @@ class SimSlmActuator(_SimActuator):
         true_centre = ((cols - n) // 2 + (n - 1) / 2.0, (rows - n) // 2 + (n - 1) / 2.0)
         flat = None
         if flat_path is not None:
+            from drivers._files import load_array  # astropy only when a file is read
+
             flat = np.asarray(load_array(flat_path), dtype=np.float64)
             if flat_units == "grey":
                 flat = flat * (TWO_PI / grey_2pi)
@@ -320,7 +322,9 @@ class _AoLoop:
     ``|D v - s|^2 + mu (smoothness |L v|^2 + regularisation |v|^2)`` (``L``: the actuator-grid
     Laplacian; ``mu``: the mean diagonal of ``D^T D``): modes the SH does not see (piston,
     waffle, actuators outside the valid subapertures) are held smooth and small instead of
-    drifting. The normal matrix is factorised once (Cholesky).
+    drifting. The normal matrix is factorised once (Cholesky), and the whole linear chain
+    phase -> slopes -> equilibrium is precomputed as one float32 matrix
+    (:meth:`command_equilibrium`, what ``apply`` uses unless the slopes were clipped).
     """
 
     def __init__(
@@ -329,6 +333,7 @@ class _AoLoop:
         influence: np.ndarray,
         smoothness: float,
         regularisation: float,
+        cache_key: bytes | None = None,
     ) -> None:
         k = influence.shape[1]
         g = influence.copy()
@@ -337,6 +342,21 @@ class _AoLoop:
         d = (model.gradient_matrix @ h).tocsr() * model.px_per_rad_per_pixel
         self.interaction = d
         self.interaction_t = d.T.tocsr()
+        self.n_actuators = k
+
+        def build() -> dict[str, np.ndarray]:
+            return self._build(model, smoothness, regularisation)
+
+        # the factor and the command matrix (about a second) are kept on disk between runs
+        ops = build() if cache_key is None else load_or_build("saxo-loop", cache_key, build)
+        self.factor = (ops["factor"], bool(ops["lower"]))
+        self.command_pixels = ops["command_pixels"]
+        self.command_matrix = ops["command_matrix"]
+
+    def _build(
+        self, model: ShackHartmannModel, smoothness: float, regularisation: float
+    ) -> dict[str, np.ndarray]:
+        k, d = self.n_actuators, self.interaction
         normal = (self.interaction_t @ d).toarray()
         scale = float(np.trace(normal)) / (k * k)
         d1 = np.diff(np.eye(k), axis=0)
@@ -346,13 +366,37 @@ class _AoLoop:
             scale * smoothness * (np.kron(l1sq, eye) + 2 * np.kron(l1, l1) + np.kron(eye, l1sq))
         )
         normal[np.diag_indices_from(normal)] += scale * regularisation
-        self.factor = cho_factor(normal)
-        self.n_actuators = k
+        factor, lower = cho_factor(normal)
+        # The whole chain phase -> slopes -> equilibrium is linear: one (k^2, n_used) matrix
+        # replaces the two triangular solves per command (~6 ms -> ~0.3 ms). float32 keeps
+        # it cache-sized; its error (~1e-6 relative) is below the float32 slopes SAXO gets.
+        # Pixels no valid subaperture sees (zero columns) are left out.
+        to_slopes = (model.gradient_matrix * model.px_per_rad_per_pixel).tocsc()
+        rhs = (self.interaction_t @ to_slopes).tocsc()
+        pixels = np.flatnonzero(np.diff(rhs.indptr))
+        solved = cho_solve((factor, lower), rhs[:, pixels].toarray(), check_finite=False)
+        return {
+            "factor": factor,
+            "lower": np.array(lower),
+            "command_pixels": pixels,
+            "command_matrix": np.ascontiguousarray(solved, dtype=np.float32),
+        }
 
     def equilibrium(self, slopes_px: np.ndarray) -> np.ndarray:
         """DM actuator values (k, k) in rad whose slopes best match ``slopes_px`` (2, n_valid)."""
         rhs = self.interaction_t @ np.asarray(slopes_px, dtype=np.float64).ravel()
-        return cho_solve(self.factor, rhs).reshape(self.n_actuators, self.n_actuators)
+        solved = cho_solve(self.factor, rhs, check_finite=False)
+        return solved.reshape(self.n_actuators, self.n_actuators)
+
+    def command_equilibrium(self, phase_rad: np.ndarray) -> np.ndarray:
+        """``equilibrium(slopes(phase_rad))`` for unclipped slopes, by the precomputed
+        matrix: (k, k) float64 actuator values in rad (a new array)."""
+        x = np.asarray(phase_rad, dtype=np.float64).ravel()[self.command_pixels]
+        # a piston has no slopes: removing it first is exact, and keeps a pure piston exactly
+        # flat despite the float32 rounding of the matrix
+        x -= x.mean()
+        out = np.matmul(self.command_matrix, x.astype(np.float32)).astype(np.float64)
+        return out.reshape(self.n_actuators, self.n_actuators)
 
 
 @functools.lru_cache(maxsize=4)
@@ -387,7 +431,7 @@ def _ao_loop(key: tuple[Any, ...]) -> _AoLoop:
         flip_y=flip_y,
     )
     influence = _influence(n_pupil, np.frombuffer(positions, dtype=np.float64), sigma_d)
-    return _AoLoop(model, influence, smoothness, regularisation)
+    return _AoLoop(model, influence, smoothness, regularisation, cache_key=repr(key).encode())
 
 
 def _influence(n_px: int, positions_d: np.ndarray, sigma_d: float) -> np.ndarray:
@@ -485,7 +529,11 @@ class SimSaxoActuator(_SimActuator):
         if not isinstance(dm, DmCorrector):
             raise TypeError(f"sim-saxo needs a bench with a DmCorrector, got {dm!r}")
         self._dm = dm
-        valid_mask = None if valid_mask_path is None else load_array(valid_mask_path) != 0
+        valid_mask = None
+        if valid_mask_path is not None:
+            from drivers._files import load_array  # astropy only when a file is read
+
+            valid_mask = load_array(valid_mask_path) != 0
         self.model = ShackHartmannModel(
             n_pupil=n_pupil,
             n_subap=n_subap,
@@ -562,8 +610,10 @@ class SimSaxoActuator(_SimActuator):
         slopes = self.model.slopes(command_rad)
         slopes, clipped = self.model.limit_slopes(slopes, self._limit_policy)
         np.copyto(self._slopes32, slopes, casting="same_kind")  # what SAXO receives
-        requested = self.loop.equilibrium(self._slopes32 * self._to_loop_px)
-        actuators = requested.copy()
+        if clipped:  # the offsets SAXO gets are no longer linear in the command
+            actuators = self.loop.equilibrium(self._slopes32 * self._to_loop_px)
+        else:
+            actuators = self.loop.command_equilibrium(command_rad)
         if self._actuator_stroke is not None:
             limit = self._actuator_stroke
             clipped |= bool(np.any(np.abs(actuators) > limit))

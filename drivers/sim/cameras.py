@@ -107,7 +107,9 @@ class _SimCamera(Camera):
     """Frame clock, command stamping and fault knobs common to the simulated cameras."""
 
     _exposure_range_s: tuple[float, float] = (1e-5, 60.0)
-    BUFFER_FRAMES = 4  # on-camera frame buffer: a reader late by fewer frames loses none
+    # on-camera/grabber frame ring: a reader late by fewer frames loses none (16: 8 ms at
+    # 2 kHz, enough for a reader held up by the other threads of its process)
+    BUFFER_FRAMES = 16
 
     def __init__(
         self,
@@ -287,6 +289,7 @@ class _SimCamera(Camera):
             # of ms), long enough for the first read to miss frames: image it once now, before
             # the frame clock starts. The bench's state and clock are unchanged.
             self._sim.bench.noiseless_image()
+            self._sim.bench.detector.warm_up()
         self._run_base = self._next_frame_number
         self._next_index = 0
         self._t0_ns = time.monotonic_ns()
@@ -395,23 +398,24 @@ class SimHawaiiCamera(_SimCamera):
 
     Geometry, noise (12 e- read noise: low S/N) and bandwidth come from the bench's
     :class:`~drivers.sim.detectors.Hawaii1Detector`; the window is fixed (no ROI, no binning).
-    Frame rates 1 Hz to 1 kHz; the exposure (``None``: one frame period at the bench's nominal
-    rate) is at most a frame period, so ``max_rate_hz = min(1000, 1 / exposure_s)``.
+    Frame rates 1 Hz to 4 kHz (the real DTTS stops at 1 kHz; the simulation goes beyond to
+    measure the loop's margin); the exposure (``None``: one frame period at the bench's nominal
+    rate) is at most a frame period, so ``max_rate_hz = min(4000, 1 / exposure_s)``.
 
     Parameters
     ----------
     bench : OpticalBench or SimulatedBench
         A bench with a ``Hawaii1Detector``, shared with the simulated actuator.
     exposure_s : float, optional
-        Integration time, 1 ms to 1 s (default: the bench detector's, one frame period at the
+        Integration time, 0.25 ms to 1 s (default: the bench detector's, one frame period at the
         configured rate).
     stall_after_frames, stall_s, nan_pixels, saturated_pixels, error_every_n_frames
         Fault knobs (module docstring).
     """
 
     MIN_RATE_HZ = 1.0
-    MAX_RATE_HZ = 1000.0
-    _exposure_range_s = (1e-3, 1.0)
+    MAX_RATE_HZ = 4000.0
+    _exposure_range_s = (2.5e-4, 1.0)
 
     def __init__(
         self,
@@ -450,7 +454,7 @@ class SimHawaiiCamera(_SimCamera):
 
     def _start_hw(self, rate_hz: float) -> None:
         if rate_hz < self.MIN_RATE_HZ:
-            raise ValueError(f"the DTTS runs at 1 Hz to 1 kHz, got rate_hz={rate_hz}")
+            raise ValueError(f"the simulated DTTS runs at 1 Hz to 4 kHz, got rate_hz={rate_hz}")
         super()._start_hw(rate_hz)
 
 

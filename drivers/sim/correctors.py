@@ -13,9 +13,10 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import lapack
 from scipy.ndimage import map_coordinates
 
+from drivers.sim.opcache import load_or_build
 from ffloop.optics.fourier import rebin_matrix
 from ffloop.optics.pupils import clear_pupil, pupil_coordinates
 
@@ -189,6 +190,22 @@ def _gaussian_influence(n_px: int, positions_d: np.ndarray, sigma_d: float) -> n
     return np.exp(-0.5 * ((x[:, None] - positions_d[None, :]) / sigma_d) ** 2)
 
 
+def spd_inverse(normal: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric positive-definite matrix (a new array).
+
+    Cholesky then LAPACK ``potri``: a third of the work of solving against the identity
+    (about a second less start-up for the 41x41 DM).
+    """
+    c, info = lapack.dpotrf(normal, lower=False, clean=True)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"matrix not positive definite (potrf info {info})")
+    inverse, info = lapack.dpotri(c, lower=False)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"potri failed (info {info})")
+    upper = np.triu(inverse)
+    return upper + np.triu(inverse, 1).T
+
+
 @lru_cache(maxsize=4)
 def _fit_inverse(
     ff_px: int, weight: bytes, k: int, coupling: float, smoothness: float, regularisation: float
@@ -200,8 +217,19 @@ def _fit_inverse(
     pupil does not constrain (corners, just outside the edge) are held smooth by a
     Laplacian penalty on the actuator grid and small by a weak Tikhonov term, both
     relative to the mean diagonal of N. Cached because benches are rebuilt often (tests,
-    repeated simulations) and the inverse is the only expensive part.
+    repeated simulations) and the inverse is the only expensive part; kept on disk too
+    (:mod:`drivers.sim.opcache`).
     """
+    args = (ff_px, weight, k, coupling, smoothness, regularisation)
+    key = repr((ff_px, k, coupling, smoothness, regularisation)).encode() + weight
+    return load_or_build("dm-fit-inverse", key, lambda: {"inverse": _build_fit_inverse(*args)})[
+        "inverse"
+    ]
+
+
+def _build_fit_inverse(
+    ff_px: int, weight: bytes, k: int, coupling: float, smoothness: float, regularisation: float
+) -> np.ndarray:
     w = np.frombuffer(weight, dtype=float).reshape(ff_px, ff_px)
     g = _gaussian_influence(ff_px, *dm_geometry(k, coupling))
     t = np.einsum("yx,xb,xd->ybd", w, g, g, optimize=True)
@@ -213,9 +241,7 @@ def _fit_inverse(
     l1sq, eye = l1 @ l1, np.eye(k)
     normal += scale * smoothness * (np.kron(l1sq, eye) + 2 * np.kron(l1, l1) + np.kron(eye, l1sq))
     normal[np.diag_indices_from(normal)] += scale * regularisation
-    inverse = cho_solve(cho_factor(normal), np.eye(k * k))
-    inverse.setflags(write=False)
-    return inverse
+    return spd_inverse(normal)
 
 
 class DmCorrector:

@@ -19,10 +19,53 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
+from numba import njit
 
 from ffloop.optics.fourier import rebin_matrix
 
 FrameHook = Callable[[np.ndarray, "Detector"], None]
+
+
+@njit(cache=True, nogil=True)
+def _noise_chain(
+    e: np.ndarray,
+    noise: np.ndarray,
+    read_noise_e: float,
+    full_well_e: float,
+    inv_gain: float,
+    gain: float,
+    bias_adu: float,
+    adc_max_adu: float,
+    dark_mean_e: float,
+    raw: np.ndarray,
+) -> tuple[int, int]:
+    """After the Poisson draw (``e``, 1-D): full well, read noise, ADC, background removal,
+    in one pass and in the order (so to the bit) of the numpy steps it replaces; ``e`` becomes
+    the background-subtracted e-, ``raw`` the ADU. A negative ``full_well_e``/``adc_max_adu``
+    or zero ``read_noise_e`` switches that step off. Returns the full-well and ADC saturated
+    pixel counts."""
+    n_full = 0
+    n_adc = 0
+    for i in range(e.size):
+        v = e[i]
+        if full_well_e >= 0.0:
+            if v >= full_well_e:
+                n_full += 1
+            v = min(v, full_well_e)
+        if read_noise_e > 0.0:
+            v = v + noise[i] * read_noise_e
+        r = v * inv_gain
+        r = r + bias_adu
+        if adc_max_adu >= 0.0:
+            r = np.rint(r)
+            if r >= adc_max_adu:
+                n_adc += 1
+            r = min(max(r, 0.0), adc_max_adu)
+        raw[i] = r
+        v = r - bias_adu
+        v = v * gain
+        e[i] = v - dark_mean_e
+    return n_full, n_adc
 
 
 class Detector:
@@ -193,27 +236,25 @@ class Detector:
         np.add(expected_e, self.dark_mean_e, out=e)
         np.maximum(e, 0.0, out=e)
         e[...] = self.rng.poisson(e)
-        n_sat = 0
-        if self.full_well_e is not None:
-            n_sat = int((e >= self.full_well_e).sum())
-            np.minimum(e, self.full_well_e, out=e)
         if self.read_noise_e > 0:
             self.rng.standard_normal(out=self._noise)
-            self._noise *= self.read_noise_e
-            e += self._noise
-        raw = self._raw
-        np.multiply(e, 1.0 / self.gain_e_per_adu, out=raw)
-        raw += self.bias_adu
-        if self.adc_bits is not None:
-            np.rint(raw, out=raw)
-            n_sat = max(n_sat, int((raw >= self.adc_max_adu).sum()))
-            np.clip(raw, 0.0, self.adc_max_adu, out=raw)
+        # Full well, read noise, ADC, then background subtraction (bias and mean dark): one
+        # compiled pass instead of a dozen small numpy calls, the same arithmetic.
+        n_full, n_adc = _noise_chain(
+            e.reshape(-1),
+            self._noise.reshape(-1),
+            self.read_noise_e,
+            -1.0 if self.full_well_e is None else self.full_well_e,
+            1.0 / self.gain_e_per_adu,
+            self.gain_e_per_adu,
+            self.bias_adu,
+            -1.0 if self.adc_bits is None else self.adc_max_adu,
+            self.dark_mean_e,
+            self._raw.reshape(-1),
+        )
+        n_sat = max(n_full, n_adc) if self.adc_bits is not None else n_full
         self.last_n_saturated = n_sat
         self.last_saturated = n_sat > 0
-        # Background subtraction: bias and mean dark.
-        np.subtract(raw, self.bias_adu, out=e)
-        e *= self.gain_e_per_adu
-        e -= self.dark_mean_e
         frame = self.bin(e, out=out)
         for (y, x), value in self.bad_pixels.items():
             frame[y, x] = value
@@ -223,6 +264,12 @@ class Detector:
             hook(frame, self)
         self.frames_read += 1
         return frame
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the noise chain now, not on the first frame:
+        that takes tens to hundreds of ms. No draw, no state change."""
+        scratch = np.zeros(1)
+        _noise_chain(scratch, scratch.copy(), 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, scratch.copy())
 
     @property
     def raw_adu(self) -> np.ndarray:
@@ -254,8 +301,8 @@ class Hawaii1Detector(Detector):
         bandwidth_frac: float = 0.0,
         n_wavelengths: int = 5,
     ):
-        if not 1.0 <= frame_rate_hz <= 1000.0:
-            raise ValueError(f"the DTTS runs at 1 Hz - 1 kHz, got {frame_rate_hz} Hz")
+        if not 1.0 <= frame_rate_hz <= 4000.0:  # the real DTTS: 1 kHz; the sim goes beyond
+            raise ValueError(f"the simulated DTTS runs at 1 Hz - 4 kHz, got {frame_rate_hz} Hz")
         super().__init__(
             rng,
             fov_px,

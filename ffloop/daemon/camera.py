@@ -94,6 +94,7 @@ class CameraNode(Node):
         self._trackers: list[zmq.MessageTracker | None] = [None] * send_buffers
         self._spare = np.zeros(shape, dtype)
         self._small = self._spare.nbytes < zmq.COPY_THRESHOLD
+        self._encode = bus.FrameEncoder(self.topic, bus.KIND_FRAME, self._spare)
         self._next_buffer = 0
         self._pub: zmq.Socket | None = None
         self._bench_command_id: int | None = None
@@ -171,7 +172,7 @@ class CameraNode(Node):
             "command_id": meta.command_id,
             "host_ns": host_ns,
         }
-        frames = bus.encode(self.topic, header, buf)
+        frames = self._encode(header, buf)  # checked once, then packed per frame
         assert self._pub is not None
         if self._small:
             # pyzmq copies parts below its threshold whatever we ask: say so, track nothing.

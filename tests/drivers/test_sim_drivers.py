@@ -421,9 +421,9 @@ def test_a_late_reader_gets_the_buffered_frames_and_older_ones_are_counted_dropp
     with camera:
         camera.start(100.0)
         first = camera.read_into(out, 1.0)
-        time.sleep(0.105)  # about 10 frames late: the camera buffer holds the last 4
+        time.sleep(0.255)  # about 25 frames late: the camera buffer holds the last 16
         late = camera.read_into(out, 1.0)
-        assert late.frame_number - first.frame_number - 1 == camera.dropped_frames >= 4
+        assert late.frame_number - first.frame_number - 1 == camera.dropped_frames >= 8
         assert late.timestamp_ns <= time.monotonic_ns()
         following = [camera.read_into(out, 1.0).frame_number for _ in range(3)]
         assert following == [late.frame_number + 1, late.frame_number + 2, late.frame_number + 3]
@@ -666,6 +666,35 @@ def test_slope_limits_follow_the_limit_policy() -> None:
     )
     with actuator, pytest.raises(CommandRejected, match="max_slope_px"):
         actuator.apply(1.0 * smooth_pattern(N, 9), 1)
+
+
+def test_the_precomputed_saxo_map_equals_the_slope_by_slope_loop(saxo: SimSaxoActuator) -> None:
+    """apply() goes phase -> actuators by one precomputed matrix; it must give what the
+    model does step by step (float32 slopes, then the regularised least-squares solve)."""
+    rng = np.random.default_rng(5)
+    loop, scale = saxo.loop, saxo.model.pixel_scale_arcsec_per_px
+    for command in (1.5 * smooth_pattern(N, 11), 0.3 * rng.standard_normal((N, N)) + 0.7):
+        slow = loop.equilibrium(saxo.model.slopes(command).astype(np.float32) * scale)
+        fast = loop.command_equilibrium(command)
+        np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-4 * np.abs(slow).max())
+        applied = saxo.apply(command, 7)
+        saxo.simulated_bench.settle()
+        np.testing.assert_allclose(
+            saxo.bench.corrector.requested_actuators_rad, slow, atol=1e-4 * np.abs(slow).max()
+        )
+        assert not applied.clipped
+
+
+def test_clipped_slopes_take_the_slope_by_slope_loop() -> None:
+    """Clipped offsets are no longer linear in the command: the DM settles on the clipped ones."""
+    actuator = SimSaxoActuator(bench=hawaii_bench(), settle_time_s=0.0, max_slope_px=0.01)
+    with actuator:
+        command = 1.0 * smooth_pattern(N, 9)
+        applied = actuator.apply(command, 1)
+        assert applied.clipped
+        slopes = np.clip(actuator.model.slopes(command), -0.01, 0.01).astype(np.float32)
+        expected = actuator.loop.equilibrium(slopes * actuator.model.pixel_scale_arcsec_per_px)
+        np.testing.assert_allclose(actuator.last_actuators_rad, expected, atol=1e-12)
 
 
 # ---------------------------------------------------------------------- actuator faults

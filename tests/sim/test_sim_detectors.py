@@ -103,7 +103,7 @@ def test_spectral_channels():
 
 
 def test_detector_arguments_are_checked():
-    with pytest.raises(ValueError, match="1 Hz - 1 kHz"):
+    with pytest.raises(ValueError, match="1 Hz - 4 kHz"):
         Hawaii1Detector(np.random.default_rng(0), frame_rate_hz=5000.0)
     with pytest.raises(ValueError, match="exposure_s"):
         CoolSnapDetector(np.random.default_rng(0), exposure_s=1.0, frame_rate_hz=10.0)
@@ -112,3 +112,45 @@ def test_detector_arguments_are_checked():
     det = Hawaii1Detector(np.random.default_rng(0))
     with pytest.raises(ValueError, match="shape"):
         det.readout(np.zeros((31, 31)))
+
+
+def _numpy_readout(det, expected_e):
+    """The noise chain step by step in numpy (the model the compiled pass must reproduce)."""
+    e = np.maximum(expected_e + det.dark_mean_e, 0.0)
+    e = det.rng.poisson(e).astype(float)
+    n_sat = 0
+    if det.full_well_e is not None:
+        n_sat = int((e >= det.full_well_e).sum())
+        e = np.minimum(e, det.full_well_e)
+    if det.read_noise_e > 0:
+        e = e + det.rng.standard_normal(e.shape) * det.read_noise_e
+    raw = e * (1.0 / det.gain_e_per_adu) + det.bias_adu
+    if det.adc_bits is not None:
+        raw = np.rint(raw)
+        n_sat = max(n_sat, int((raw >= det.adc_max_adu).sum()))
+        raw = np.clip(raw, 0.0, det.adc_max_adu)
+    frame = (raw - det.bias_adu) * det.gain_e_per_adu - det.dark_mean_e
+    return frame, raw, n_sat
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},  # Hawaii defaults: full well, 16-bit ADC, read noise
+        {"adc_bits": None, "full_well_e": None},
+        {"read_noise_e": 0.0, "adc_bits": 12},  # ADC saturation
+        {"full_well_e": 3.0e4, "gain_e_per_adu": 2.5},  # full-well saturation
+        {"bias_adu": 0.0},  # negative ADU clipped at 0
+    ],
+)
+def test_the_compiled_noise_chain_equals_the_numpy_steps_to_the_bit(options):
+    expected = np.random.default_rng(7).uniform(0, 8.0e4, (32, 32))
+    expected[0, :4] = [0.0, -5.0, 1.0e6, 2.0e5]
+    det = Hawaii1Detector(np.random.default_rng(3), **options)
+    ref = Hawaii1Detector(np.random.default_rng(3), **options)
+    for _ in range(3):
+        frame = det.readout(expected).copy()
+        want, raw, n_sat = _numpy_readout(ref, expected)
+        np.testing.assert_array_equal(frame, want)
+        np.testing.assert_array_equal(det.raw_adu, raw)
+        assert det.last_n_saturated == n_sat and det.last_saturated == (n_sat > 0)
