@@ -19,6 +19,9 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_check_config(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.overrides)
+    from ffloop.auth import server_keys
+
+    server_keys(cfg.control.auth)  # the key files too, as `ffloop run` reads them
     print(f"{args.config}: ok (camera {cfg.camera.kind}, actuator {cfg.actuator.kind}, "
           f"basis {cfg.ff.basis}, filter {cfg.ff.filter})")
     return 0
@@ -122,7 +125,30 @@ def cmd_ctl(args: argparse.Namespace) -> int:
         from ffloop.bus import DEFAULT_COMMAND_ENDPOINT
 
         endpoint = DEFAULT_COMMAND_ENDPOINT
-    return run_ctl(endpoint, args.command, args.args, as_json=args.json, timeout_s=args.timeout)
+    from ffloop.auth import KeyFileError, client_keys_from_args
+
+    try:
+        curve = client_keys_from_args(args)
+    except KeyFileError as exc:
+        print(f"ffloop ctl: {exc}", file=sys.stderr)
+        return 2
+    return run_ctl(
+        endpoint, args.command, args.args, as_json=args.json, timeout_s=args.timeout, curve=curve
+    )
+
+
+def cmd_keygen(args: argparse.Namespace) -> int:
+    from ffloop.auth import keygen
+
+    try:
+        public, secret = keygen(args.name, args.dir)
+    except (ValueError, OSError) as exc:
+        print(f"ffloop keygen: {exc}", file=sys.stderr)
+        return 1
+    print(f"public key {public} (give it out: a client's goes in the daemon's "
+          f"allowed_clients_dir, the daemon's to its clients)")
+    print(f"secret key {secret} (mode 0600: keep it on this machine)")
+    return 0
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -139,6 +165,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except (ClientError, RuntimeError):
         return 1  # run_demo printed what went wrong and the daemon's last log lines
     return 0 if result.exit_code == 0 and result.iterations >= iterations else 1
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    # The benchmarks are scripts of the source tree, not part of the installed package.
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / BENCHMARKS[args.which]
+    if not script.is_file():
+        print(f"ffloop bench: {script} not found (the benchmarks ship with the source tree)",
+              file=sys.stderr)
+        return 2
+    extra = ["--json"] if args.json else []
+    return subprocess.call([sys.executable, str(script), *extra, *args.options])
+
+
+BENCHMARKS = {"step": "step.py", "end-to-end": "end_to_end.py", "sim-drivers": "sim_drivers.py"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -173,11 +216,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", default=None, help="read the endpoint from this configuration")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the reply")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    from ffloop.auth import add_client_key_args
+
+    add_client_key_args(p)
     p.add_argument("command", help="status, start, stop, pause, resume, reset, set, get, flat, "
                                    "save-reference, load-reference, shutdown")
     p.add_argument("args", nargs="*", metavar="NAME=VALUE",
                    help="command arguments, e.g. gain=0.3 (a bare path for the reference commands)")
     p.set_defaults(func=cmd_ctl)
+
+    p = sub.add_parser("keygen", help="make a CurveZMQ key pair NAME.key, NAME.key_secret")
+    p.add_argument("name", help="key name, e.g. server or the client's user name")
+    p.add_argument("--dir", default=".", help="directory for the two files (default: .)")
+    p.set_defaults(func=cmd_keygen)
 
     p = sub.add_parser("demo", help="start the daemon on the simulated bench, close the loop "
                                     "with a client, show the Strehl ratio, stop")
@@ -185,6 +236,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None,
                    help="iterations to show (default [simulation].iterations)")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", help="run a benchmark of the source tree (benchmarks/)")
+    p.add_argument("which", choices=sorted(BENCHMARKS), help="step: one F&F step against "
+                   "numpy; end-to-end: the daemon on the simulated bench; sim-drivers: the "
+                   "simulated drivers' per-frame and per-command work")
+    p.add_argument("--json", action="store_true", help="print one JSON document")
+    p.add_argument("options", nargs=argparse.REMAINDER,
+                   help="passed to the script, e.g. --rates 1000 --seconds 30")
+    p.set_defaults(func=cmd_bench)
 
     from ffloop.record.cli import add_commands as add_record_commands
 

@@ -98,10 +98,11 @@ class SimHawaiiCameraConfig(SimCameraFaults):
     kind: Literal["sim-hawaii"] = "sim-hawaii"
     fov_px: int = Field(32, ge=8, le=512)
     sampling_px_per_lod: float = Field(3.5, gt=1.0, le=20.0)
-    frame_rate_hz: float = Field(100.0, ge=1.0, le=1000.0)  # nominal: bench clock, exposure
+    # up to 4 kHz, beyond the real DTTS (1 kHz, drivers/dtts.py), to measure the loop's margin
+    frame_rate_hz: float = Field(100.0, ge=1.0, le=4000.0)  # nominal: bench clock, exposure
     read_noise_e: float | None = Field(None, ge=0)
     bandwidth_frac: float = Field(0.0, ge=0, le=0.2)
-    exposure_s: float | None = Field(None, ge=1e-3, le=1.0)  # None: 1 / frame_rate_hz
+    exposure_s: float | None = Field(None, ge=2.5e-4, le=1.0)  # None: 1 / frame_rate_hz
 
 
 class SimCoolsnapCameraConfig(SimCameraFaults):
@@ -418,6 +419,14 @@ class BusConfig(Strict):
         return data
 
 
+class ControlAuthConfig(Strict):
+    """CurveZMQ on the public sockets (``ffloop.auth``); paths may start with ``~``."""
+
+    server_secret_key: str  # the daemon's NAME.key_secret (ffloop keygen), mode 0600
+    allowed_clients_dir: str  # client public NAME.key files: the allow-list
+    secure_telemetry: bool = True  # False: anyone who reaches the telemetry socket reads it
+
+
 class ControlConfig(Strict):
     """The daemon's public face: the command and telemetry sockets, and what it does on exit."""
 
@@ -429,6 +438,30 @@ class ControlConfig(Strict):
     autostart: bool = False  # the loop starts closed
     summary_interval_s: float = Field(5.0, gt=0, le=3600)
     bench_interval_s: float = Field(0.1, ge=0, le=60)
+    # Restarts (docs/state.md): <state_file>.npz (actuator) and <state_file>.json (control);
+    # None: "state" next to the reference directory.
+    state_file: str | None = None
+    state_interval_s: float = Field(1.0, gt=0, le=3600)  # least time between actuator writes
+    restore_state: bool = True  # re-apply the saved command and run-time settings at start
+    node_check_interval_s: float = Field(0.5, gt=0, le=60)  # control asks each node's status
+    node_lost_s: float = Field(3.0, gt=0, le=600)  # no answer for this long: node_lost
+    auth: ControlAuthConfig | None = None
+    allow_insecure_remote: bool = False  # let anyone who reaches a remote bind drive the actuator
+
+    @model_validator(mode="after")
+    def _remote_commands_need_auth(self) -> Self:
+        from ffloop.auth import is_loopback_endpoint  # loads ZeroMQ, as the endpoint check does
+
+        open_remote = self.auth is None and not is_loopback_endpoint(self.commands)
+        if open_remote and not self.allow_insecure_remote:
+            raise ValueError(
+                f"control.commands = {self.commands!r} is reachable from other machines but "
+                "[control.auth] is not set: anyone on the network could drive the actuator; "
+                "set control.auth.server_secret_key and control.auth.allowed_clients_dir "
+                "(keys from 'ffloop keygen'), bind to 127.0.0.1, or set "
+                "control.allow_insecure_remote = true"
+            )
+        return self
 
 
 class FramingConfig(Strict):
@@ -442,17 +475,80 @@ class FramingConfig(Strict):
     axis_xy_px: tuple[float, float]
 
 
+class WatchdogConfig(Strict):
+    """The divergence watchdog (ffloop/daemon/watchdog.py): opens the loop and sends back the
+    last good command when the (median-smoothed) Strehl estimate falls by more than
+    ``strehl_drop`` within ``window_iterations``, or the residual estimate grows by more than
+    ``residual_growth`` times (0: off) above ``residual_floor_rad``."""
+
+    enabled: bool = True
+    strehl_drop: float = Field(0.2, gt=0, le=1)
+    window_iterations: int = Field(5, ge=1, le=1000)
+    residual_growth: float = Field(3.0, ge=0)
+    residual_floor_rad: float = Field(0.3, ge=0)
+    smoothing_iterations: int = Field(3, ge=1, le=100)
+
+    @model_validator(mode="after")
+    def _growth_is_off_or_a_growth(self) -> Self:
+        if 0 < self.residual_growth <= 1:
+            raise ValueError("residual_growth must be 0 (off) or > 1")
+        return self
+
+
 class WorkerConfig(Strict):
-    """The F&F worker: its frame ring, actuator timeout and telemetry decimation."""
+    """The F&F worker: its frame ring, actuator timeout, faults and telemetry decimation."""
 
     ring_capacity: int = Field(64, ge=1, le=100_000)
     overflow: Literal["drop_oldest", "drop_newest", "reject"] = "drop_oldest"
     applied_timeout_s: float = Field(1.0, gt=0, le=60)
+    # No frame for this long with the loop closed pauses it until frames return (0: never);
+    # it must exceed the frame period.
+    stall_timeout_s: float = Field(2.0, ge=0, le=3600)
+    open_on_refusal: bool = False  # a limit refusal opens the loop too (a driver error always)
+    watchdog: WatchdogConfig = Field(default_factory=WatchdogConfig)
     telemetry_frame_interval_s: float = Field(0.2, ge=0, le=3600)
     telemetry_correction_interval_s: float = Field(0.2, ge=0, le=3600)
     # For real cameras whose frames are not yet the F&F frame (the CoolSnap at 9.6 px per
     # lambda/D); sim-coolsnap with numerical_binning = "worker" derives it from its section.
     framing: FramingConfig | None = None
+
+
+def _web_host(value: str) -> str:
+    import ipaddress
+
+    if value != "localhost":
+        try:
+            ipaddress.ip_address(value.strip("[]"))
+        except ValueError:
+            raise ValueError(f"must be an IP address or 'localhost', got {value!r}") from None
+    return value
+
+
+class WebConfig(Strict):
+    """The live web page the daemon serves (``docs/web.md``); read-only, off by default.
+
+    A non-loopback ``host`` shows the telemetry to the network, so it also needs
+    ``allow_remote = true``.
+    """
+
+    enabled: bool = False
+    host: Annotated[str, AfterValidator(_web_host)] = "127.0.0.1"
+    port: int = Field(8080, ge=0, le=65535)  # 0: any free port (the log gives the URL)
+    history: int = Field(600, ge=10, le=100_000)  # metrics points kept for the plots
+    allow_remote: bool = False
+
+    @model_validator(mode="after")
+    def _remote_is_explicit(self) -> Self:
+        import ipaddress
+
+        host = self.host
+        loopback = host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback
+        if not self.allow_remote and not loopback:
+            raise ValueError(
+                f"host {self.host!r} is not loopback: set allow_remote = true to serve the "
+                "telemetry to other machines"
+            )
+        return self
 
 
 class Config(Strict):
@@ -464,6 +560,7 @@ class Config(Strict):
     bus: BusConfig = Field(default_factory=BusConfig)
     control: ControlConfig = Field(default_factory=ControlConfig)
     worker: WorkerConfig = Field(default_factory=WorkerConfig)
+    web: WebConfig = Field(default_factory=WebConfig)
 
     @model_validator(mode="after")
     def _simulated_drivers_go_together(self) -> Self:

@@ -139,6 +139,9 @@ def run_demo(
                     f"daemon up (pid {process.pid}); true Strehl "
                     f"{result.initial_strehl:.3f}; closing the loop"
                 )
+                if cfg.web.enabled:
+                    # The daemon goes on without the page if the port is taken (daemon.log).
+                    console.print(f"live page: http://{cfg.web.host}:{cfg.web.port}/")
                 _closed_loop(
                     client,
                     sub,

@@ -10,22 +10,34 @@ The telemetry socket republishes, verbatim, every ``telemetry.*`` message the no
 plus the control node's own events. It is a PUB socket with a high-water mark: a slow or
 stuck subscriber loses messages (ZeroMQ drops them for that subscriber only, without telling
 anyone; metrics carry ``iteration`` so gaps show) and never slows the loop.
+
+Process death (``ffloop.daemon.liveness``): the node asks every node for its status each
+``node_check_interval_s``; one silent for ``node_lost_s`` is reported (event ``node_lost``,
+``nodes.<name>.alive`` false) and skipped by ``status`` until it answers again (``node_back``).
+Restarts (``ffloop.daemon.state``): run-time ``set`` changes and ``load-reference`` are saved to
+the control state file and sent to the worker and camera nodes at start and whenever one of
+them is back or restarted (a new process has the configured values).
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import zmq
 
 from ffloop import bus
+from ffloop.auth import ServerKeys
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import Config
+from ffloop.daemon.liveness import NodeWatch, Transition
 from ffloop.daemon.node import Node
+from ffloop.daemon.state import RuntimeStore, baseline
 
 __all__ = ["STATUS_FIELDS", "ControlNode"]
 
@@ -42,6 +54,9 @@ STATUS_FIELDS = (
     "frames_dropped",
     "frames_skipped",
     "frames_unused",
+    "frames_rejected",
+    "paused_reason",
+    "opened_reason",
     "commands_applied",
     "commands_refused",
     "command_id",
@@ -62,6 +77,9 @@ _FROM_WORKER = (
     "frames_dropped",
     "frames_skipped",
     "frames_unused",
+    "frames_rejected",
+    "paused_reason",
+    "opened_reason",
 )
 
 
@@ -86,6 +104,16 @@ class ControlNode(Node):
         Its send high-water mark (per subscriber).
     node_timeout_s : float
         Timeout of each request to a node.
+    state_file : Path, optional
+        The control state file (run-time settings, last reference); None: nothing is saved.
+    restore : bool
+        Whether to take the saved settings from ``state_file`` at start and re-send them.
+    node_check_interval_s : float or None
+        Time between two rounds of node checks; None: no checks.
+    node_lost_s : float
+        A node that has not answered for this long is reported lost.
+    telemetry_curve : ffloop.auth.ServerKeys, optional
+        Make the telemetry socket a CurveZMQ server (``control.auth.secure_telemetry``).
     **kwargs
         Passed to :class:`~ffloop.daemon.node.Node`; ``commands_endpoint`` is the public
         command socket.
@@ -102,7 +130,12 @@ class ControlNode(Node):
         nodes: Mapping[str, Any],
         telemetry: str,
         telemetry_hwm: int = 1000,
+        telemetry_curve: ServerKeys | None = None,
         node_timeout_s: float = 2.0,
+        state_file: Path | None = None,
+        restore: bool = True,
+        node_check_interval_s: float | None = 0.5,
+        node_lost_s: float = 3.0,
         **kwargs: Any,
     ) -> None:
         super().__init__(ctx, **kwargs)
@@ -110,6 +143,7 @@ class ControlNode(Node):
         self._nodes = dict(nodes)
         self._telemetry_endpoint = telemetry
         self._telemetry_hwm = telemetry_hwm
+        self._telemetry_curve = telemetry_curve
         self._node_timeout_s = node_timeout_s
         self._clients: dict[str, Client] = {}
         self._sub: zmq.Socket | None = None
@@ -117,11 +151,96 @@ class ControlNode(Node):
         self._poller = zmq.Poller()
         self.forwarded = 0
         self.node_errors = dict.fromkeys(NODES, 0)
+        self.store = RuntimeStore(state_file, baseline(cfg), self.log) if state_file else None
+        self._restore = restore
+        # Nodes that have not had the saved settings yet, and why they need them.
+        self._resend_due: dict[str, str] = {}
+        self.watch: NodeWatch | None = None
+        if node_check_interval_s is not None:
+            self.watch = NodeWatch(
+                ctx,
+                {name: self._nodes[name].commands for name in NODES},
+                interval_s=node_check_interval_s,
+                lost_s=node_lost_s,
+                timeout_s=node_timeout_s,
+                on_check=self._on_check,
+            )
+
+    def start(self, timeout_s: float = 30.0) -> None:
+        """Load the saved settings, start the relay and the command server, then the node
+        checks (which re-send the settings to each node as it answers)."""
+        if self.store is not None:
+            if self._restore:
+                report = self.store.load()
+                if report["outcome"] == "ignored":
+                    self.publish_event("state_ignored", reason=report["reason"])  # after setup
+            else:
+                self.store.report = {"outcome": "disabled"}
+        super().start(timeout_s)
+        if self.watch is not None:
+            self.watch.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self.watch is not None:
+            self.watch.stop()
+        super().stop(timeout_s)
+
+    # -- node checks (the watch thread) -------------------------------------------------------
+
+    def _on_check(
+        self, node: str, change: Transition | None, reply: dict[str, Any] | None, client: Client
+    ) -> None:
+        assert self.watch is not None
+        if change == "lost":
+            last = self.watch.last_seen_s(node)
+            self.log.error("node lost", target=node, last_seen_s=last)
+            self.publish_event("node_lost", target=node, last_seen_s=last)
+        elif change in ("back", "restarted"):
+            silent = self.watch.silent_s(node) if change == "back" else 0.0
+            self.log.warning(f"node {change}", target=node, silent_s=silent)
+            self.publish_event(f"node_{change}", target=node, silent_s=silent)
+        if change in ("first", "back", "restarted"):
+            # A new process has the configured values, not the run-time ones.
+            self._resend_due[node] = "start" if change == "first" else f"node_{change}"
+        cause = self._resend_due.get(node)
+        if reply is not None and cause is not None and self._resend(node, reply, client, cause):
+            del self._resend_due[node]
+
+    def _resend(self, node: str, reply: dict[str, Any], client: Client, cause: str) -> bool:
+        """Send ``node`` the saved settings it lacks; False to try again at the next check."""
+        store = self.store
+        if store is None:
+            return True
+        with store.lock:  # no user `set` in between
+            live = reply.get("settings") if node == "worker" else reply
+            live = live if isinstance(live, dict) else {}
+            changes = {k: v for k, v in store.settings_for(node).items() if live.get(k) != v}
+            if not changes:
+                return True
+            try:
+                client.call("set", **changes)
+            except CommandError as exc:
+                self.log.error("saved settings refused", target=node, error=exc.message)
+                self.publish_event(
+                    "state_ignored", target=node, settings=changes, reason=exc.message
+                )
+                return True
+            except (ClientTimeout, ProtocolError) as exc:
+                self.log.warning("saved settings not delivered", target=node, error=str(exc))
+                return False
+            reference = store.reference() if node == "worker" else None
+        self.log.info("saved settings restored", target=node, settings=changes, cause=cause)
+        self.publish_event(
+            "state_restored", target=node, settings=changes, reference=reference, cause=cause
+        )
+        return True
 
     # -- relay loop -------------------------------------------------------------------------
 
     def _setup(self) -> None:
-        self._pub = bus.make_pub(self.ctx, self._telemetry_endpoint, self._telemetry_hwm)
+        curve = self._telemetry_curve
+        pub_ctx = self.ctx if curve is None else curve.context(self.ctx)
+        self._pub = bus.make_pub(pub_ctx, self._telemetry_endpoint, self._telemetry_hwm)
         try:
             self._sub = bus.make_sub(
                 self.ctx, self._nodes["worker"].publish, "telemetry.", self._telemetry_hwm
@@ -234,15 +353,33 @@ class ControlNode(Node):
 
     def _reference(self, cmd: str) -> Callable[[ReferenceArgs], Any]:
         # The worker validates the path again against its own reference directory.
-        return lambda args: self._route("worker", cmd, path=args.path)
+        if cmd != "load-reference":
+            return lambda args: self._route("worker", cmd, path=args.path)
+
+        def load(args: ReferenceArgs) -> Any:
+            with self._recording():
+                result = self._route("worker", cmd, path=args.path)
+                settings = result.get("settings") if isinstance(result, dict) else None
+                self._record(settings if isinstance(settings, dict) else {}, args.path)
+            return result
+
+        return load
 
     def _status(self, args: NoArgs) -> dict[str, Any]:
         nodes: dict[str, dict[str, Any]] = {}
+        watch = self.watch
         for name in NODES:
-            try:
-                nodes[name] = self._ask(name, "status")
-            except (NodeUnavailable, CommandFailed) as exc:
-                nodes[name] = {"node": name, "error": str(exc)}
+            if watch is not None and watch.is_lost(name):
+                # Known dead: answer at once; the watch says when it is back.
+                nodes[name] = {"node": name, "error": f"the {name} node is lost", "alive": False}
+            else:
+                try:
+                    nodes[name] = {**self._ask(name, "status"), "alive": True}
+                    if watch is not None:
+                        watch.seen(name)
+                except (NodeUnavailable, CommandFailed) as exc:
+                    nodes[name] = {"node": name, "error": str(exc), "alive": False}
+            nodes[name]["last_seen_s"] = watch.last_seen_s(name) if watch is not None else None
         worker, camera, actuator = nodes["worker"], nodes["camera"], nodes["actuator"]
         status: dict[str, Any] = {
             "loop": worker.get("loop", "unknown"),
@@ -265,21 +402,35 @@ class ControlNode(Node):
             **self.common_status(),
             "telemetry_forwarded": self.forwarded,
             "requests": self.server.counters if self.server else {},
+            "state": self.store.status() if self.store is not None else None,
         }
         return _finite(status)
 
     def _set(self, args: SetArgs) -> dict[str, Any]:
         changes = args.changes()
         result: dict[str, Any] = {"changed": changes}
-        # The camera first: a rate it cannot do is the likelier refusal, and nothing changed yet.
-        if "frame_rate_hz" in changes:
-            result["camera"] = self._route("camera", "set", frame_rate_hz=changes["frame_rate_hz"])
-        loop = {k: v for k, v in changes.items() if k != "frame_rate_hz"}
-        if loop:
-            worker = self._route("worker", "set", **loop)
-            result["effective_iteration"] = worker["effective_iteration"]
-            result["frame_number"] = worker["frame_number"]
+        with self._recording():
+            # The camera first: a rate it cannot do is the likelier refusal, and nothing changed
+            # yet.
+            if "frame_rate_hz" in changes:
+                rate = changes["frame_rate_hz"]
+                result["camera"] = self._route("camera", "set", frame_rate_hz=rate)
+                self._record({"frame_rate_hz": rate})
+            loop = {k: v for k, v in changes.items() if k != "frame_rate_hz"}
+            if loop:
+                worker = self._route("worker", "set", **loop)
+                self._record(loop)
+                result["effective_iteration"] = worker["effective_iteration"]
+                result["frame_number"] = worker["frame_number"]
         return result
+
+    def _recording(self) -> Any:
+        """Hold the store while a change is routed and recorded (see ``RuntimeStore``)."""
+        return self.store.lock if self.store is not None else contextlib.nullcontext()
+
+    def _record(self, settings: dict[str, Any], reference: str | None = None) -> None:
+        if self.store is not None:
+            self.store.record(settings, reference)
 
     def _get(self, args: NoArgs) -> dict[str, Any]:
         config = self.cfg.model_dump(mode="json")

@@ -27,13 +27,15 @@ from typing import Any, Self
 
 import zmq
 
-from ffloop import logs
+from ffloop import auth, logs
 from ffloop.config import Config, ConfigError, NodeEndpoints
 from ffloop.daemon.actuator import ActuatorNode
 from ffloop.daemon.camera import CameraNode
 from ffloop.daemon.control import ControlNode
 from ffloop.daemon.hardware import camera_rate_hz, check_layout, open_hardware
 from ffloop.daemon.node import Node
+from ffloop.daemon.state import state_paths
+from ffloop.daemon.watchdog import WatchdogSettings
 from ffloop.daemon.worker import Worker
 from ffloop.ff.binning import FrameBinner
 from ffloop.sdnotify import Notifier
@@ -203,6 +205,8 @@ class Daemon:
             frame_binner(cfg)
         self.cfg = cfg
         self.selected = selected
+        self._server_keys = auth.server_keys(cfg.control.auth) if "control" in selected else None
+        self._authenticator: auth.Authenticator | None = None
         self.all_in_one = selected == frozenset(NODE_NAMES)
         self.endpoints = resolve_endpoints(cfg, self.all_in_one)
         self._own_ctx = ctx is None
@@ -214,6 +218,7 @@ class Daemon:
         self._failed: list[str] = []
         self._hardware_cm: Any = None
         self.hardware: Any = None
+        self.web: Any = None  # the live page (ffloop.web.WebView), with the control node
         self._closed = False
 
     @property
@@ -254,6 +259,8 @@ class Daemon:
             cfg, camera="camera" in self.selected, actuator="actuator" in self.selected
         )
         self.hardware = self._hardware_cm.__enter__()
+        if "control" in self.selected:
+            self._start_authentication()
         common: dict[str, Any] = {
             "on_failure": self._node_failed,
             "on_shutdown": self.request_stop,
@@ -263,6 +270,38 @@ class Daemon:
             node = self._make_node(name, refs, common)
             self.nodes[name] = node
             node.start()
+        if "control" in self.selected and cfg.web.enabled:
+            from ffloop.web import start_for_daemon
+
+            # The nodes' own publishers, which the control node relays to the public socket.
+            publishers = [self.endpoints[node].publish for node in ("worker", "camera", "actuator")]
+            self.web = start_for_daemon(cfg, publishers, self.ctx, self.log)
+
+    def _start_authentication(self) -> None:
+        control = self.cfg.control
+        if self._server_keys is not None:
+            assert control.auth is not None
+            # Before any CURVE socket binds: without a ZAP handler libzmq admits every client.
+            self._authenticator = auth.Authenticator(self.ctx, control.auth.allowed_clients_dir)
+            self._authenticator.start()
+            if not self._authenticator.allowed:
+                self.log.warning(
+                    "no client keys in control.auth.allowed_clients_dir: nobody can connect",
+                    allowed_clients_dir=control.auth.allowed_clients_dir,
+                )
+            self.log.info(
+                "CurveZMQ authentication on",
+                allowed_clients=self._authenticator.allowed,
+                secure_telemetry=control.auth.secure_telemetry,
+            )
+        elif not auth.is_loopback_endpoint(control.commands):
+            self.log.warning(
+                "command socket open to the network without authentication",
+                commands=control.commands,
+            )
+        secured = control.auth is not None and control.auth.secure_telemetry
+        if not secured and not auth.is_loopback_endpoint(control.telemetry):
+            self.log.warning("telemetry readable from the network", telemetry=control.telemetry)
 
     def _make_node(self, name: str, refs: Path, common: dict[str, Any]) -> Node:
         cfg, ep, hw = self.cfg, self.endpoints, self.hardware
@@ -275,6 +314,10 @@ class Daemon:
                 hwm=cfg.bus.hwm,
                 heartbeat_s=cfg.bus.heartbeat_s,
                 on_exit=cfg.control.on_exit,
+                state_file=state_paths(cfg.control.state_file, refs)[1],
+                state_interval_s=cfg.control.state_interval_s,
+                restore=cfg.control.restore_state,
+                actuator_kind=cfg.actuator.kind,
                 commands_endpoint=ep["actuator"].commands,
                 **common,
             )
@@ -315,17 +358,28 @@ class Daemon:
                 telemetry_frame_interval_s=w.telemetry_frame_interval_s,
                 telemetry_correction_interval_s=w.telemetry_correction_interval_s,
                 autostart=cfg.control.autostart,
+                stall_timeout_s=w.stall_timeout_s,
+                open_on_refusal=w.open_on_refusal,
+                watchdog=WatchdogSettings(**w.watchdog.model_dump()),
                 commands_endpoint=ep["worker"].commands,
                 reference_dir=refs,
                 **common,
             )
+        keys = self._server_keys
+        secure_telemetry = cfg.control.auth is not None and cfg.control.auth.secure_telemetry
         return ControlNode(
             self.ctx,
             cfg,
             nodes=ep,
             telemetry=cfg.control.telemetry,
             telemetry_hwm=cfg.control.telemetry_hwm,
+            telemetry_curve=keys if secure_telemetry else None,
+            commands_curve=keys,
             node_timeout_s=cfg.bus.node_timeout_s,
+            state_file=state_paths(cfg.control.state_file, refs)[0],
+            restore=cfg.control.restore_state,
+            node_check_interval_s=cfg.control.node_check_interval_s,
+            node_lost_s=cfg.control.node_lost_s,
             commands_endpoint=cfg.control.commands,
             reference_dir=refs,
             **common,
@@ -383,6 +437,11 @@ class Daemon:
             return
         self._closed = True
         self.notifier.stopping()
+        if self.web is not None:
+            try:
+                self.web.close()
+            except Exception:
+                self.log.exception("the web view did not stop cleanly")
         for name in reversed(self._order()):
             node = self.nodes.get(name)
             if node is not None:
@@ -395,6 +454,8 @@ class Daemon:
                 self._hardware_cm.__exit__(None, None, None)
             except Exception:
                 self.log.exception("closing the drivers failed")
+        if self._authenticator is not None:
+            self._authenticator.stop()
         if self._own_ctx and self._ctx is not None:
             self._ctx.destroy(linger=0)
         self.log.info("daemon stopped", failed=self._failed or None)
