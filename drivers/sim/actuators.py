@@ -46,6 +46,7 @@ from drivers.sim.bench import OpticalBench
 from drivers.sim.correctors import (
     DmCorrector,
     SlmCorrector,
+    flush_subnormals,
     grid_coordinates,
     interpolation_matrix,
 )
@@ -437,7 +438,7 @@ def _ao_loop(key: tuple[Any, ...]) -> _AoLoop:
 def _influence(n_px: int, positions_d: np.ndarray, sigma_d: float) -> np.ndarray:
     """(n_px, k) 1-D Gaussian DM influences at the F&F pixel centres (the bench's model)."""
     x = grid_coordinates(n_px)
-    return np.exp(-0.5 * ((x[:, None] - positions_d[None, :]) / sigma_d) ** 2)
+    return flush_subnormals(np.exp(-0.5 * ((x[:, None] - positions_d[None, :]) / sigma_d) ** 2))
 
 
 class SimSaxoActuator(_SimActuator):

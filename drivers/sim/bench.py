@@ -233,6 +233,11 @@ class OpticalBench:
         self._intensity = np.empty((nf, nf))
         self._sq = np.empty((nf, nf), dtype=np.float32)
         self._cached_phase: np.ndarray | None = None
+        # What the cached intensity was formed from on a static bench (corrector, its
+        # surface version, static-aberration version): equal means the same wavefront,
+        # known without comparing the 240x240 phase each frame.
+        self._intensity_key: tuple[object, ...] | None = None
+        self._static_version = 0
 
         # Source brightness from the S/N of the diffraction-limited image.
         dl = detector.bin(self._native_intensity(np.zeros((n, n))))
@@ -362,6 +367,7 @@ class OpticalBench:
             raise ValueError(f"static aberration must have shape {(self.n_px, self.n_px)}")
         self._static_nm = a.copy()
         self._static_rad = self._static_nm * self._nm_to_rad
+        self._static_version += 1
 
     def set_apodisation(self, apodisation: np.ndarray) -> None:
         """Change the apodiser (e.g. a misalignment fault). The source is unchanged, so
@@ -373,6 +379,7 @@ class OpticalBench:
         self._amplitude = self.pupil * self._apodisation
         self._amplitude32 = self._amplitude.astype(np.float32)
         self._cached_phase = None
+        self._intensity_key = None
 
     def aberration_rad(self) -> np.ndarray:
         """Current aberration (static + drifting LWE, no halo) in rad: a new array."""
@@ -429,6 +436,22 @@ class OpticalBench:
         np.copyto(self._cached_phase, phase_rad)
         return inten
 
+    def _exposure_intensity(self, include_halo: bool) -> np.ndarray:
+        """Intensity of the current state (internal buffer, see :meth:`_native_intensity`).
+
+        On a static bench (no drift, no halo in this exposure) whose corrector and static
+        aberration have not changed since the cached intensity, that intensity is reused
+        without forming and comparing the phase: the same result, most of a frame's cost.
+        """
+        static = self.drifting_lwe is None and (not include_halo or self.halo is None)
+        corrector = self.corrector
+        key = (corrector, corrector.surface_version, self._static_version) if static else None
+        if key is not None and self._cached_phase is not None and key == self._intensity_key:
+            return self._intensity
+        inten = self._native_intensity(self._exposure_phase(include_halo))
+        self._intensity_key = key
+        return inten
+
     def _exposure_phase(self, include_halo: bool) -> np.ndarray:
         phi = self._phase
         if self.drifting_lwe is None and (not include_halo or self.halo is None):
@@ -455,7 +478,7 @@ class OpticalBench:
         -------
         (fov, fov) background-subtracted frame in e-, optical axis on pixel fov // 2.
         """
-        inten = self._native_intensity(self._exposure_phase(include_halo=True))
+        inten = self._exposure_intensity(include_halo=True)
         np.multiply(inten, self.electrons_scale, out=self._expected)
         frame = self.detector.readout(self._expected, out=out)
         self.frames += 1
@@ -471,7 +494,7 @@ class OpticalBench:
 
     def noiseless_image(self) -> np.ndarray:
         """Expected frame (e-) of the current state: no noise, no saturation, no halo."""
-        inten = self._native_intensity(self._exposure_phase(include_halo=False))
+        inten = self._exposure_intensity(include_halo=False)
         return self.detector.bin(inten * self.electrons_scale)
 
     def diffraction_limited_image(self) -> np.ndarray:

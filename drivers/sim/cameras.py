@@ -8,8 +8,9 @@ Timing
 ------
 ``start(rate_hz)`` sets a frame clock: frame ``k`` of a run is read out at
 ``t0 + (k + 1) / rate_hz`` on ``time.monotonic_ns()`` (a fixed grid, so nothing drifts) and was
-exposed during the ``exposure_s`` before. :meth:`read_into` sleeps until the next readout (one
-``time.sleep``, no polling) and renders the bench then. A reader that comes back later than one
+exposed during the ``exposure_s`` before. :meth:`read_into` sleeps until the next frame's
+exposure has started (what it shows is fixed then), renders the bench, and returns at the
+frame's readout (``time.sleep``, no polling). A reader that comes back later than one
 frame period finds the latest frame, as on a camera with a one-frame buffer; the frames it
 missed are counted in :attr:`dropped_frames` and leave a gap in ``frame_number``.
 
@@ -316,28 +317,36 @@ class _SimCamera(Camera):
         if deadline > limit:
             _sleep_until(limit)
             raise FrameTimeout(f"{type(self).__name__}: no frame within {timeout_s} s")
-        _sleep_until(deadline)
-        if self._stall_from_ns is not None and not self._stall_done:
-            self.stalled_frames += self._stall_resume - self._stall_first
-            self._stall_done = True
+        # What the frame shows is fixed once its exposure has started (the command settled by
+        # then): render it from that moment and hand it over at its readout, so the rendering
+        # time is not added to the frame's latency, as on a camera that reads out as it goes.
+        exposure_start_ns = deadline - round(self._exposure_s * _NS)
+        _sleep_until(exposure_start_ns)
         skipped = index - self._next_index
         self._next_index = index + 1
         frame_number = self._run_base + index
         self._next_frame_number = frame_number + 1
         self._reads += 1
+        failed = self._error_every is not None and self._reads % self._error_every == 0
         sim = self._sim
         with sim.lock:
             if skipped:
                 sim.bench.advance(skipped * self._period_ns / _NS)
-            if self._error_every is not None and self._reads % self._error_every == 0:
+            if failed:
                 sim.bench.advance(self._period_ns / _NS)
-                self.errors_raised += 1
-                raise CameraError(
-                    f"{type(self).__name__}: simulated driver error on frame {frame_number} "
-                    f"(error_every_n_frames={self._error_every})"
-                )
-            command_id = sim.settle(deadline - round(self._exposure_s * _NS))
-            saturated = self._render(out)
+            else:
+                command_id = sim.settle(exposure_start_ns)
+                saturated = self._render(out)
+        _sleep_until(deadline)
+        if self._stall_from_ns is not None and not self._stall_done:
+            self.stalled_frames += self._stall_resume - self._stall_first
+            self._stall_done = True
+        if failed:
+            self.errors_raised += 1
+            raise CameraError(
+                f"{type(self).__name__}: simulated driver error on frame {frame_number} "
+                f"(error_every_n_frames={self._error_every})"
+            )
         for y, x in self._nan_pixels:
             out[y, x] = np.nan
         if self._saturated_pixels:

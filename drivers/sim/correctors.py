@@ -104,6 +104,8 @@ class SlmCorrector:
         self.grey = np.zeros((n_px, n_px), dtype=self.grey_dtype)
         self._surface = np.zeros((n_px, n_px))
         self._unwrapped = np.zeros((n_px, n_px))
+        # bumped on every change of the surface: the bench's unchanged-wavefront check
+        self.surface_version = 0
         self.reset()
 
     @property
@@ -135,6 +137,7 @@ class SlmCorrector:
         np.mod(q, self.levels, out=q)
         self.grey[...] = q
         q *= self.grey_step_rad
+        self.surface_version += 1
 
     def apply(self, cmd_rad: np.ndarray) -> np.ndarray:
         """Put an F&F command on the SLM; return what was applied, at F&F resolution.
@@ -169,6 +172,7 @@ class SlmCorrector:
         self.grey[...] = g
         np.multiply(self.grey, self.grey_step_rad, out=self._surface)
         self._unwrapped[...] = self._surface
+        self.surface_version += 1
 
     def reset(self) -> None:
         """Zero command: only the flat map (quantised) on the SLM."""
@@ -187,7 +191,17 @@ def dm_geometry(n_actuators: int, coupling: float) -> tuple[np.ndarray, float]:
 def _gaussian_influence(n_px: int, positions_d: np.ndarray, sigma_d: float) -> np.ndarray:
     """(n_px, n_actuators) 1-D Gaussian influences at the pupil-grid pixel centres."""
     x = grid_coordinates(n_px)
-    return np.exp(-0.5 * ((x[:, None] - positions_d[None, :]) / sigma_d) ** 2)
+    return flush_subnormals(np.exp(-0.5 * ((x[:, None] - positions_d[None, :]) / sigma_d) ** 2))
+
+
+def flush_subnormals(a: np.ndarray) -> np.ndarray:
+    """Set the subnormal entries of ``a`` to zero, in place; return ``a``.
+
+    The far tails of the Gaussian influences are subnormal: they change no sum they enter,
+    yet make every product with them several times slower (a DM surface 0.74 -> 0.12 ms).
+    """
+    a[np.abs(a) < np.finfo(a.dtype).tiny] = 0.0
+    return a
 
 
 def spd_inverse(normal: np.ndarray) -> np.ndarray:
@@ -328,6 +342,7 @@ class DmCorrector:
         self.requested_actuators_rad = np.zeros((k, k))  # fitted, before gains and clipping
         self.actuators_rad = np.zeros((k, k))  # what the DM really does
         self._surface = np.zeros((n_px, n_px))
+        self.surface_version = 0  # bumped on every change of the surface (see SlmCorrector)
         self._tmp_nk = np.empty((n_px, k))
         self._tmp_mk = np.empty((ff_px, k))
         self.n_clipped = 0
@@ -370,6 +385,7 @@ class DmCorrector:
             np.clip(self.actuators_rad, -self.stroke_rad, self.stroke_rad, out=self.actuators_rad)
         np.matmul(self._g_bench, self.actuators_rad, out=self._tmp_nk)
         np.matmul(self._tmp_nk, self._g_bench_t, out=self._surface)
+        self.surface_version += 1
         np.matmul(self._g_ff, self.actuators_rad, out=self._tmp_mk)
         return self._tmp_mk @ self._g_ff_t
 

@@ -137,6 +137,9 @@ class SimulatedBench:
         self.bench = bench
         # Re-entrant: a commit may run inside a render (both take it).
         self.lock = threading.RLock()
+        # The schedule alone has its own lock: an actuator scheduling a command does not
+        # wait for a frame being rendered (which holds ``lock`` for a few hundred us).
+        self._pending_lock = threading.Lock()
         self._pending: collections.deque[_Pending] = collections.deque()
         self._command_id = -1
         # Source flux is set by bench.snr at this exposure; other exposures scale it.
@@ -214,7 +217,7 @@ class SimulatedBench:
         A command that settles no later than commands still pending supersedes them: the device
         goes straight to the newest shape, so those are dropped.
         """
-        with self.lock:
+        with self._pending_lock:
             while self._pending and self._pending[-1].effective_ns >= effective_ns:
                 self._pending.pop()
             self._pending.append(_Pending(command_id, effective_ns, commit))
@@ -223,11 +226,13 @@ class SimulatedBench:
         """Commit every command settled by ``at_ns`` (default now); return the id in effect."""
         when = time.monotonic_ns() if at_ns is None else at_ns
         with self.lock:
-            while self._pending and self._pending[0].effective_ns <= when:
-                item = self._pending.popleft()
+            while True:
+                with self._pending_lock:
+                    if not self._pending or self._pending[0].effective_ns > when:
+                        return self._command_id
+                    item = self._pending.popleft()
                 item.commit()
                 self._command_id = item.command_id
-            return self._command_id
 
     # ------------------------------------------------------------------ truth
     def true_strehl(self) -> float:

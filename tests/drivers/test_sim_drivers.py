@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -758,3 +759,29 @@ def test_start_warms_the_bench_so_the_first_read_loses_no_frame(make, monkeypatc
         meta = camera.read_into(out, 1.0)
         assert meta.frame_number == camera.read_into(out, 1.0).frame_number - 1
     assert camera.dropped_frames == 0
+
+
+@pytest.mark.parametrize(("settle_s", "shown"), [(0.02, [5, 5]), (0.1, [-1, 5])])
+def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
+    settle_s: float, shown: list[int]
+) -> None:
+    # 10 Hz with 10 ms exposures: the next frame's exposure starts 90 ms after a readout. A
+    # command applied 20 ms after that readout (while the camera waits for the frame) and
+    # settling 20 ms later is in the next frame; one settling 100 ms later only in the one
+    # after. No frame comes before its readout time.
+    sim = coolsnap_bench()
+    camera = SimCoolsnapCamera(bench=sim, exposure_s=0.01)
+    actuator = SimSlmActuator(panel_shape=PANEL, bench=sim, grey_2pi=256, settle_time_s=settle_s)
+    out = np.empty(camera.shape)
+    with camera, actuator:
+        camera.start(10.0)
+        camera.read_into(out, 1.0)
+        timer = threading.Timer(0.02, actuator.apply, (0.5 * smooth_pattern(N, 3), 5))
+        timer.start()
+        ids = []
+        for _ in range(2):
+            meta = camera.read_into(out, 1.0)
+            assert time.monotonic_ns() >= meta.timestamp_ns
+            ids.append(meta.command_id)
+        timer.join()
+    assert ids == shown

@@ -206,3 +206,30 @@ def test_images_follow_every_change_of_the_wavefront(mithic_bench):
     np.testing.assert_allclose(bench.noiseless_image(), 0.25 * flat)
     with pytest.raises(ValueError, match="read-only"):
         bench.static_nm[0, 0] = 1.0
+
+
+def test_unchanged_wavefront_fast_path_gives_the_frames_of_the_full_path():
+    # The bench reuses the last image while corrector and static aberration keep their
+    # versions; the reference bench forms and compares the phase for every frame.
+    spec = BenchSpec.dtts(lwe_pv_nm=300.0, snr=50.0, seed=7)
+    fast, full = OpticalBench.from_spec(spec), OpticalBench.from_spec(spec)
+    full._exposure_intensity = lambda include_halo: full._native_intensity(
+        full._exposure_phase(include_halo)
+    )
+    k = fast.corrector.n_actuators
+    rng = np.random.default_rng(1)
+    changes = [
+        lambda b, v: b.corrector.set_actuators(v),
+        lambda b, v: None,  # unchanged: reused
+        lambda b, v: b.apply(np.resize(v, (b.corrector.ff_px,) * 2)),
+        lambda b, v: b.reset_corrector(),
+        lambda b, v: b.set_static_nm(b.static_nm + 10.0 * zernike(5, b.n_px)),
+        lambda b, v: b.set_apodisation(np.full((b.n_px, b.n_px), 0.7)),
+    ]
+    for change in changes:
+        v = 0.2 * rng.standard_normal((k, k))
+        for bench in (fast, full):
+            change(bench, v)
+        for _ in range(2):
+            np.testing.assert_array_equal(fast.expose(), full.expose())
+        np.testing.assert_array_equal(fast.noiseless_image(), full.noiseless_image())

@@ -155,3 +155,20 @@ def test_dm_gain_errors_and_stroke_limit():
     clipped = DmCorrector(n, m, n_actuators=k, stroke_rad=0.5)
     clipped.apply(cmd)
     assert clipped.n_clipped > 0 and np.abs(clipped.actuators_rad).max() == pytest.approx(0.5)
+
+
+def test_dm_surfaces_without_subnormal_influence_tails_are_those_with_them():
+    # The influences' subnormal tails are flushed to zero (speed); the surfaces they give
+    # on the bench grid and at F&F resolution are the same, to the bit.
+    dm = DmCorrector(240, 40)
+    x_bench, x_ff = grid_coordinates(240), grid_coordinates(40)
+    pos, sigma = dm.actuator_positions_d, dm.sigma_d
+    full_bench = np.exp(-0.5 * ((x_bench[:, None] - pos[None, :]) / sigma) ** 2)
+    full_ff = np.exp(-0.5 * ((x_ff[:, None] - pos[None, :]) / sigma) ** 2)
+    tiny = np.finfo(float).tiny
+    assert np.any((full_bench != 0) & (np.abs(full_bench) < tiny))  # there are tails to flush
+    assert not np.any((dm._g_bench != 0) & (np.abs(dm._g_bench) < tiny))
+    v = 0.2 * np.random.default_rng(3).standard_normal((dm.n_actuators,) * 2)
+    ff = dm.set_actuators(v)
+    np.testing.assert_array_equal(dm.surface_rad, full_bench @ v @ full_bench.T)
+    np.testing.assert_array_equal(ff, full_ff @ v @ full_ff.T)
