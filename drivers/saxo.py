@@ -231,10 +231,8 @@ class ShackHartmannModel:
             raise ValueError(f"slopes must have shape (2, {self.n_valid}), got {slopes.shape}")
         ops = self._recon()
         gradient = slopes.ravel() / self.px_per_rad_per_pixel
-        coefficients = ops.modes.T @ (ops.reduced_t @ gradient)
-        coefficients *= ops.inverse_eigenvalues
         phase = np.zeros(self.n_pupil * self.n_pupil)
-        phase[ops.used] = ops.modes @ coefficients
+        phase[ops.used] = ops.pseudo_inverse @ (ops.reduced_t @ gradient)
         return phase.reshape(self.n_pupil, self.n_pupil)
 
     def project(self, phase_rad: np.ndarray) -> np.ndarray:
@@ -277,6 +275,9 @@ class _Reconstructor:
     reduced_t: sp.csr_matrix  # transpose of the gradient restricted to the used pixels
     modes: np.ndarray  # (n_used, k) eigenvectors of G^T G that are kept
     inverse_eigenvalues: np.ndarray  # (k,)
+    # modes diag(inverse_eigenvalues) modes^T: one product per command instead of two. Not
+    # float32: the small kept eigenvalues amplify its rounding to 1e-3 of the slopes.
+    pseudo_inverse: np.ndarray  # (n_used, n_used)
 
 
 @functools.lru_cache(maxsize=8)
@@ -289,9 +290,10 @@ def _reconstructor_for(key: _GeometryKey, rcond: float) -> _Reconstructor:
     keep = eigenvalues > rcond * eigenvalues.mean()
     modes = np.ascontiguousarray(eigenvectors[:, keep])
     inverse = 1.0 / eigenvalues[keep]
-    for array in (used, modes, inverse):
+    pseudo_inverse = (modes * inverse) @ modes.T
+    for array in (used, modes, inverse, pseudo_inverse):
         array.setflags(write=False)
-    return _Reconstructor(used, reduced.T.tocsr(), modes, inverse)
+    return _Reconstructor(used, reduced.T.tocsr(), modes, inverse, pseudo_inverse)
 
 
 def _gradient_matrix(

@@ -148,6 +148,17 @@ def test_projection_is_idempotent(model: ShackHartmannModel) -> None:
     assert model.n_modes < np.count_nonzero(model.gradient_matrix.getnnz(axis=0))
 
 
+def test_reconstruct_is_the_truncated_modal_least_squares(model: ShackHartmannModel) -> None:
+    # The one-product pseudo-inverse equals the eigenmode form it was folded from.
+    slopes = model.slopes(np.random.default_rng(9).normal(size=(N, N)))
+    ops = model._recon()
+    coefficients = ops.modes.T @ (ops.reduced_t @ (slopes.ravel() / model.px_per_rad_per_pixel))
+    expected = np.zeros(N * N)
+    expected[ops.used] = ops.modes @ (coefficients * ops.inverse_eigenvalues)
+    tolerance = 1e-6 * np.abs(expected).max()  # float64 rounding, amplified by small eigenvalues
+    np.testing.assert_allclose(model.reconstruct(slopes).ravel(), expected, rtol=0, atol=tolerance)
+
+
 def test_reconstruct_checks_the_shape(model: ShackHartmannModel) -> None:
     with pytest.raises(ValueError):
         model.reconstruct(np.zeros((2, model.n_valid + 1)))
