@@ -279,7 +279,7 @@ def wait_ready(daemon: Daemon, client: Client, timeout_s: float = 60.0) -> dict[
             if not st.get("waiting_for") and (st.get("frames_received") or 0) > 0:
                 return st
         except ClientError:
-            pass
+            pass  # the daemon is still starting: ask again
         if time.monotonic() > deadline:
             raise TimeoutError(f"daemon not ready within {timeout_s} s")
         time.sleep(0.05)

@@ -329,9 +329,9 @@ class TestHandshakeRefusals:
             raw.settimeout(2)
             try:
                 while raw.recv(4096):  # ZeroMQ closes the connection
-                    pass
+                    pass  # read and discard until it does
             except (ConnectionResetError, TimeoutError):
-                pass
+                pass  # reset or silent: either way the server kept serving (checked below)
         deadline = threading.Event()
         for _ in range(100):
             if server.counters["handshake_failures"]:

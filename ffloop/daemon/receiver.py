@@ -146,7 +146,7 @@ class FrameReceiver:
                     except _Rejected as exc:
                         self.rejected.count(exc.reason, str(exc))
                     except (_WrongTopic, RingFull):
-                        pass
+                        pass  # another camera's frame, or the ring's refusal (counted by the ring)
         except RingClosed:
             pass  # the worker closed the ring: the receiver's job is over
         except BaseException as exc:  # noqa: BLE001 - reported to the process, then it exits

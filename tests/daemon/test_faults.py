@@ -190,7 +190,7 @@ class Bench:
         try:
             self.seen.append(self.events.recv(timeout_s=0.1).header)
         except ClientTimeout:
-            pass
+            pass  # no event this time: the caller polls again
 
     def event(self, name: str, timeout_s: float = 5.0, **where) -> dict:
         def find():
