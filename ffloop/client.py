@@ -133,6 +133,7 @@ class Client:
         self._ctx = ctx if curve is None else curve.context(ctx)
         self._sock: zmq.Socket | None = None
         self._next_id = 1
+        self.last_socket_error: str | None = None  # of a failed attempt, for diagnostics
 
     # -- commands ---------------------------------------------------------------------------
 
@@ -208,6 +209,12 @@ class Client:
                 raw = sock.recv()
             except zmq.Again:
                 self._drop_socket()
+                continue
+            except zmq.ZMQError as exc:
+                # A REQ socket whose peer went away mid-request can refuse the receive (EFSM)
+                # rather than time out: that attempt failed, and a fresh socket is the cure.
+                self._drop_socket()
+                self.last_socket_error = f"{exc} (errno {exc.errno})"
                 continue
             return self._result(raw, request_id)
         attempts = self.retries + 1

@@ -365,3 +365,30 @@ class TestHandshakeRefusals:
         ):
             c.status()
         assert "key" not in str(plain.value)  # node-to-node clients: no misleading hint
+
+
+class _StuckReq:
+    """A REQ socket left refusing its receive (EFSM), as one whose peer vanished can be."""
+
+    def __init__(self):
+        self.closed = False
+
+    def send(self, payload):
+        pass  # accepted, as libzmq does
+
+    def recv(self):
+        raise zmq.ZMQError(zmq.EFSM)
+
+    def close(self, linger=None):
+        self.closed = True
+
+
+def test_a_socket_in_a_bad_state_costs_one_attempt_not_the_caller(ctx, server):
+    with Client(server.endpoint, timeout_s=2.0, retries=1, ctx=ctx) as c:
+        stuck = c._sock = _StuckReq()
+        assert c.status() == {"cmd": "status"}  # the retry went out on a fresh socket
+        assert stuck.closed and "errno" in c.last_socket_error
+    with Client(server.endpoint, timeout_s=2.0, ctx=ctx) as c:
+        c._sock = _StuckReq()
+        with pytest.raises(ClientTimeout):
+            c.status()

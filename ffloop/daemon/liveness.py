@@ -20,6 +20,7 @@ from typing import Any, Literal
 
 import zmq
 
+from ffloop import logs
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 
 __all__ = ["NodeWatch", "Transition"]
@@ -77,6 +78,7 @@ class NodeWatch:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started_ns = time.monotonic_ns()
+        self._log = logs.get_logger(node="control", component="node-watch")
 
     def start(self) -> None:
         self._started_ns = time.monotonic_ns()
@@ -100,7 +102,11 @@ class NodeWatch:
                     client = clients.get(name)
                     if client is None:
                         client = clients[name] = Client(endpoint, self._timeout_s, ctx=self._ctx)
-                    self._check(name, client)
+                    try:
+                        self._check(name, client)
+                    except Exception as exc:  # noqa: BLE001 - the watch must outlive any check
+                        self._log.error("node check failed", target=name, error=repr(exc))
+                        clients.pop(name).close()
                 if self._stop.wait(self._interval_s):
                     return
         finally:
