@@ -39,14 +39,14 @@ from typing import Any
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
-import msgpack  # noqa: E402
-import zmq  # noqa: E402
+import msgpack
+import zmq
 
-from ffloop import Client, logs  # noqa: E402
-from ffloop.client import ClientTimeout, CommandError, TelemetrySubscriber  # noqa: E402
-from ffloop.config import load_config  # noqa: E402
-from ffloop.daemon import Daemon  # noqa: E402
-from ffloop.sdnotify import Notifier  # noqa: E402
+from ffloop import Client, logs
+from ffloop.client import ClientTimeout, CommandError, TelemetrySubscriber
+from ffloop.config import load_config
+from ffloop.daemon import Daemon
+from ffloop.sdnotify import Notifier
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "sphere-dtts-sim.toml"
@@ -232,7 +232,6 @@ class Soak:
     # -- run --------------------------------------------------------------------------------
 
     def run(self) -> dict[str, Any]:
-        args = self.args
         t_start = time.monotonic()
         self.daemon.start()
         try:

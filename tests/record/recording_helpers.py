@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from ffloop import bus
-from ffloop.config import Config, load_config
+from ffloop.config import Config
 from ffloop.record.recorder import ConfigSnapshot, RecordingWriter
 from ffloop.record.recording import Recording
 from ffloop.simulate import ClosedLoop
