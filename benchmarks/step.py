@@ -35,7 +35,7 @@ def machine() -> dict:
         with open("/proc/cpuinfo") as f:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
     except (OSError, StopIteration):
-        pass
+        pass  # not Linux, or no model line: platform's name will do
     import numba
     import pyfftw
     import scipy
