@@ -50,12 +50,13 @@ class DaemonProcesses:
         self._args = [a for item in settings for a in ("--set", item)]
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
-    def start(self, name: str) -> None:
+    def start(self, name: str, env: dict[str, str] | None = None) -> None:
+        """Start process ``name`` (again), with ``env`` added to its environment."""
         command = [sys.executable, "-m", "ffloop.cli", "run", str(CONFIG), *self._args]
         command += [a for node in self.layout[name] for a in ("--node", node)]
         with (self.base / f"{name}.log").open("ab") as log:
             self.procs[name] = subprocess.Popen(
-                command, stdout=log, stderr=subprocess.STDOUT, env=_env()
+                command, stdout=log, stderr=subprocess.STDOUT, env={**_env(), **(env or {})}
             )
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> int:

@@ -9,77 +9,43 @@ with SIGTERM.
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import signal
 import socket
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import pytest
 from daemon_helpers import wait_until
+from daemon_processes import DaemonProcesses
 
 from ffloop import Client, bus
 from ffloop.client import ClientTimeout, TelemetrySubscriber
 
-CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mithic-sim.toml"
 RATE_HZ = 100.0
 LAYOUT = {"hardware": ["camera", "actuator"], "worker": ["worker"], "control": ["control"]}
 
 
-class Processes:
-    def __init__(self) -> None:
-        # ipc:// paths must stay short (108 bytes): not under pytest's deep tmp_path.
-        self.base = Path(tempfile.mkdtemp(prefix="ffl-", dir="/tmp"))
-        b = self.base
-        self.commands, self.telemetry = f"ipc://{b}/cmd", f"ipc://{b}/tlm"
-        overrides = [
-            f"camera.frame_rate_hz={RATE_HZ}",
-            f"control.commands={self.commands}",
-            f"control.telemetry={self.telemetry}",
-            f"control.reference_dir={b}/refs",
-            "control.bench_interval_s=0",  # the true Strehl of every command on telemetry
-            "control.summary_interval_s=1",
-        ]
-        for node in ("camera", "worker", "actuator"):
-            overrides += [
-                f"bus.{node}.publish=ipc://{b}/{node}.pub",
-                f"bus.{node}.commands=ipc://{b}/{node}.cmd",
-            ]
-        self.args = [a for item in overrides for a in ("--set", item)]
-        self.notify: dict[str, socket.socket] = {}
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-        for name, nodes in LAYOUT.items():
-            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-            sock.bind(str(b / f"notify-{name}"))
-            self.notify[name] = sock
-            env = {
-                **os.environ,
-                "NOTIFY_SOCKET": str(b / f"notify-{name}"),
-                "WATCHDOG_USEC": "1000000",
-                "PYTHONUNBUFFERED": "1",
-            }
-            command = [
-                sys.executable,
-                "-m",
-                "ffloop.cli",
-                "run",
-                str(CONFIG),
-                *self.args,
-                *[a for node in nodes for a in ("--node", node)],
-            ]
-            log = (b / f"{name}.log").open("wb")
-            self.procs[name] = subprocess.Popen(
-                command, stdout=log, stderr=subprocess.STDOUT, env=env
-            )
-            log.close()
-        self.messages: dict[str, list[str]] = {name: [] for name in LAYOUT}
+class Processes(DaemonProcesses):
+    """The three processes, each with a fake systemd ``NOTIFY_SOCKET``."""
 
-    def log(self, name: str) -> str:
-        return (self.base / f"{name}.log").read_text(errors="replace")
+    def __init__(self) -> None:
+        super().__init__(
+            LAYOUT,
+            (
+                f"camera.frame_rate_hz={RATE_HZ}",
+                "actuator.settle_time_s=0.1",  # the configuration's LCOS response
+                "control.bench_interval_s=0",  # the true Strehl of every command on telemetry
+            ),
+        )
+        self.notify: dict[str, socket.socket] = {}
+        for name in LAYOUT:
+            path = str(self.base / f"notify-{name}")
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            sock.bind(path)
+            self.notify[name] = sock
+            self.start(name, {"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"})
+        self.messages: dict[str, list[str]] = {name: [] for name in LAYOUT}
 
     def notifications(self, name: str) -> list[str]:
         sock = self.notify[name]
@@ -91,24 +57,12 @@ class Processes:
                 return self.messages[name]
 
     def ready(self) -> bool:
-        for name, proc in self.procs.items():
-            if proc.poll() is not None:
-                raise AssertionError(f"{name} exited with {proc.returncode}:\n{self.log(name)}")
-        try:
-            with Client(self.commands, timeout_s=0.5) as client:
-                status = client.status()
-        except ClientTimeout:
-            return False
-        return all("error" not in node for node in status["nodes"].values())
+        return self.answering()
 
     def close(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        super().close()
         for sock in self.notify.values():
             sock.close()
-        shutil.rmtree(self.base, ignore_errors=True)
 
 
 @pytest.fixture(scope="module")
