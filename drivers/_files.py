@@ -12,7 +12,6 @@ from __future__ import annotations
 import io
 import os
 import struct
-import threading
 import zlib
 from collections.abc import Mapping
 from pathlib import Path
@@ -20,30 +19,12 @@ from pathlib import Path
 import numpy as np
 from astropy.io import fits
 
-__all__ = ["FILE_FORMATS", "atomic_write", "encode_png", "load_array", "read_png", "write_array"]
+from ffloop.atomicfile import write_atomic
+
+__all__ = ["FILE_FORMATS", "encode_png", "load_array", "read_png", "write_array"]
 
 FILE_FORMATS = ("png", "npy", "fits")
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-
-
-def atomic_write(path: str | os.PathLike[str], data: bytes, *, durable: bool = False) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the whole new one.
-
-    ``durable`` also flushes the data to disk before the rename (survives a power cut, costs
-    a disk sync per file).
-    """
-    target = Path(path)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    try:
-        with open(tmp, "wb") as handle:
-            handle.write(data)
-            if durable:
-                handle.flush()
-                os.fsync(handle.fileno())
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _chunk(kind: bytes, payload: bytes) -> bytes:
@@ -133,7 +114,7 @@ def write_array(
         data = buffer.getvalue()
     else:
         raise ValueError(f"file_format must be one of {FILE_FORMATS}, got {file_format!r}")
-    atomic_write(path, data, durable=durable)
+    write_atomic(path, data, durable=durable)
 
 
 def load_array(path: str | os.PathLike[str]) -> np.ndarray:

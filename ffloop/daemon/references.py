@@ -13,22 +13,21 @@ returns them. Two formats, chosen by the file name:
     ``EPSILON``, ``FILTER``, ``BASIS``, ``NSTACK``, ``CMDID``, ``NPUPIL``, ``FOVPX``,
     ``SAMPLING``, ``DATE`` (UTC), ``ORIGIN = 'ffloop'``.
 
-Files are written atomically: a temporary file in the same directory, fsync, then rename.
+Files are written atomically (``ffloop.atomicfile``).
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 from pydantic import ValidationError
 
+from ffloop.atomicfile import write_atomic
 from ffloop.commands import SetArgs
 
 __all__ = ["SETTING_KEYS", "ReferenceError", "ReferenceState", "load_reference", "save_reference"]
@@ -112,26 +111,13 @@ def save_reference(path: Path, state: ReferenceState) -> Path:
     suffix = _suffix(path)
     meta = _meta(state)
     command = np.ascontiguousarray(state.command_rad, dtype=np.float64)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            if suffix == ".npz":
-                np.savez(fh, command_rad=command, meta=np.array(json.dumps(meta)))
-            else:
-                _fits_hdu(command, meta).writeto(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    def write(fh: BinaryIO) -> None:
+        if suffix == ".npz":
+            np.savez(fh, command_rad=command, meta=np.array(json.dumps(meta)))
+        else:
+            _fits_hdu(command, meta).writeto(fh)
+
+    write_atomic(path, write)
     return path
 
 

@@ -25,7 +25,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import threading
 import time
 import zipfile
@@ -37,6 +36,7 @@ from typing import Any, Generic, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from ffloop.atomicfile import write_atomic
 from ffloop.commands import SetArgs
 
 __all__ = [
@@ -88,27 +88,6 @@ def state_paths(state_file: str | None, reference_dir: Path) -> tuple[Path, Path
     )
     stem = base.name.removesuffix(".json").removesuffix(".npz")
     return base.with_name(f"{stem}.json"), base.with_name(f"{stem}.npz")
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Replace ``path`` with ``data``: temporary file, fsync, rename, fsync the directory."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # the rename itself survives a power cut
-    finally:
-        os.close(dir_fd)
 
 
 def set_aside(path: Path) -> Path | None:
