@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-from daemon_helpers import ClippingActuator, Subscriber, wait_until
+from daemon_helpers import ClippingActuator, Subscriber
+from polling import wait_until
 
 from drivers.actuator import Actuator
 from ffloop import bus

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 import pytest
-from daemon_helpers import wait_until
+from polling import wait_until
 from test_worker import Loop
 
 from ffloop import bus

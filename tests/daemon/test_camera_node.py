@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 import zmq
-from daemon_helpers import PacedCamera, wait_until
+from daemon_helpers import PacedCamera
+from polling import wait_until
 
 from ffloop import bus
 from ffloop.commands import CommandFailed, NoArgs, SetArgs

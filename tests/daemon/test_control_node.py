@@ -8,7 +8,8 @@ import time
 
 import pytest
 import zmq
-from daemon_helpers import Subscriber, wait_until
+from daemon_helpers import Subscriber
+from polling import wait_until
 
 from ffloop import bus
 from ffloop.client import Client, CommandError

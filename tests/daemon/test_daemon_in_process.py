@@ -6,7 +6,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from daemon_helpers import wait_until
+from polling import wait_until
 
 from ffloop import Client
 from ffloop.client import CommandError, TelemetrySubscriber

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from daemon_helpers import wait_until
+from polling import wait_until
 from test_worker import Loop
 
 from ffloop import Client, bus

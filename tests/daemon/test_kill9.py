@@ -7,8 +7,8 @@ import signal
 
 import numpy as np
 import pytest
-from daemon_helpers import wait_until
 from daemon_processes import CONFIG, DaemonProcesses
+from polling import wait_until
 
 from ffloop import Client
 from ffloop.config import load_config

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import zmq
-from daemon_helpers import wait_until
+from polling import wait_until
 
 from ffloop.commands import COMMANDS, CommandServer, Dispatcher
 from ffloop.daemon.liveness import NodeWatch

@@ -6,8 +6,8 @@ from __future__ import annotations
 import signal
 
 import pytest
-from daemon_helpers import wait_until
 from daemon_processes import DaemonProcesses
+from polling import wait_until
 
 from ffloop import Client, bus
 from ffloop.client import ClientTimeout, TelemetrySubscriber

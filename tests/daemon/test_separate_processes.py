@@ -16,8 +16,8 @@ import sys
 import time
 
 import pytest
-from daemon_helpers import wait_until
 from daemon_processes import DaemonProcesses
+from polling import wait_until
 
 from ffloop import Client, bus
 from ffloop.client import ClientTimeout, TelemetrySubscriber

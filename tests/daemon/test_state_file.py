@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import structlog
-from daemon_helpers import wait_until
+from polling import wait_until
 
 from ffloop.config import load_config
 from ffloop.daemon import state

@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from daemon_helpers import SpyEngine, wait_until
+from daemon_helpers import SpyEngine
+from polling import wait_until
 from test_worker import Loop
 
 from ffloop import Client, bus

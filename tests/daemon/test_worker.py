@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-from daemon_helpers import SpyEngine, Subscriber, wait_until
+from daemon_helpers import SpyEngine, Subscriber
+from polling import wait_until
 
 from ffloop import bus
 from ffloop.commands import CommandFailed, NoArgs, ReferenceArgs, SetArgs

@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
-from daemon_helpers import wait_until
+from polling import wait_until
 
 from ffloop import Client
 from ffloop.config import load_config

@@ -10,7 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-from web_helpers import get_json, request, wait_until
+from polling import wait_until
+from web_helpers import get_json, request
 
 from ffloop import Client
 from ffloop.config import load_config

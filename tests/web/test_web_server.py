@@ -12,13 +12,13 @@ import threading
 import numpy as np
 import pytest
 import zmq
+from polling import wait_until
 from web_helpers import (
     Publisher,
     frame_header,
     get_json,
     metrics_header,
     request,
-    wait_until,
 )
 
 from ffloop import bus
