@@ -36,6 +36,7 @@ __all__ = [
     "KIND_EVENT",
     "KIND_FRAME",
     "KIND_METRICS",
+    "LOOP_STATE_AFTER_EVENT",
     "MAX_ARRAYS",
     "MAX_HEADER_BYTES",
     "MAX_NDIM",
@@ -88,6 +89,16 @@ KIND_APPLIED = "applied"
 KIND_METRICS = "metrics"
 KIND_EVENT = "event"
 KIND_BENCH = "bench"
+
+# The loop state each telemetry.event leaves behind (the worker sends these for faults too:
+# a divergence or an actuator error is a `stopped`, a camera stall a `paused`).
+LOOP_STATE_AFTER_EVENT = {
+    "started": "closed",
+    "resumed": "closed",
+    "stopped": "open",
+    "paused": "paused",
+    "shutdown": "shut down",
+}
 
 MAX_ARRAYS = 8
 MAX_NDIM = 8

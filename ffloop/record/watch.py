@@ -26,14 +26,6 @@ from ffloop.record.segment import SequenceTracker, sequence_field, tracker_key
 __all__ = ["SPARK_CHARS", "WatchState", "render", "sparkline", "watch"]
 
 SPARK_CHARS = "▁▂▃▄▅▆▇█"
-# Loop state implied by each event (docs/protocol.md, telemetry.event).
-_EVENT_STATES = {
-    "started": "closed",
-    "resumed": "closed",
-    "stopped": "open",
-    "paused": "paused",
-    "shutdown": "shut down",
-}
 _STATE_STYLES = {
     "closed": "bold green",
     "open": "yellow",
@@ -131,7 +123,7 @@ class WatchState:
                     {k: v for k, v in header.items() if k not in ("v", "kind", "arrays", "event")},
                 )
             )
-            self.loop = _EVENT_STATES.get(event, self.loop)
+            self.loop = bus.LOOP_STATE_AFTER_EVENT.get(event, self.loop)
         elif kind == _KIND_BENCH:
             self.true_strehl = float(header["true_strehl"])
         elif kind == bus.KIND_FRAME and message.arrays:

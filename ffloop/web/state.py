@@ -30,14 +30,6 @@ IMAGE_TOPICS = {
 }
 # Larger images are block-averaged down for the page: a 512 px F&F frame would be 1 MB a fetch.
 MAX_IMAGE_PX = 256
-# Loop state implied by each event (docs/protocol.md, telemetry.event).
-_EVENT_STATES = {
-    "started": "closed",
-    "resumed": "closed",
-    "stopped": "open",
-    "paused": "paused",
-    "shutdown": "shut down",
-}
 _ENVELOPE = frozenset({"v", "kind", "arrays"})
 _EVENT_SKIP = _ENVELOPE | {"event", "node", "seq", "timestamp_ns"}
 _N_EVENTS = 20
@@ -270,7 +262,7 @@ class LiveState:
         if event == "state" and isinstance(h.get("loop"), str):
             self.loop = h["loop"][:_MAX_TEXT]  # the worker's heartbeat says it outright
         else:
-            self.loop = _EVENT_STATES.get(event, self.loop)
+            self.loop = bus.LOOP_STATE_AFTER_EVENT.get(event, self.loop)
         if type(h.get("iteration")) is int and self.iteration is None:
             self.iteration = h["iteration"]
         if event == "state":
