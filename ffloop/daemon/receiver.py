@@ -172,8 +172,7 @@ class FrameReceiver:
                     raise bus.MalformedMessage(
                         "mismatch", f"expected one array, got {len(message.arrays)}"
                     )
-                now = time.monotonic_ns()
-                self.last_frame_ns = now
+                self.last_frame_ns = time.monotonic_ns()  # used or not: the camera is alive
                 number: int = header["frame_number"]
                 self._sequence(number)
                 frame = message.arrays[0]
