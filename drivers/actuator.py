@@ -14,6 +14,15 @@ device does not reproduce the phase exactly. A simulated actuator can keep the d
 and implement ``_apply_hw`` as ``self._bench.set_corrector(device_command, command_id)``, so that
 the simulated camera can stamp its frames with the command id.
 
+Timing
+------
+``Applied.timestamp_ns`` is taken when the device has accepted the command. A driver whose
+reproduction of the command is a model computation rather than a device reading (SAXO: the DM
+shape reconstructed from the slope offsets sent) returns ``Conversion.applied_rad=None`` and
+implements ``_reproduce``, which runs after the send: the command does not wait for the
+bookkeeping. Should that computation fail, the device holds a command whose reproduction is
+unknown: ``apply`` raises :class:`~drivers.errors.ActuatorError` saying so.
+
 Limits
 ------
 ``stroke_rad`` bounds ``max |command|`` and ``max_step_rad`` bounds ``max |command - current|``
@@ -75,11 +84,12 @@ class Conversion(NamedTuple):
     """Result of :meth:`Actuator._to_device_units`.
 
     ``device`` is what ``_apply_hw`` sends; ``applied_rad`` is the ``(N, N)`` phase in radians
-    the device will reproduce; ``clipped`` is True when a device-level limit changed it.
+    the device will reproduce, or ``None`` when ``_reproduce`` works it out after the send;
+    ``clipped`` is True when a device-level limit changed it.
     """
 
     device: Any
-    applied_rad: np.ndarray
+    applied_rad: np.ndarray | None
     clipped: bool = False
 
 
@@ -250,6 +260,13 @@ class Actuator(abc.ABC):
         """
         return Conversion(device=command_rad, applied_rad=command_rad)
 
+    def _reproduce(self, device_command: Any) -> tuple[np.ndarray, bool]:
+        """The ``(N, N)`` phase the device reproduces from ``device_command`` (just accepted),
+        and whether a device limit changed it; for conversions with ``applied_rad=None``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} returned no applied_rad and has no _reproduce"
+        )
+
     @abc.abstractmethod
     def _apply_hw(self, device_command: Any, command_id: int) -> None:
         """Send ``Conversion.device`` to the device; raise ``ActuatorError`` on failure.
@@ -307,24 +324,36 @@ class Actuator(abc.ABC):
 
     def _convert_and_apply(self, command: np.ndarray, command_id: int, *, clipped: bool) -> Applied:
         conversion = self._to_device_units(command)
-        applied = np.array(conversion.applied_rad, dtype=np.float64, copy=True)
-        if applied.shape != self.shape or not np.isfinite(applied).all():
-            raise ActuatorError(
-                f"{type(self).__name__} conversion produced an invalid applied phase "
-                f"(shape {applied.shape})"
-            )
+        clipped = clipped or bool(conversion.clipped)
+        applied = None
+        if conversion.applied_rad is not None:  # checked before anything is sent
+            applied = self._valid_applied(conversion.applied_rad, "conversion produced")
         try:
             self._apply_hw(conversion.device, command_id)
         except (CommandRejected, ActuatorError):
             raise
         except Exception as exc:  # the hardware boundary: report any device failure uniformly
             raise ActuatorError(f"{type(self).__name__} failed to apply: {exc}") from exc
+        accepted_ns = time.monotonic_ns()
+        if applied is None:
+            what = f"accepted command {command_id}, but its reproduction"
+            try:
+                reproduced, device_clipped = self._reproduce(conversion.device)
+            except Exception as exc:  # the device holds it: say so, whatever went wrong
+                raise ActuatorError(f"{type(self).__name__} {what} failed: {exc}") from exc
+            applied = self._valid_applied(reproduced, f"{what} is")
+            clipped = clipped or bool(device_clipped)
         applied.setflags(write=False)
         result = Applied(
-            command_rad=applied,
-            command_id=command_id,
-            timestamp_ns=time.monotonic_ns(),
-            clipped=clipped or bool(conversion.clipped),
+            command_rad=applied, command_id=command_id, timestamp_ns=accepted_ns, clipped=clipped
         )
         self._current = result
         return result
+
+    def _valid_applied(self, phase_rad: np.ndarray, what: str) -> np.ndarray:
+        applied = np.array(phase_rad, dtype=np.float64, copy=True)
+        if applied.shape != self.shape or not np.isfinite(applied).all():
+            raise ActuatorError(
+                f"{type(self).__name__} {what} an invalid applied phase (shape {applied.shape})"
+            )
+        return applied

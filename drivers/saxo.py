@@ -521,8 +521,11 @@ class SaxoActuator(Actuator):
         slopes = self.model.slopes(command_rad)
         slopes, clipped = self.model.limit_slopes(slopes, self._limit_policy)
         np.copyto(self._slopes32, slopes, casting="same_kind")
-        applied = self.model.reconstruct(self._slopes32)
-        return Conversion(device=self._slopes32, applied_rad=applied, clipped=clipped)
+        # what SAXO makes of the offsets is worked out once they are sent (_reproduce)
+        return Conversion(device=self._slopes32, applied_rad=None, clipped=clipped)
+
+    def _reproduce(self, device_command: Any) -> tuple[np.ndarray, bool]:
+        return self.model.reconstruct(device_command), False
 
     def _apply_hw(self, device_command: Any, command_id: int) -> None:
         slopes: np.ndarray = device_command

@@ -30,8 +30,9 @@ from __future__ import annotations
 import functools
 import math
 import os
+import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -611,28 +612,82 @@ class SimSaxoActuator(_SimActuator):
         slopes = self.model.slopes(command_rad)
         slopes, clipped = self.model.limit_slopes(slopes, self._limit_policy)
         np.copyto(self._slopes32, slopes, casting="same_kind")  # what SAXO receives
-        if clipped:  # the offsets SAXO gets are no longer linear in the command
-            actuators = self.loop.equilibrium(self._slopes32 * self._to_loop_px)
-        else:
-            actuators = self.loop.command_equilibrium(command_rad)
-        if self._actuator_stroke is not None:
-            limit = self._actuator_stroke
-            clipped |= bool(np.any(np.abs(actuators) > limit))
-            np.clip(actuators, -limit, limit, out=actuators)
-        for (r, c), value in self._stuck.items():
-            clipped |= not math.isclose(actuators[r, c], value, abs_tol=1e-12)
-            actuators[r, c] = value
+        offsets = self._slopes32.copy()
+        # SAXO's loop finds the DM shape by itself: in the simulation it is worked out after
+        # the send (by _reproduce, or by the bench if the command settles first).
+        settled = _SettledShape(
+            functools.partial(
+                _settled_actuators,
+                self.loop,
+                # clipped offsets are no longer linear in the command: solve from them
+                offsets * self._to_loop_px if clipped else None,
+                command_rad,
+                dict(self._stuck),
+                self._actuator_stroke,
+            )
+        )
+        return Conversion(device=(offsets, settled), applied_rad=None, clipped=clipped)
+
+    def _apply_hw(self, device_command: Any, command_id: int) -> None:
+        offsets, settled = device_command
+        self._send(command_id, functools.partial(_commit_settled, self._dm, settled))
+        self.last_slopes_px = offsets
+
+    def _reproduce(self, device_command: Any) -> tuple[np.ndarray, bool]:
+        actuators, clipped = device_command[1].get()
         dm = self._dm
         effective = actuators * dm.gains  # as DmCorrector.set_actuators does
         if dm.stroke_rad is not None:
             clipped |= bool(np.any(np.abs(effective) > dm.stroke_rad))
             np.clip(effective, -dm.stroke_rad, dm.stroke_rad, out=effective)
-        applied = self._g_ff @ effective @ self._g_ff_t
-        return Conversion(
-            device=(self._slopes32.copy(), actuators), applied_rad=applied, clipped=clipped
-        )
+        self.last_actuators_rad = actuators
+        return self._g_ff @ effective @ self._g_ff_t, clipped
 
-    def _apply_hw(self, device_command: Any, command_id: int) -> None:
-        slopes, actuators = device_command
-        self._send(command_id, functools.partial(self._dm.set_actuators, actuators))
-        self.last_slopes_px, self.last_actuators_rad = slopes, actuators
+
+class _SettledShape:
+    """The DM shape SAXO's loop settles on for one set of offsets, computed once by whoever
+    needs it first: the driver after the send (for ``Applied``) or the bench when the command
+    settles (with no settling time that can come first)."""
+
+    __slots__ = ("_lock", "_solve", "_value")
+
+    def __init__(self, solve: Callable[[], tuple[np.ndarray, bool]]) -> None:
+        self._lock = threading.Lock()
+        self._solve: Callable[[], tuple[np.ndarray, bool]] | None = solve
+        self._value: tuple[np.ndarray, bool] | None = None
+
+    def get(self) -> tuple[np.ndarray, bool]:
+        """``(actuators_rad (k, k), clipped)``; the array must not be modified."""
+        with self._lock:
+            if self._value is None:
+                assert self._solve is not None
+                self._value = self._solve()
+                self._solve = None  # let the command go
+            return self._value
+
+
+def _settled_actuators(
+    loop: _AoLoop,
+    clipped_offsets_px: np.ndarray | None,
+    command_rad: np.ndarray,
+    stuck: dict[tuple[int, int], float],
+    actuator_stroke_rad: float | None,
+) -> tuple[np.ndarray, bool]:
+    """SAXO's equilibrium on the offsets, then the DM's own faults (fault knobs)."""
+    if clipped_offsets_px is not None:
+        actuators = loop.equilibrium(clipped_offsets_px)
+    else:
+        actuators = loop.command_equilibrium(command_rad)
+    clipped = False
+    if actuator_stroke_rad is not None:
+        clipped |= bool(np.any(np.abs(actuators) > actuator_stroke_rad))
+        np.clip(actuators, -actuator_stroke_rad, actuator_stroke_rad, out=actuators)
+    for (r, c), value in stuck.items():
+        clipped |= not math.isclose(actuators[r, c], value, abs_tol=1e-12)
+        actuators[r, c] = value
+    return actuators, clipped
+
+
+def _commit_settled(dm: DmCorrector, settled: _SettledShape) -> None:
+    """Put the settled shape on the bench's DM (no reference to the driver, like _show_grey)."""
+    dm.set_actuators(settled.get()[0])
