@@ -57,7 +57,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "sphere-dtts-sim.toml"
 LAUNCHER = Path(__file__).resolve().parent / "_node.py"
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 # OS names (_node.py); ZeroMQ I/O threads carry the ipc:// messages
-BUSY_THREADS = ("camera", "actuator", "worker", "worker-receiver", "ZMQbg/IO/0")
+BUSY_THREADS = ("camera", "actuator", "worker", "ZMQbg/IO/0")
 PAGE_KIB = os.sysconf("SC_PAGE_SIZE") // 1024
 LAYOUTS = {
     "one": {"daemon": None},

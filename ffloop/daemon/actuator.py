@@ -105,6 +105,10 @@ class ActuatorNode(Node):
         self._xpub: zmq.Socket | None = None
         self._sub: zmq.Socket | None = None
         self._poller = zmq.Poller()
+        # what each applied command's report is built from never changes: checked once
+        self._encode_applied = bus.FrameEncoder(
+            bus.TOPIC_APPLIED, bus.KIND_APPLIED, np.zeros(actuator.shape)
+        )
         self._iteration = -1
         self.commands_applied = 0
         self.commands_refused = 0
@@ -278,9 +282,9 @@ class ActuatorNode(Node):
                 self.malformed += 1
                 self.log.warning("malformed correction", reason=exc.reason, error=str(exc))
                 continue
-            self._apply(message)
+            self._apply(message, time.monotonic_ns())
 
-    def _apply(self, message: bus.Message) -> None:
+    def _apply(self, message: bus.Message, received_ns: int) -> None:
         header = message.header
         if message.topic != bus.TOPIC_CORRECTION or header["kind"] != bus.KIND_CORRECTION:
             self.malformed += 1
@@ -314,7 +318,7 @@ class ActuatorNode(Node):
         self.commands_applied += 1
         if applied.clipped:
             self.commands_clipped += 1
-        self._publish(applied, "correction")
+        self._publish(applied, "correction", received_ns=received_ns)
 
     def _refuse(self, command_id: int, reason: str, error: str) -> None:
         self.commands_refused += 1
@@ -343,7 +347,10 @@ class ActuatorNode(Node):
             "seq": self._next_seq(bus.TOPIC_APPLIED),
         }
         # Applied.command_rad is a new read-only array per command: safe to send by reference.
-        bus.send(self._xpub, bus.TOPIC_APPLIED, header, applied.command_rad)
+        if reason == "correction":
+            self._xpub.send_multipart(self._encode_applied(header, applied.command_rad), copy=False)
+        else:
+            bus.send(self._xpub, bus.TOPIC_APPLIED, header, applied.command_rad)
         if reason == "republish":
             self.republished += 1
 

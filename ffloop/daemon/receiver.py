@@ -1,11 +1,14 @@
 """The worker's frame receiver: ``frames.<camera>`` off a SUB socket, into the frame ring.
 
-One thread takes each message straight into a slot of a preallocated
+The worker's loop thread drains the socket (:meth:`FrameReceiver.drain`) whenever it is
+readable, taking each message straight into a slot of a preallocated
 :class:`~ffloop.ringbuffer.RingBuffer` (the only copy of a frame between the camera driver and
-the F&F step), so the socket is drained while the worker computes. The ring's pixel type is the
-camera's, learnt from the first frame; its shape must be the F&F frame. Every frame lost is
-counted: gaps in ``frame_number`` (lost before the worker: in the camera, or by ZeroMQ at a
-high-water mark) and frames the ring's overflow policy dropped or refused.
+the F&F step). There is no thread of its own: in CPython a second thread only contends for the
+interpreter with the loop (the step ran up to three times slower beside it at 2 kHz), and
+ZeroMQ queues the frames that arrive during a step. The ring's pixel type is the camera's,
+learnt from the first frame; its shape must be the F&F frame. Every frame lost is counted:
+gaps in ``frame_number`` (lost before the worker: in the camera, or by ZeroMQ at a high-water
+mark) and frames the ring's overflow policy dropped or refused.
 
 A frame that must not drive a step never enters the ring: it is counted in ``rejected`` by
 reason (:mod:`ffloop.daemon.frame_checks`: shape, dtype, NaN/inf, saturated, no flux) and so are
@@ -16,9 +19,7 @@ is accepted and counted in ``frame_number_resets``.
 
 from __future__ import annotations
 
-import threading
 import time
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -26,11 +27,10 @@ import zmq
 
 from ffloop import bus
 from ffloop.daemon.frame_checks import FRAME_REJECT_REASONS, FrameChecker, ReasonCounts
-from ffloop.ringbuffer import OverflowPolicy, RingBuffer, RingClosed, RingFull
+from ffloop.ringbuffer import OverflowPolicy, RingBuffer, RingFull
 
 __all__ = ["FrameReceiver"]
 
-POLL_MS = 250
 RESTART_FRAME_NUMBER = 1  # a camera counting again starts at 0 or 1
 
 
@@ -52,7 +52,7 @@ def readable(sock: zmq.Socket) -> bool:
 
 
 class FrameReceiver:
-    """Receive frames into a ring on a thread of its own.
+    """Receive frames into a ring, drained by the consumer's thread.
 
     Parameters
     ----------
@@ -66,12 +66,6 @@ class FrameReceiver:
         What the ring does when full.
     log : structlog logger
         Bound to the worker.
-    on_failure : callable
-        ``on_failure(exc)`` if the thread dies of an unexpected error.
-
-    Notes
-    -----
-    Counters are plain ints written by the receiver thread, read by anyone.
     """
 
     def __init__(
@@ -81,28 +75,25 @@ class FrameReceiver:
         capacity: int,
         policy: OverflowPolicy | str,
         log: Any,
-        on_failure: Callable[[BaseException], None],
     ) -> None:
         self.topic = topic
         self.frame_shape = frame_shape
         self.capacity = capacity
         self.policy = OverflowPolicy(policy)
         self.log = log
-        self._on_failure = on_failure
         self.ring: RingBuffer | None = None
-        self.ready = threading.Event()  # set once the ring exists
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self.socket: zmq.Socket | None = None
         self.received = 0  # committed to the ring
         self.lost_upstream = 0  # gaps in frame_number
         self.frame_number_resets = 0  # the camera started counting again
         self.rejected = ReasonCounts(FRAME_REJECT_REASONS)
         self.checker: FrameChecker | None = None  # made with the ring
         self.last_frame_ns = 0  # monotonic time of the last frame message, used or not
+        self.frame_period_ns = 0  # between the last two consecutive frames (0: not known)
+        self._last_timestamp_ns = 0
         self._last_number: int | None = None
         self.malformed = 0
         self.malformed_by_reason: dict[str, int] = {}
-        self.latency_ns = 0  # camera node read-out to committed, last frame
         self.last_error: str | None = None
 
     @property
@@ -112,54 +103,46 @@ class FrameReceiver:
         lost_in_ring = 0 if ring is None else ring.dropped + ring.counters["rejected"]
         return self.lost_upstream + lost_in_ring
 
-    def start(self, sock: zmq.Socket) -> None:
-        """Receive on ``sock`` (made by the caller, so a bad endpoint fails there; from now on
-        it belongs to the receiver thread alone)."""
-        self._thread = threading.Thread(
-            target=self._run, args=(sock,), name="ffloop-worker-receiver", daemon=True
-        )
-        self._thread.start()
+    def attach(self, sock: zmq.Socket) -> None:
+        """Receive from ``sock`` (made by the caller, so a bad endpoint fails there)."""
+        self.socket = sock
 
-    def stop(self, timeout_s: float = 2.0) -> None:
-        """Stop receiving and wake a consumer waiting on the ring."""
-        self._stop.set()
+    def close(self) -> None:
+        """Close the socket and the ring (a consumer waiting on it wakes)."""
+        if self.socket is not None:
+            self.socket.close(linger=0)
+            self.socket = None
         if self.ring is not None:
             self.ring.close()
-        if self._thread is not None:
-            self._thread.join(timeout_s)
 
-    def _run(self, sock: zmq.Socket) -> None:
-        poller = zmq.Poller()
-        poller.register(sock, zmq.POLLIN)
-        try:
-            while not self._stop.is_set():
-                if not poller.poll(POLL_MS):
-                    continue
-                # EVENTS, not a NOBLOCK receive that fails: a slot is taken only for a frame.
-                while readable(sock):
-                    try:
-                        self._receive_one(sock)
-                    except zmq.Again:
-                        break
-                    except bus.MalformedMessage as exc:
-                        self._count_malformed(exc.reason)
-                    except _Rejected as exc:
-                        self.rejected.count(exc.reason, str(exc))
-                    except (_WrongTopic, RingFull):
-                        pass  # another camera's frame, or the ring's refusal (counted by the ring)
-        except RingClosed:
-            pass  # the worker closed the ring: the receiver's job is over
-        except BaseException as exc:  # noqa: BLE001 - reported to the process, then it exits
-            self.log.error("frame receiver failed", error=f"{type(exc).__name__}: {exc}")
-            self._on_failure(exc)
-        finally:
-            sock.close(linger=0)
+    def drain(self, limit: int | None = None) -> int:
+        """Take the frames waiting on the socket into the ring, at most ``limit`` messages
+        (``None``: all), never waiting; returns how many frames were committed."""
+        sock = self.socket
+        if sock is None:
+            return 0
+        before = self.received
+        taken = 0
+        # EVENTS, not a NOBLOCK receive that fails: a slot is taken only for a frame.
+        while (limit is None or taken < limit) and readable(sock):
+            taken += 1
+            try:
+                self._receive_one(sock)
+            except zmq.Again:
+                break
+            except bus.MalformedMessage as exc:
+                self._count_malformed(exc.reason)
+            except _Rejected as exc:
+                self.rejected.count(exc.reason, str(exc))
+            except (_WrongTopic, RingFull):
+                pass  # another camera's frame, or the ring's refusal (counted by the ring)
+        return self.received - before
 
     def _receive_one(self, sock: zmq.Socket) -> None:
         ring = self.ring
         if ring is None:
             self._make_ring(sock)
-            raise zmq.Again  # the first frame only sized the ring
+            return  # the first frame only sized the ring
         try:
             with ring.write_slot() as slot:
                 message = bus.recv(sock, zmq.NOBLOCK)
@@ -174,6 +157,7 @@ class FrameReceiver:
                     )
                 self.last_frame_ns = time.monotonic_ns()  # used or not: the camera is alive
                 number: int = header["frame_number"]
+                previous = self._last_number
                 self._sequence(number)
                 frame = message.arrays[0]
                 if frame.shape != self.frame_shape:
@@ -195,11 +179,14 @@ class FrameReceiver:
                 slot.set_meta(
                     number, host_ns, header["exposure_s"], header["saturated"], header["command_id"]
                 )
+                timestamp_ns: int = header["timestamp_ns"]
+                if previous == number - 1 and timestamp_ns > self._last_timestamp_ns:
+                    self.frame_period_ns = timestamp_ns - self._last_timestamp_ns
+                self._last_timestamp_ns = timestamp_ns
         except RingFull:
             sock.recv_multipart(zmq.NOBLOCK, copy=False)  # the reject policy: drop it here
             raise
         self.received += 1
-        self.latency_ns = time.monotonic_ns() - host_ns
 
     def _sequence(self, number: int) -> None:
         """Count gaps; refuse a number that does not increase unless the camera restarted."""
@@ -233,7 +220,6 @@ class FrameReceiver:
             return
         self.checker = FrameChecker(frame.dtype)
         self.ring = RingBuffer(self.capacity, self.frame_shape, frame.dtype, self.policy)
-        self.ready.set()
         self.log.info(
             "frame ring ready",
             capacity=self.capacity,

@@ -1,11 +1,13 @@
 """The F&F worker: frames in, corrections out, telemetry on the side.
 
-Two threads:
+One thread, the loop:
 
-* the receiver (:mod:`ffloop.daemon.receiver`) takes ``frames.<camera>`` off its SUB socket
-  straight into a slot of a preallocated :class:`~ffloop.ringbuffer.RingBuffer`
-  (``worker.overflow`` policy; every frame lost is counted);
-* the loop takes frames from the ring, passes each through the settling gate
+* it drains ``frames.<camera>`` off its SUB socket whenever the socket is readable, each
+  frame straight into a slot of a preallocated :class:`~ffloop.ringbuffer.RingBuffer`
+  (:mod:`ffloop.daemon.receiver`; ``worker.overflow`` policy; every frame lost is counted);
+  frames that arrive during a step wait in ZeroMQ's queue. No second thread: in CPython it
+  would only contend with the step for the interpreter;
+* it takes frames from the ring, passes each through the settling gate
   (:mod:`ffloop.daemon.gate`), sums ``n_stack`` usable ones, runs the F&F step with the last
   *applied* command (the array the actuator node published with the id the frames carry), and
   publishes the next correction. It then waits for the actuator node to report that correction
@@ -53,11 +55,14 @@ from ffloop.daemon.references import (
 from ffloop.daemon.watchdog import Divergence, DivergenceWatchdog, WatchdogSettings
 from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
-from ffloop.ringbuffer import RingBuffer, RingClosed
+from ffloop.ringbuffer import RingBuffer
 
 __all__ = ["LoopState", "Worker"]
 
 FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands without frames
+# Frames that cannot be used are taken in batches at most this far apart (much less than the
+# stall timeout; fewer than half the ring's capacity).
+FRAME_BATCH_MS = 10
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
@@ -79,6 +84,8 @@ class _Pending:
     command_id: int
     iteration: int
     frame_host_ns: int
+    frame_taken_ns: int  # the loop took the step's last frame from the ring
+    step_done_ns: int
     sent_ns: int
     step_us: float
     stack_us: float
@@ -190,6 +197,13 @@ class Worker(Node):
         self._stack = np.zeros(self.frame_shape)
         self._applied = np.zeros(self.command_shape)
         self._correction = np.zeros(self.command_shape)
+        # the command's header is built here from the same sources every time: checked once
+        self._encode_correction = bus.FrameEncoder(
+            bus.TOPIC_CORRECTION, bus.KIND_CORRECTION, self._correction
+        )
+        self._encode_telemetry_correction = bus.FrameEncoder(
+            bus.TOPIC_TELEMETRY_CORRECTION, bus.KIND_CORRECTION, self._correction
+        )
         self._residual = np.zeros(self.command_shape)
         self._residual_sq = np.zeros(self.command_shape)
         pupil = np.asarray(self.engine.pupil, dtype=float)
@@ -201,12 +215,11 @@ class Worker(Node):
         self.binner = binner
         self._binned = np.zeros(self.frame_shape)
         ring_shape = binner.native_shape if binner is not None else self.frame_shape
-        self.receiver = FrameReceiver(
-            self.topic, ring_shape, ring_capacity, overflow, self.log, self._receiver_failed
-        )
+        self.receiver = FrameReceiver(self.topic, ring_shape, ring_capacity, overflow, self.log)
         self._pub: zmq.Socket | None = None
         self._applied_sub: zmq.Socket | None = None
-        self._poller = zmq.Poller()
+        self._poller = zmq.Poller()  # applied reports and commands
+        self._frames_poller = zmq.Poller()  # the same and frames
 
         # Closed from the start if asked: the first step waits for frames and the actuator.
         self.state = LoopState.CLOSED if autostart else LoopState.OPEN
@@ -290,9 +303,11 @@ class Worker(Node):
             self._applied_sub.close(linger=0)
             self._pub.close(linger=0)
             raise
-        self._poller.register(self._applied_sub, zmq.POLLIN)
-        self._poller.register(self.mailbox.fileno(), zmq.POLLIN)
-        self.receiver.start(frames)
+        for poller in (self._poller, self._frames_poller):
+            poller.register(self._applied_sub, zmq.POLLIN)
+            poller.register(self.mailbox.fileno(), zmq.POLLIN)
+        self._frames_poller.register(frames, zmq.POLLIN)
+        self.receiver.attach(frames)
 
     def _teardown(self) -> None:
         if self.state is not LoopState.OPEN:
@@ -300,7 +315,7 @@ class Worker(Node):
             self.opened_reason = "shutdown"
             self._event("stopped", reason="shutdown")
         self._stopping.set()
-        self.receiver.stop()
+        self.receiver.close()
         if self._applied_sub is not None:
             self._applied_sub.close(linger=0)
         if self._pub is not None:
@@ -325,21 +340,63 @@ class Worker(Node):
         if self._pending is not None:
             self._await_applied()
             return
+        self._take_frames()
+        if self._pending is None:
+            self._wait_for_frames()
+
+    def _take_frames(self) -> None:
+        """Drain the frame socket into the ring and handle the frames, a ring's worth at a
+        time, until none is left or a step sent a command. A backlog the loop is working
+        through is not dropped; the ring's overflow policy applies to frames that come while
+        the loop waits for an applied report."""
+        receiver = self.receiver
+        while not self._stopping.is_set():
+            ring = receiver.ring
+            receiver.drain(None if ring is None else ring.capacity - len(ring))
+            ring = receiver.ring
+            if ring is None or not len(ring):
+                return
+            while len(ring) and self._pending is None:
+                slot = ring.get(0.0)
+                try:
+                    self._on_frame(slot)
+                finally:
+                    ring.release()
+            if self._pending is not None:
+                return
+
+    def _wait_for_frames(self) -> None:
+        """Wait for the next frame that can be used, an applied report or a command.
+
+        Frames that cannot drive a step (the loop is not closed, or the last command is still
+        settling, so that every frame exposed until then is skipped by design) are left to
+        queue in ZeroMQ and taken together, at most ``FRAME_BATCH_MS`` later, when the command
+        has settled, or before half the ring's worth has come, instead of waking the loop for
+        each one."""
+        now = time.monotonic_ns()
         ring = self.receiver.ring
-        if ring is None:
-            self.receiver.ready.wait(FRAME_WAIT_S)
-            return
-        try:
-            slot = ring.get(FRAME_WAIT_S)
-        except TimeoutError:
-            return
-        except RingClosed:
-            self._stopping.wait(FRAME_WAIT_S)
-            return
-        try:
-            self._on_frame(slot)
-        finally:
-            ring.release()
+        period_ns = self.receiver.frame_period_ns
+        if ring is None or period_ns <= 0:
+            wait_ms = 0
+        else:
+            wait_ms = min(FRAME_BATCH_MS, ring.capacity * period_ns // 2_000_000)
+            if self.state is LoopState.CLOSED and self._applied_fresh:
+                # floor: awake before the first usable frame is read out
+                wait_ms = min(wait_ms, (self._usable_from_ns - now) // 1_000_000)
+        if wait_ms > 0:
+            self._poll(self._poller, wait_ms)
+        else:
+            self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000))
+
+    def _poll(self, poller: zmq.Poller, timeout_ms: int) -> None:
+        """Wait on ``poller``; take what came (frames into the ring)."""
+        events = dict(poller.poll(timeout_ms))
+        if self.mailbox.fileno() in events:
+            self.mailbox.run_pending()
+        if self.receiver.socket in events:
+            self.receiver.drain()
+        if self._applied_sub in events:
+            self._drain_applied()
 
     def _on_frame(self, slot: Any) -> None:
         self.last_frame_number = slot.frame_number
@@ -403,6 +460,7 @@ class Worker(Node):
             self._stacked = 0
             return
         step_ns = time.perf_counter_ns() - t0
+        step_done_ns = time.monotonic_ns()
         self.iteration += 1
         self._stacked = 0
         np.copyto(self._correction, command)
@@ -420,6 +478,8 @@ class Worker(Node):
             command_id=command_id,
             iteration=self.iteration,
             frame_host_ns=frame_host_ns,
+            frame_taken_ns=stack_done_ns,
+            step_done_ns=step_done_ns,
             sent_ns=sent_ns,
             step_us=step_ns / 1e3,
             stack_us=(stack_done_ns - self._stack_first_ns) / 1e3,
@@ -586,9 +646,7 @@ class Worker(Node):
         }
         assert self._pub is not None
         # Copied by ZeroMQ: the buffer is rewritten by the next step.
-        self._pub.send_multipart(
-            bus.encode(bus.TOPIC_CORRECTION, header, self._correction), copy=True
-        )
+        self._pub.send_multipart(self._encode_correction(header, self._correction), copy=True)
         self.commands_sent += 1
         if (
             self._correction_interval_ns == 0
@@ -596,9 +654,15 @@ class Worker(Node):
         ):
             self._last_telemetry_correction_ns = now
             self._telemetry_correction_id = command_id
-            header["seq"] = self._next_seq(bus.TOPIC_TELEMETRY_CORRECTION)
+            telemetry = {
+                "kind": bus.KIND_CORRECTION,
+                "command_id": command_id,
+                "timestamp_ns": now,
+                "iteration": iteration,
+                "seq": self._next_seq(bus.TOPIC_TELEMETRY_CORRECTION),
+            }
             self._pub.send_multipart(
-                bus.encode(bus.TOPIC_TELEMETRY_CORRECTION, header, self._correction), copy=True
+                self._encode_telemetry_correction(telemetry, self._correction), copy=True
             )
         return command_id
 
@@ -628,11 +692,7 @@ class Worker(Node):
             self._event("applied_timeout", command_id=pending.command_id)
             return
         wait_ms = max(1, min(round(FRAME_WAIT_S * 1000), (pending.deadline_ns - now) // 1_000_000))
-        events = dict(self._poller.poll(wait_ms))
-        if self.mailbox.fileno() in events:
-            self.mailbox.run_pending()
-        if self._applied_sub in events:
-            self._drain_applied()
+        self._poll(self._frames_poller, wait_ms)  # frames go on into the ring meanwhile
 
     def _receive_applied(self, sock: zmq.Socket) -> None:
         try:
@@ -662,7 +722,7 @@ class Worker(Node):
             if clipped:
                 self.clipped.count("clipped", f"command {command_id}")
             if pending.metrics:
-                self._publish_metrics(pending, applied_ns, clipped)
+                self._publish_metrics(pending, applied_ns, header.get("received_ns"), clipped)
         elif header.get("refused_command_id") == pending.command_id:
             self.commands_refused += 1
             self._pending = None
@@ -684,17 +744,23 @@ class Worker(Node):
 
     # -- telemetry ----------------------------------------------------------------------------
 
-    def _publish_metrics(self, pending: _Pending, applied_ns: int, clipped: bool) -> None:
+    def _publish_metrics(
+        self, pending: _Pending, applied_ns: int, received_ns: Any, clipped: bool
+    ) -> None:
         frame_to_applied_us = (applied_ns - pending.frame_host_ns) / 1e3
         self._latencies_us[self._latency_count % LATENCY_HISTORY] = frame_to_applied_us
         self._latency_count += 1
         latencies = {
-            "frame_to_worker": self.receiver.latency_ns / 1e3,
+            "frame_to_worker": (pending.frame_taken_ns - pending.frame_host_ns) / 1e3,
             "stack": pending.stack_us,
             "step": pending.step_us,
+            "step_to_sent": (pending.sent_ns - pending.step_done_ns) / 1e3,
             "worker_to_applied": (applied_ns - pending.sent_ns) / 1e3,
             "frame_to_applied": frame_to_applied_us,
         }
+        if isinstance(received_ns, int):  # the actuator node says when the command reached it
+            latencies["worker_to_actuator"] = (received_ns - pending.sent_ns) / 1e3
+            latencies["actuator_apply"] = (applied_ns - received_ns) / 1e3
         self._last_latencies = latencies
         s = self.engine.settings
         header = {
@@ -810,12 +876,6 @@ class Worker(Node):
     def frames_dropped(self) -> int:
         """Frames lost before the loop saw them: gaps upstream plus ring overflow/refusal."""
         return self.receiver.dropped
-
-    def _receiver_failed(self, exc: BaseException) -> None:
-        self.failure = exc
-        self._stopping.set()
-        if self._on_failure is not None:
-            self._on_failure(self, exc)
 
     def iteration_rate_hz(self) -> float:
         times = self._iteration_times[np.isfinite(self._iteration_times)]
@@ -1036,6 +1096,8 @@ class Worker(Node):
             command_id=command_id,
             iteration=self.iteration,
             frame_host_ns=now,
+            frame_taken_ns=now,
+            step_done_ns=now,
             sent_ns=now,
             step_us=0.0,
             stack_us=0.0,

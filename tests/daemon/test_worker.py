@@ -16,8 +16,9 @@ from polling import wait_until
 from ffloop import bus
 from ffloop.commands import CommandFailed, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import load_config
-from ffloop.daemon.worker import Worker
+from ffloop.daemon.worker import LoopState, Worker
 from ffloop.ff.engine import FastAndFurious
+from ffloop.ringbuffer import RingBuffer
 from ffloop.simulate import ff_geometry, ff_settings
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mithic-sim.toml"
@@ -234,6 +235,88 @@ def test_ring_overflow_follows_its_policy_and_counts_every_drop(tmp_path, policy
         assert metrics.header["frames_dropped"] - harness.dropped0 == 16
     finally:
         harness.close()
+
+
+def test_a_backlog_the_loop_works_through_is_not_dropped(tmp_path):
+    harness = Loop(tmp_path, ring_capacity=4, overflow="drop_oldest")
+    try:
+        # The loop thread is held (a long command) while 20 frames pile up in ZeroMQ.
+        held = threading.Thread(
+            target=lambda: harness.worker.mailbox.call(lambda: time.sleep(0.3), 2.0)
+        )
+        held.start()
+        time.sleep(0.05)
+        last = None
+        for _ in range(20):
+            last = harness.frame(command_id=0, host_ns=time.monotonic_ns())
+        held.join()
+        wait_until(lambda: harness.worker.last_frame_number == last, 3.0, "the backlog taken")
+        assert harness.worker.frames_received - harness.received0 == 20
+        assert harness.worker.frames_dropped == harness.dropped0
+    finally:
+        harness.close()
+
+
+class _Waits:
+    """A worker whose waits are recorded instead of done (it is never started)."""
+
+    def __init__(self, tmp_path: Path, capacity: int = 64) -> None:
+        cfg = load_config(CONFIG, ["ff.pupil_px=24", "ff.n_zernike=10"])
+        self.ctx = zmq.Context()
+        self.worker = Worker(
+            self.ctx,
+            ff_geometry(cfg),
+            ff_settings(cfg),
+            frames="inproc://unused-frames",
+            applied="inproc://unused-applied",
+            publish="inproc://unused-worker",
+            reference_dir=tmp_path,
+        )
+        self.worker.receiver.ring = RingBuffer(capacity, (32, 32), np.float64, "drop_oldest")
+        self.calls: list[tuple[str, int]] = []
+        pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
+        self.worker._poll = lambda poller, ms: self.calls.append((pollers[id(poller)], ms))
+
+    def wait(self, *, period_us: int, closed: bool, settled_in_ms: float) -> tuple[str, int]:
+        w = self.worker
+        w.receiver.frame_period_ns = period_us * 1000
+        w.state = LoopState.CLOSED if closed else LoopState.OPEN
+        w._applied_fresh = True
+        w._usable_from_ns = time.monotonic_ns() + round(settled_in_ms * 1e6)
+        w._wait_for_frames()
+        return self.calls.pop()
+
+
+def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
+    waits = _Waits(tmp_path)
+    try:
+        # settling at 2 kHz: frames wait in ZeroMQ until just before the command has settled
+        kind, ms = waits.wait(period_us=500, closed=True, settled_in_ms=5.5)
+        assert kind == "commands" and ms == 5
+        # a long settling: at most FRAME_BATCH_MS, and never half the ring's worth
+        assert waits.wait(period_us=500, closed=True, settled_in_ms=500) == ("commands", 10)
+        # open: nothing to use, batches too
+        assert waits.wait(period_us=500, closed=False, settled_in_ms=-1) == ("commands", 10)
+        # settled, or about to be: woken by each frame
+        assert waits.wait(period_us=500, closed=True, settled_in_ms=-1)[0] == "frames"
+        assert waits.wait(period_us=500, closed=True, settled_in_ms=0.5)[0] == "frames"
+        # frame rate not known yet: woken by each frame
+        assert waits.wait(period_us=0, closed=False, settled_in_ms=-1)[0] == "frames"
+    finally:
+        waits.ctx.destroy(linger=0)
+
+
+def test_a_small_ring_bounds_the_batch(tmp_path):
+    waits = _Waits(tmp_path, capacity=8)
+    try:
+        # 8 frames at 1 kHz: half the ring comes in 4 ms
+        assert waits.wait(period_us=1000, closed=False, settled_in_ms=-1) == ("commands", 4)
+        # at 4 kHz half the ring comes in 1 ms: batches of at most 1 ms
+        assert waits.wait(period_us=250, closed=False, settled_in_ms=-1) == ("commands", 1)
+        # at 10 kHz it would overflow within a millisecond: woken by each frame
+        assert waits.wait(period_us=100, closed=False, settled_in_ms=-1)[0] == "frames"
+    finally:
+        waits.ctx.destroy(linger=0)
 
 
 def test_set_takes_effect_at_a_frame_boundary(tmp_path):
