@@ -23,8 +23,8 @@ from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.pupils import clear_pupil, vlt_pupil
 
 CASES = {
-    "dtts": dict(pupil="vlt", fov_px=32, sampling=3.5),
-    "mithic": dict(pupil="clear", fov_px=100, sampling=3.3),
+    "dtts": {"pupil": "vlt", "fov_px": 32, "sampling": 3.5},
+    "mithic": {"pupil": "clear", "fov_px": 100, "sampling": 3.3},
 }
 N_PUPIL_PX = 40
 
@@ -70,7 +70,12 @@ def time_steps(step, frames, commands, repeats: int) -> np.ndarray:
 
 
 def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
-    """Median time of each stage of the engine's step, called as the step calls it."""
+    """Median time of each stage kernel of the engine's step, called one by one from Python.
+
+    The step runs them all in one compiled call (kernels.step_modal), so each figure here
+    also carries one kernel dispatch (~0.5 us + ~0.15 us per argument) that the step pays
+    once in all.
+    """
     from math import log
 
     from ffloop.ff import kernels
@@ -79,22 +84,27 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
     e.step(frames[0], commands[0])
     e.step(frames[1], commands[1])
     f = e.filter
-    w = f.window(e.last_cutoff_px).ravel()
     applied = commands[1].ravel()
+    p, pe_prev, v_prev, v, y = e._fstate
+    n_v = e._folded.size - e._n_pairs
     stages = {
-        "normalise + noise": lambda k: e.normalise(frames[k]),
-        "filter cut-off + window": lambda k: f.window(kernels.cutoff_radius(
-            log(2.5 * e.last_noise_sigma / 1e3), f.peak_radii_px, f.log_heights, f.max_rc_px)),
-        "diversity MFT": lambda k: (
-            kernels.diversity(applied, e._applied_prev_flat, e._pupil_flat, e._div_flat),
-            np.matmul(e._fwd, e._div, out=e._div_t),
-            np.matmul(e._div_t, e._fwd_t, out=e._div_f)),
+        "normalise + noise": lambda k: kernels.gather_normalise(
+            frames[k].ravel(), e._orient_idx, e.a2_sum, e._corner_pairs, p),
+        # r_c moves with the flux from frame to frame: the sigmoid table is recomputed
+        # whenever its 0.05 px step changes, as in the loop.
+        "filter cut-off + window": lambda k: kernels.window_table(kernels.cutoff_radius(
+            log(2.5 * e.last_noise_sigma / (1e3 + k)), f.peak_radii_px, f.log_heights,
+            f.max_rc_px), 1.0, 0.05, f.max_rc_px, f.radii_px, f.table, f.table_key),
+        "diversity MFT": lambda k: kernels.diversity_transform(
+            applied, e._applied_prev_flat, e._pupil_flat, e._fwd, e._dwork, e._quad),
         "fields (Eqs. 4-8)": lambda k: kernels.fields(
-            e._p_flat, w, e._reflect_idx, e._a_flat, e._a2_flat, e._y_gain_flat, e._core_idx,
-            e._core_ref, e._core_norm, e._div_f, True, e._pe_prev_flat, e._v_prev_flat,
-            e._fold_pos, e._n_pairs, e.fov_px % 2 == 0, e._v_flat, e._y_flat, e._folded),
-        "projection + synthesis": lambda k: e._reconstruct(),
-        "integrate": lambda k: kernels.integrate(applied, e._map_flat, 1.0, 0.0,
+            p, f.table, e._pix[2], e._reflect_idx, e._const, e._core_idx, e._core_ref,
+            e._core_norm, e._quad, True, pe_prev, v_prev, e._fold_pos, e._n_pairs,
+            e.fov_px % 2 == 0, v, y, e._folded),
+        "projection + synthesis": lambda k: kernels.modal_correction(
+            e._folded, n_v, e._proj_v, e._proj_y, e._lift, e._synth_e, e._synth_o,
+            e._synth_cols, e._fwork, e.coefficients, e._correction),
+        "integrate": lambda k: kernels.integrate(applied, e._correction, 1.0, 0.0,
                                                  e._command_flat, e._applied_prev_flat),
     }
     out = {}

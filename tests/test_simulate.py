@@ -29,7 +29,7 @@ DTTS = CONFIGS / "sphere-dtts-sim.toml"
     ids=["row1", "row9", "zernike-offaxis", "random-lwe-64px"],
 )
 def test_mithic_bench_converges(overrides, min_final, max_iterations_to_90):
-    records, summary = simulate(load_config(MITHIC, overrides), iterations=8, seed=11)
+    _records, summary = simulate(load_config(MITHIC, overrides), iterations=8, seed=11)
     assert summary["initial_strehl"] < 0.85
     assert summary["final_strehl"] > min_final
     if max_iterations_to_90 is not None:
@@ -54,7 +54,7 @@ def test_low_snr_loop_is_stable_over_50_iterations(seed):
     """S/N 5 with the adaptive filter: the loop never ends worse than where it started."""
     cfg = load_config(MITHIC, ["bench.snr=5", "bench.low_order_rms_nm=0", 'ff.basis="ptt"',
                                'bench.apodiser="none"'])
-    records, summary = simulate(cfg, iterations=50, seed=seed)
+    records, _summary = simulate(cfg, iterations=50, seed=seed)
     strehl = np.array([r.strehl for r in records])
     assert strehl[-10:].mean() >= strehl[0]
     assert strehl.min() > strehl[0] - 0.1

@@ -13,20 +13,31 @@ point reflection through the optical axis, ``y`` the odd field, ``v`` the even f
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import log
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
 from ffloop.ff import kernels
-from ffloop.ff.focal_filter import AdaptiveFilter
-from ffloop.optics.fourier import focal_coordinates, mft_matrix, point_reflect_index, shift_matrix
+from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
+from ffloop.optics.fourier import (
+    focal_coordinates,
+    mft_folded,
+    mft_matrix,
+    point_reflect_index,
+    shift_matrix,
+)
 from ffloop.optics.modes import BASIS_NAMES, modal_basis
 
 FILTER_NAMES = ("adaptive", "none")
 ORIENTATION_OPS = ("flip_x", "flip_y", "transpose")
 DM_ACTUATORS_ACROSS = 40  # 41x41 actuators: 40 pitches across the pupil
 MIN_FLUX_SNR = 3.0  # total image flux over its noise (sigma * sqrt(n_pixels))
+# A frame whose total flux is within a few noise sigmas of zero would set the
+# normalisation, and so the loop gain, at random: it is rejected (the loop holds).
+_REJECTED = {
+    kernels.NO_FLUX: "image has no positive flux",
+    kernels.LOW_FLUX: "image flux too low for a reliable normalisation",
+}
 
 
 def dm_smoothing_fwhm_px(n_pupil_px: int, actuators_across: int = DM_ACTUATORS_ACROSS) -> float:
@@ -81,6 +92,14 @@ class FFGeometry:
             raise ValueError("pupil must be a square 2-D array")
 
 
+def _low_rank(m: np.ndarray, rtol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
+    """``m ~= left @ right`` (truncated SVD; ``left`` orthonormal columns), dropping the
+    singular values below ``rtol`` times the largest: below float32 resolution."""
+    u, s, vt = np.linalg.svd(m, full_matrices=False)
+    rank = max(int(np.count_nonzero(s > rtol * s[0])), 1) if s.size and s[0] > 0 else 1
+    return np.ascontiguousarray(u[:, :rank]), np.ascontiguousarray(s[:rank, None] * vt[:rank])
+
+
 def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
     """Flat gather index applying flips/transposes in order: ``img.ravel()[idx]``."""
     idx = np.arange(shape[0] * shape[1]).reshape(shape)
@@ -110,8 +129,12 @@ class FastAndFurious:
         iy = mft_matrix(n, fov, q, inverse=True)
         a = (fy @ self.pupil @ fy.T).real
         self.a0 = float(a[fov // 2, fov // 2])
-        self._fwd = np.vstack([fy.real, fy.imag]) / self.a0  # (2 fov, n)
-        self._fwd_t = np.ascontiguousarray(np.hstack([fy.real.T, fy.imag.T]))  # (n, 2 fov)
+        # The diversity is real: its transform goes by parity blocks through one folded
+        # axis (kernels.diversity_transform), the 1/a0 split over both axes.
+        self._fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))) / np.sqrt(self.a0)
+        na, nh = self._fwd.shape[1:]
+        self._quad = np.zeros((4, na, na))
+        self._dwork = np.empty(4 * nh * (nh + na))
         self.a = a / self.a0
         self.a2 = self.a**2
         self.reference_psf = self.a2
@@ -129,30 +152,54 @@ class FastAndFurious:
         pairs = corner[:, :-1] & corner[:, 1:]
         iy_, ix_ = np.nonzero(pairs)
         self._corner_pairs = np.stack([iy_ * fov + ix_, iy_ * fov + ix_ + 1], axis=1)
-        self.filter = AdaptiveFilter(self.a2, self.radius_px, self.settings.snr_threshold)
+        self.filter = f = AdaptiveFilter(self.a2, self.radius_px, self.settings.snr_threshold)
+        # The filter's constants in one array: [peak radii, log heights, distinct radii,
+        # (max r_c, r_c step, n peaks, n radii)].
+        n_peaks, n_radii = f.peak_radii_px.size, f.radii_px.size
+        self._filt = np.zeros((4, max(n_peaks, n_radii, 4)))
+        self._filt[0, :n_peaks] = f.peak_radii_px
+        self._filt[1, :n_peaks] = f.log_heights
+        self._filt[2, :n_radii] = f.radii_px
+        self._filt[3, :4] = f.max_rc_px, RC_STEP_PX, n_peaks, n_radii
 
         # Index gathers instead of flips: no allocation per frame.
-        self._orient_idx = orientation_index((fov, fov), g.orientation)
         self._reflect_idx = point_reflect_index((fov, fov))
         k = np.arange(fov * fov)
         self._self_idx = k[self._reflect_idx == k]
         self._pair_lo = k[k < self._reflect_idx]
         self._pair_hi = self._reflect_idx[self._pair_lo]
+        m, h = len(self._self_idx), len(self._pair_lo)
+        self._n_pairs = h
+        # Per-pixel gathers: [orientation, slot in the folded fields, radius class].
+        self._pix = np.full((3, fov * fov), -1, dtype=np.int64)
+        self._pix[0] = orientation_index((fov, fov), g.orientation)
+        self._pix[1, self._self_idx] = np.arange(m)
+        self._pix[1, self._pair_lo] = m + np.arange(h)
+        self._pix[2] = f.radius_class.ravel()
+        self._orient_idx, self._fold_pos = self._pix[0], self._pix[1]
+        self._folded = np.zeros(m + 2 * h)
         oy, ox = g.reference_offset_px
         self._recentre = None
         if oy or ox:
             self._recentre = (shift_matrix(fov, -oy), shift_matrix(fov, -ox).T.copy())
 
+        # Focal-plane constants [a, a^2, y gain] and state [p, pe_prev, v_prev, v, y].
+        self._const = np.empty((3, fov * fov))
+        self._const[0], self._const[1] = self.a.ravel(), self.a2.ravel()
         # y = a p_o / (2 a^2 + eps): the ratio is fixed until epsilon changes.
-        self._y_gain = np.empty((fov, fov))
+        self._y_gain = self._const[2].reshape(fov, fov)
         self._set_epsilon(self.settings.epsilon)
+        self._fstate = np.zeros((5, fov * fov))
+        self._p, self._pe_prev, self._v_prev = (x.reshape(fov, fov) for x in self._fstate[:3])
+        self._vy = self._fstate[3:].reshape(2, fov, fov)  # [v, y]
 
-        # Reconstruction: modal projection of FT^-1[v - i y], folded into one matrix.
+        # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
         fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
         self.smoothing_fwhm_px = fwhm
         sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
         self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         inv_scale = self.a0
+        self._correction = np.zeros(n * n)
         if self.basis is not None:
             n_modes = self.basis.shape[0]
             # c_i = Re(sum G_i (v - i y)), G_i = iy^T (w B_i) iy (w: pupil weight).
@@ -161,21 +208,19 @@ class FastAndFurious:
             pv, py = gmat.real.reshape(n_modes, -1), gmat.imag.reshape(n_modes, -1)
             # v is even and y odd: fold each pixel pair onto one representative.
             lo, hi = self._pair_lo, self._pair_hi
-            # float32 halves the memory traffic of the two largest products; the
-            # coefficients keep ~7 significant digits, far below the loop's noise.
-            self._proj = np.ascontiguousarray(
-                np.hstack([pv[:, self._self_idx], pv[:, lo] + pv[:, hi], py[:, lo] - py[:, hi]]),
-                dtype=np.float32,
-            )
+            proj_v = np.hstack([pv[:, self._self_idx], pv[:, lo] + pv[:, hi]])
+            proj_y = py[:, lo] - py[:, hi]
             smoothed = np.stack([self._smooth(b, sigma) for b in self.basis])
+            # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
             self._synth = np.ascontiguousarray(smoothed.reshape(n_modes, -1), dtype=np.float32)
             self.coefficients = np.zeros(n_modes, dtype=np.float32)
+            self._set_modal_factors(proj_v, proj_y, smoothed.reshape(n_modes, -1))
         else:
-            self._proj = None
             inv = iy * np.sqrt(inv_scale)  # split the scale over both sides
             self._inv_r, self._inv_i = np.ascontiguousarray(inv.real), np.ascontiguousarray(inv.imag)
             self._inv_tr, self._inv_ti, self._inv_tmp = (np.empty((n, fov)) for _ in range(3))
             self._inv_tmp2 = np.empty((n, n))
+            self._map = self._correction.reshape(n, n)
             self._mask = (self.pupil > 0).astype(float)
             self._pupil_sum = float(self.pupil.sum())
             self._gauss = self._gauss_matrix(n, sigma)
@@ -183,40 +228,45 @@ class FastAndFurious:
             self.coefficients = np.zeros(0)
 
         # Work arrays.
-        self._p = np.empty((fov, fov))
-        self._pe_prev = np.empty((fov, fov))
-        self._vy = np.empty((2, fov, fov))  # [v, y]
         self._tmp = np.empty((fov, fov))
-        self._v_prev = np.empty((fov, fov))
-        self._div = np.empty((n, n))
-        self._div_t = np.empty((2 * fov, n))
-        self._div_f = np.empty((2 * fov, 2 * fov))
-        self._map = np.empty((n, n), dtype=np.float32 if self.basis is not None else float)
         self._applied_prev = np.zeros((n, n))
         self._command = np.zeros((n, n))
         self._shifted = np.empty((fov, fov))
-        self._a_flat = np.ascontiguousarray(self.a).ravel()
-        self._a2_flat = np.ascontiguousarray(self.a2).ravel()
-        # Flat views, made once: the step passes them straight to the kernels.
-        m, h = len(self._self_idx), len(self._pair_lo)
-        self._n_pairs = h
-        self._fold_pos = np.full(fov * fov, -1, dtype=np.int64)
-        self._fold_pos[self._self_idx] = np.arange(m)
-        self._fold_pos[self._pair_lo] = m + np.arange(h)
-        self._folded = np.empty(m + 2 * h, dtype=np.float32)
-        self._no_window = np.ones(fov * fov)
-        self._p_flat = self._p.ravel()
-        self._y_gain_flat = self._y_gain.ravel()
-        self._pe_prev_flat = self._pe_prev.ravel()
-        self._v_prev_flat = self._v_prev.ravel()
-        self._v_flat = self._vy[0].ravel()
-        self._y_flat = self._vy[1].ravel()
-        self._div_flat = self._div.ravel()
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
-        self._map_flat = self._map.ravel()
         self._pupil_flat = self.pupil.ravel()
         self.reset()
+
+    def _set_modal_factors(self, proj_v: np.ndarray, proj_y: np.ndarray,
+                           synth: np.ndarray) -> None:
+        """Factor the projection and synthesis matrices by parity, for kernels.modal_correction.
+
+        Each mode is (nearly) even or odd, so the v and y halves of the projection, and
+        the even and odd halves of the synthesis over pupil pixel pairs, have about half
+        the modes' rank each: stored as low-rank factors, the float32 matrices streamed
+        per step are half the size (the whole step's working set then fits in L2).
+        """
+        n_px = synth.shape[1]
+        lv, rv = _low_rank(proj_v)
+        ly, ry = _low_rank(proj_y)
+        self._proj_v = np.ascontiguousarray(rv, dtype=np.float32)
+        self._proj_y = np.ascontiguousarray(ry, dtype=np.float32)
+        # Pupil pixel k and its point reflection n*n - 1 - k (an odd grid's centre: itself).
+        reps = np.arange((n_px + 1) // 2)
+        even = 0.5 * (synth[:, reps] + synth[:, n_px - 1 - reps])
+        odd = 0.5 * (synth[:, reps] - synth[:, n_px - 1 - reps])
+        support = np.any(even != 0.0, axis=0) | np.any(odd != 0.0, axis=0)
+        self._synth_cols = support_cols = np.ascontiguousarray(reps[support])
+        le, re = _low_rank(even[:, support])
+        lo, ro = _low_rank(odd[:, support])
+        self._synth_e = np.ascontiguousarray(re, dtype=np.float32)
+        self._synth_o = np.ascontiguousarray(ro, dtype=np.float32)
+        # c = [lv ly] [rv v; ry y]; the map's even part is (le^T c) re, its odd part
+        # (lo^T c) ro: one small matrix gives c and the synthesis weights t = [le lo]^T c.
+        to_modes = np.hstack([lv, ly])
+        self._lift = np.ascontiguousarray(np.vstack([to_modes, np.hstack([le, lo]).T @ to_modes]))
+        n_work = self._folded.size + len(rv) + len(ry) + len(re) + len(ro) + 2 * len(support_cols)
+        self._fwork = np.zeros(n_work, dtype=np.float32)
 
     # -- configuration -------------------------------------------------------------
 
@@ -255,6 +305,16 @@ class FastAndFurious:
 
     # -- the step ------------------------------------------------------------------
 
+    def _frame(self, image: np.ndarray) -> np.ndarray:
+        """The image as a flat float array, moved to the reference centre if it is offset."""
+        src = np.ascontiguousarray(image, dtype=float).ravel()
+        if self._recentre is not None:
+            sy, sx_t = self._recentre
+            img = src.reshape(self._tmp.shape)
+            np.matmul(np.matmul(sy, img, out=self._tmp), sx_t, out=self._shifted)
+            src = self._shifted.ravel()
+        return src
+
     def normalise(self, image: np.ndarray) -> float:
         """Copy ``image`` into the F&F frame (``self.image``) and normalise it.
 
@@ -262,22 +322,15 @@ class FastAndFurious:
         Returns the flux scale (image units per reference unit); also sets
         ``last_noise_sigma`` (image units, estimated from the corners).
         """
-        src = np.ascontiguousarray(image, dtype=float).ravel()
-        if self._recentre is not None:
-            sy, sx_t = self._recentre
-            img = src.reshape(self._tmp.shape)
-            np.matmul(np.matmul(sy, img, out=self._tmp), sx_t, out=self._shifted)
-            src = self._shifted.ravel()
         scale, sigma = kernels.gather_normalise(
-            src, self._orient_idx, self.a2_sum, self._corner_pairs, self._p.ravel()
+            self._frame(image), self._orient_idx, self.a2_sum, self._corner_pairs,
+            self._fstate[0],
         )
         if scale <= 0.0:
-            raise ValueError("image has no positive flux")
-        # A frame whose total flux is within a few noise sigmas of zero would set the
-        # normalisation, and so the loop gain, at random: reject it (the loop holds).
+            raise ValueError(_REJECTED[kernels.NO_FLUX])
         noise = sigma if self.settings.noise_sigma is None else self.settings.noise_sigma
         if scale * self.a2_sum < MIN_FLUX_SNR * noise * self.fov_px:
-            raise ValueError("image flux too low for a reliable normalisation")
+            raise ValueError(_REJECTED[kernels.LOW_FLUX])
         self.last_noise_sigma = sigma
         return scale
 
@@ -301,44 +354,39 @@ class FastAndFurious:
         until the next call; copy it to keep it.
         """
         s = self.settings
-        fov = self.fov_px
-        scale = self.normalise(image)
-        if s.filter == "adaptive":
-            f = self.filter
-            sigma = (s.noise_sigma if s.noise_sigma is not None else self.last_noise_sigma) / scale
-            rc = f.max_rc_px
-            if sigma > 0.0:
-                rc = kernels.cutoff_radius(log(s.snr_threshold * sigma), f.peak_radii_px,
-                                           f.log_heights, rc)
-            w = f.window(rc, s.filter_width_px).ravel()
-            self.last_cutoff_px = rc
-        else:
-            w = self._no_window
-        applied = applied_rad.ravel()
-        have_div = self.iteration > 0
-        if have_div:
-            kernels.diversity(applied, self._applied_prev_flat, self._pupil_flat, self._div_flat)
-            np.matmul(self._fwd, self._div, out=self._div_t)  # [Re; Im] of fy @ dphi
-            np.matmul(self._div_t, self._fwd_t, out=self._div_f)
-        self.last_strehl = kernels.fields(
-            self._p_flat, w, self._reflect_idx, self._a_flat, self._a2_flat, self._y_gain_flat,
-            self._core_idx, self._core_ref, self._core_norm, self._div_f, have_div,
-            self._pe_prev_flat, self._v_prev_flat, self._fold_pos, self._n_pairs, fov % 2 == 0,
-            self._v_flat, self._y_flat, self._folded,
+        f = self.filter
+        applied = np.ascontiguousarray(applied_rad, dtype=float).ravel()
+        focal = (
+            self._frame(image), self._pix, self.a2_sum, self._corner_pairs, MIN_FLUX_SNR,
+            s.filter == "adaptive", -1.0 if s.noise_sigma is None else float(s.noise_sigma),
+            float(s.snr_threshold), float(s.filter_width_px), self._filt, f.table, f.table_key,
+            self.iteration > 0, applied, self._applied_prev_flat, self._pupil_flat, self._fwd,
+            self._dwork, self._quad, self._reflect_idx, self._const, self._core_idx,
+            self._core_ref, self._core_norm, self._fstate, self._n_pairs, self._folded,
         )
-        correction = self._reconstruct()
-        kernels.integrate(applied, correction.ravel(), s.gain, s.leak, self._command_flat,
-                          self._applied_prev_flat)
+        if self.basis is not None:
+            # One compiled call for the whole step: no Python between the stages.
+            status, _, sigma, rc, strehl = kernels.step_modal(
+                *focal, self._proj_v, self._proj_y, self._lift, self._synth_e, self._synth_o,
+                self._synth_cols, self._fwork, self.coefficients, self._correction,
+                float(s.gain), float(s.leak), self._command_flat,
+            )
+        else:
+            status, _, sigma, rc, strehl = kernels.focal_stages(*focal)
+        if status != kernels.OK:
+            raise ValueError(_REJECTED[status])
+        self.last_noise_sigma = sigma
+        if s.filter == "adaptive":
+            self.last_cutoff_px = rc
+        self.last_strehl = strehl
+        if self.basis is None:
+            kernels.integrate(applied, self._reconstruct().ravel(), float(s.gain),
+                              float(s.leak), self._command_flat, self._applied_prev_flat)
         self.iteration += 1
         return self._command
 
     def _reconstruct(self) -> np.ndarray:
-        """A Phi = FT^-1[v - i y] (Eq. 7), projected and smoothed, into ``self._map``."""
-        if self._proj is not None:
-            np.matmul(self._proj, self._folded, out=self.coefficients)
-            np.matmul(self.coefficients, self._synth, out=self._map_flat)
-            return self._map
-        # No modal basis: Re(iy (v - i y) iy^T) over the pupil, then DM-like smoothing.
+        """No modal basis: A Phi = Re FT^-1[v - i y] (Eq. 7) over the pupil, smoothed."""
         v, y = self._vy
         ir, ii = self._inv_r, self._inv_i
         t_r, t_i, m = self._inv_tr, self._inv_ti, self._map

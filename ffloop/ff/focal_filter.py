@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ffloop.ff.kernels import window_table
+
 RC_STEP_PX = 0.05
 
 
@@ -50,9 +52,12 @@ class AdaptiveFilter:
         self.peak_radii_px, self.peak_heights = ring_peaks(reference_psf, radius_px)
         self.log_heights = np.log(self.peak_heights)
         self.max_rc_px = float(radius_px.max()) + 10.0
-        self._radius_px = radius_px
-        self._cached_index = (-1, 0.0)
-        self._cached_window = np.empty_like(radius_px, dtype=float)
+        # w depends on the radius only: one weight per distinct radius, gathered per pixel.
+        self.radii_px, inverse = np.unique(radius_px, return_inverse=True)
+        self.radius_class = np.ascontiguousarray(inverse.reshape(radius_px.shape))
+        self.table = np.ones(2 * self.radii_px.size)  # [w per radius, ones (no filter)]
+        self.table_key = np.array([-1.0, 0.0])  # (r_c index, width) the table is for
+        self._window = np.empty_like(radius_px, dtype=float)
 
     def cutoff_radius_px(self, flux_scale: float, noise_sigma: float,
                          snr_threshold: float | None = None) -> float:
@@ -75,20 +80,17 @@ class AdaptiveFilter:
         h0, h1 = self.log_heights[m - 1], self.log_heights[m]
         return float(r0 + (r1 - r0) * (h0 - level) / (h0 - h1))
 
+    def update_table(self, rc_px: float, width_px: float = 1.0) -> None:
+        """``table[:n radii]`` = w(r) for ``rc_px`` rounded to RC_STEP_PX (recomputed only
+        when that or the width changes); the engine's step does the same in its kernel."""
+        window_table(rc_px, width_px, RC_STEP_PX, self.max_rc_px, self.radii_px, self.table,
+                     self.table_key)
+
     def window(self, rc_px: float, width_px: float = 1.0) -> np.ndarray:
-        """w(r) for ``rc_px`` rounded to RC_STEP_PX; recomputed only when that changes.
+        """w(r) for ``rc_px`` rounded to RC_STEP_PX, as an image.
 
         The returned array is reused: copy it to keep it.
         """
-        i = int(round(min(max(rc_px, 0.0), self.max_rc_px) / RC_STEP_PX))
-        if (i, width_px) != self._cached_index:
-            w = self._cached_window
-            np.subtract(self._radius_px, i * RC_STEP_PX, out=w)
-            w *= 1.0 / width_px
-            # Far outside r_c the weight is 0 to machine precision: clip to avoid overflow.
-            np.clip(w, -60.0, 60.0, out=w)
-            np.exp(w, out=w)
-            w += 1.0
-            np.reciprocal(w, out=w)
-            self._cached_index = (i, width_px)
-        return self._cached_window
+        self.update_table(rc_px, width_px)
+        np.take(self.table, self.radius_class, out=self._window)
+        return self._window

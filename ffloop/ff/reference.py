@@ -31,7 +31,7 @@ class ReferenceFF:
         pad = geometry.sampling_px_per_lod * n
         if abs(pad - round(pad)) > 1e-9:
             raise ValueError(f"sampling x pupil px = {pad} must be an integer for a padded FFT")
-        self.n_pad = int(round(pad))
+        self.n_pad = round(pad)
         self.n, self.fov = n, fov
         # The pupil grid is centred between pixels ((n-1)/2): a phase ramp makes the FFT
         # match that centre, so FT[A] is real as in the engine.

@@ -35,6 +35,21 @@ def mft_matrix(
     return w / n_pupil_px
 
 
+def mft_folded(n_pupil_px: int, fov_px: int, sampling: float) -> tuple[np.ndarray, np.ndarray]:
+    """One MFT axis folded by parity, for real inputs: ``(even, odd)`` = (Re, Im) parts.
+
+    Rows are the focal distances |u| = a / sampling, a = 0..fov_px // 2 (row
+    ``fov_px // 2 + a`` of :func:`mft_matrix`; row ``fov_px // 2 - a`` has the same real
+    part and the opposite imaginary part); columns the pupil pixels j < n/2, onto which
+    each mirror pixel n - 1 - j is folded (the real part is even in j, the imaginary part
+    odd). Shapes (fov_px // 2 + 1, (n_pupil_px + 1) // 2).
+    """
+    x = (np.arange((n_pupil_px + 1) // 2) - (n_pupil_px - 1) / 2) / n_pupil_px
+    u = np.arange(fov_px // 2 + 1) / sampling
+    w = np.exp(-2j * np.pi * np.outer(u, x)) / n_pupil_px
+    return np.ascontiguousarray(w.real), np.ascontiguousarray(w.imag)
+
+
 class MatrixFourierTransform:
     """Forward and inverse MFT between an (n, n) pupil and a (fov, fov) focal plane."""
 

@@ -93,7 +93,7 @@ def modal_basis(
     weighted = raw * sqrt_w
     weighted -= np.outer(weighted @ piston, piston)
     # SVD drops the combinations that PTT and Zernike share (global tip-tilt, etc.).
-    u, s, vt = np.linalg.svd(weighted, full_matrices=False)
+    _, s, vt = np.linalg.svd(weighted, full_matrices=False)
     keep = s > s[0] * 1e-6
     ortho = vt[keep]
     inside = weight > 0
