@@ -63,6 +63,7 @@ FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands 
 # Frames that cannot be used are taken in batches at most this far apart (much less than the
 # stall timeout; fewer than half the ring's capacity).
 FRAME_BATCH_MS = 10
+BATCH_LEAD_MS = 2  # a batch is taken this long before the first usable frame can come
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
@@ -376,13 +377,14 @@ class Worker(Node):
         now = time.monotonic_ns()
         ring = self.receiver.ring
         period_ns = self.receiver.frame_period_ns
+        usable = self.state is LoopState.CLOSED and self._applied_fresh
         if ring is None or period_ns <= 0:
             wait_ms = 0
         else:
             wait_ms = min(FRAME_BATCH_MS, ring.capacity * period_ns // 2_000_000)
-            if self.state is LoopState.CLOSED and self._applied_fresh:
-                # floor: awake before the first usable frame is read out
-                wait_ms = min(wait_ms, (self._usable_from_ns - now) // 1_000_000)
+            if usable:
+                # awake early enough to work through the batch before the first usable frame
+                wait_ms = min(wait_ms, (self._usable_from_ns - now) // 1_000_000 - BATCH_LEAD_MS)
         if wait_ms > 0:
             self._poll(self._poller, wait_ms)
         else:

@@ -290,9 +290,10 @@ class _Waits:
 def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
     waits = _Waits(tmp_path)
     try:
-        # settling at 2 kHz: frames wait in ZeroMQ until just before the command has settled
-        kind, ms = waits.wait(period_us=500, closed=True, settled_in_ms=5.5)
-        assert kind == "commands" and ms == 5
+        # settling at 2 kHz: frames wait in ZeroMQ until shortly before the command has
+        # settled (BATCH_LEAD_MS, to work through them before the first usable frame)
+        assert waits.wait(period_us=500, closed=True, settled_in_ms=5.5) == ("commands", 3)
+        assert waits.wait(period_us=500, closed=True, settled_in_ms=2.5)[0] == "frames"
         # a long settling: at most FRAME_BATCH_MS, and never half the ring's worth
         assert waits.wait(period_us=500, closed=True, settled_in_ms=500) == ("commands", 10)
         # open: nothing to use, batches too
