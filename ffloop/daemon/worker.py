@@ -388,17 +388,21 @@ class Worker(Node):
         if wait_ms > 0:
             self._poll(self._poller, wait_ms)
         else:
-            self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000))
+            # the frame may complete a step: handle it at once, not after another pass
+            self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000), take_frames=True)
 
-    def _poll(self, poller: zmq.Poller, timeout_ms: int) -> None:
-        """Wait on ``poller``; take what came (frames into the ring)."""
+    def _poll(self, poller: zmq.Poller, timeout_ms: int, take_frames: bool = False) -> None:
+        """Wait on ``poller``; take what came (frames into the ring, and handled if asked)."""
         events = dict(poller.poll(timeout_ms))
         if self.mailbox.fileno() in events:
             self.mailbox.run_pending()
-        if self.receiver.socket in events:
-            self.receiver.drain()
         if self._applied_sub in events:
             self._drain_applied()
+        if self.receiver.socket in events:
+            if take_frames and self._pending is None:
+                self._take_frames()
+            else:
+                self.receiver.drain()
 
     def _on_frame(self, slot: Any) -> None:
         self.last_frame_number = slot.frame_number

@@ -275,7 +275,7 @@ class _Waits:
         self.worker.receiver.ring = RingBuffer(capacity, (32, 32), np.float64, "drop_oldest")
         self.calls: list[tuple[str, int]] = []
         pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
-        self.worker._poll = lambda poller, ms: self.calls.append((pollers[id(poller)], ms))
+        self.worker._poll = lambda poller, ms, **_: self.calls.append((pollers[id(poller)], ms))
 
     def wait(self, *, period_us: int, closed: bool, settled_in_ms: float) -> tuple[str, int]:
         w = self.worker
