@@ -36,10 +36,16 @@ def test_snr_definition_on_the_dtts(dtts_bench):
     assert measured_snr(dtts_bench) == pytest.approx(50.0, rel=0.03)
 
 
+# Images are formed in float32; how symmetric they come out depends on the BLAS kernel's
+# summation order (1e-8 of the peak on an AMD EPYC, below 1e-9 on a Xeon).
+FLOAT32_IMAGE_ATOL = 1e-6
+
+
 def test_diffraction_limited_image_is_centred_and_point_symmetric(mithic_bench):
     img = mithic_bench.noiseless_image()
     assert np.unravel_index(np.argmax(img), img.shape) == (16, 16)
-    np.testing.assert_allclose(reflect(img), img, rtol=0, atol=1e-9 * img.max())
+    # the image is formed in float32: symmetric to its rounding (a wrong centre is O(1))
+    np.testing.assert_allclose(reflect(img), img, rtol=0, atol=FLOAT32_IMAGE_ATOL * img.max())
     np.testing.assert_allclose(mithic_bench.diffraction_limited_image(), img, atol=1e-9 * img.max())
     assert img[16, 16] == pytest.approx(mithic_bench.peak_e)
 
@@ -49,7 +55,9 @@ def test_vlt_polychromatic_image_is_centred_and_point_symmetric(dtts_bench):
     assert np.unravel_index(np.argmax(img), img.shape) == (16, 16)
     # Row and column 0 reflect outside the window (their partners are at +fov/2), and the
     # offset VLT spiders are point- but not mirror-symmetric: compare the rest.
-    np.testing.assert_allclose(reflect(img)[1:, 1:], img[1:, 1:], rtol=0, atol=1e-9 * img.max())
+    np.testing.assert_allclose(
+        reflect(img)[1:, 1:], img[1:, 1:], rtol=0, atol=FLOAT32_IMAGE_ATOL * img.max()
+    )
 
 
 def test_true_strehl_is_one_without_aberration_and_marechal_for_small_ones(mithic_bench):
@@ -233,3 +241,33 @@ def test_unchanged_wavefront_fast_path_gives_the_frames_of_the_full_path():
         for _ in range(2):
             np.testing.assert_array_equal(fast.expose(), full.expose())
         np.testing.assert_array_equal(fast.noiseless_image(), full.noiseless_image())
+
+
+@pytest.mark.parametrize("drift", [None, 2.0])
+def test_a_truth_state_gives_the_truth_of_its_instant_to_the_bit(drift):
+    bench = OpticalBench.from_spec(
+        BenchSpec.dtts(lwe_pattern="random", low_order_rms_nm=30.0, drift=drift, seed=5)
+    )
+    n = bench.corrector.ff_px
+    bench.apply(0.1 * np.random.default_rng(1).standard_normal((n, n)))
+    state = bench.truth_state()
+    assert state.strehl_and_rms_nm() == (bench.true_strehl(), bench.rms_nm())
+    np.testing.assert_array_equal(state.residual_phase_rad(), bench.residual_phase_rad())
+    before = state.strehl_and_rms_nm()
+    # Later changes (a command, the drift) do not reach a state already taken.
+    bench.apply(np.zeros((n, n)))
+    bench.advance(1.0)
+    assert state.strehl_and_rms_nm() == before
+    assert bench.truth_state().strehl_and_rms_nm() == (bench.true_strehl(), bench.rms_nm())
+    assert bench.true_strehl() != before[0]
+
+
+def test_an_unchanged_static_bench_reuses_its_truth_state():
+    bench = OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=5))
+    state = bench.truth_state()
+    assert bench.truth_state() is state
+    n = bench.corrector.ff_px
+    bench.apply(np.full((n, n), 0.05))
+    assert bench.truth_state() is not state
+    bench.set_static_nm(np.zeros((bench.n_px, bench.n_px)))
+    assert bench.truth_state().strehl_and_rms_nm() == (bench.true_strehl(), bench.rms_nm())
