@@ -123,7 +123,7 @@ def test_reflection_is_about_the_zero_frequency_pixel(vlt):
     np.testing.assert_array_equal(a.ravel()[idx].reshape(a.shape), point_reflect(a))
 
 
-def test_wrong_reflection_centre_breaks_the_loop(vlt, monkeypatch):
+def test_wrong_reflection_centre_breaks_the_loop(vlt):
     """Failing case: reflecting with x[::-1, ::-1] on an even grid stalls the loop.
 
     The plain flip reflects about a point half a pixel off the axis, so F&F converges to
@@ -133,7 +133,7 @@ def test_wrong_reflection_centre_breaks_the_loop(vlt, monkeypatch):
     good = run_loop(make_engine(vlt), TinyBench(vlt, aberration), 15)
     bad_engine = make_engine(vlt)
     plain_flip = np.arange(FOV * FOV).reshape(FOV, FOV)[::-1, ::-1].ravel().copy()
-    monkeypatch.setattr(bad_engine, "_reflect_idx", plain_flip)
+    bad_engine._reflect_idx[:] = plain_flip  # in place: the step reads its packed copy
     bad = run_loop(bad_engine, TinyBench(vlt, aberration), 15)
     assert good[-1] > 0.97
     assert bad[-1] < 0.92

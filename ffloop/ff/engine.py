@@ -31,6 +31,7 @@ from ffloop.optics.modes import BASIS_NAMES, modal_basis
 FILTER_NAMES = ("adaptive", "none")
 ORIENTATION_OPS = ("flip_x", "flip_y", "transpose")
 DM_ACTUATORS_ACROSS = 40  # 41x41 actuators: 40 pitches across the pupil
+_CACHE_LINE = 64  # bytes
 MIN_FLUX_SNR = 3.0  # total image flux over its noise (sigma * sqrt(n_pixels))
 # A frame whose total flux is within a few noise sigmas of zero would set the
 # normalisation, and so the loop gain, at random: it is rejected (the loop holds).
@@ -100,6 +101,14 @@ def _low_rank(m: np.ndarray, rtol: float = 1e-7) -> tuple[np.ndarray, np.ndarray
     return np.ascontiguousarray(u[:, :rank]), np.ascontiguousarray(s[:rank, None] * vt[:rank])
 
 
+def _aligned_zeros(size: int, dtype: type) -> np.ndarray:
+    """Zeros whose first element starts a cache line."""
+    itemsize = np.dtype(dtype).itemsize
+    raw = np.zeros(size * itemsize + _CACHE_LINE, dtype=np.uint8)
+    start = -raw.ctypes.data % _CACHE_LINE
+    return raw[start: start + size * itemsize].view(dtype)
+
+
 def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
     """Flat gather index applying flips/transposes in order: ``img.ravel()[idx]``."""
     idx = np.arange(shape[0] * shape[1]).reshape(shape)
@@ -130,11 +139,13 @@ class FastAndFurious:
         a = (fy @ self.pupil @ fy.T).real
         self.a0 = float(a[fov // 2, fov // 2])
         # The diversity is real: its transform goes by parity blocks through one folded
-        # axis (kernels.diversity_transform), the 1/a0 split over both axes.
+        # axis (kernels.diversity_transform), the 1/a0 split over both axes. The modal
+        # step does it in float32 (kernels.F32_SLOTS): the diversity only decides the sign
+        # of v, and float32 halves the transform's data and doubles its SIMD width.
         self._fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))) / np.sqrt(self.a0)
         na, nh = self._fwd.shape[1:]
         self._quad = np.zeros((4, na, na))
-        self._dwork = np.empty(4 * nh * (nh + na))
+        self._dwork = np.zeros(kernels.diversity_work_size(n, na, nh))
         self.a = a / self.a0
         self.a2 = self.a**2
         self.reference_psf = self.a2
@@ -176,7 +187,6 @@ class FastAndFurious:
         self._pix[1, self._self_idx] = np.arange(m)
         self._pix[1, self._pair_lo] = m + np.arange(h)
         self._pix[2] = f.radius_class.ravel()
-        self._orient_idx, self._fold_pos = self._pix[0], self._pix[1]
         self._folded = np.zeros(m + 2 * h)
         oy, ox = g.reference_offset_px
         self._recentre = None
@@ -185,13 +195,8 @@ class FastAndFurious:
 
         # Focal-plane constants [a, a^2, y gain] and state [p, pe_prev, v_prev, v, y].
         self._const = np.empty((3, fov * fov))
-        self._const[0], self._const[1] = self.a.ravel(), self.a2.ravel()
-        # y = a p_o / (2 a^2 + eps): the ratio is fixed until epsilon changes.
-        self._y_gain = self._const[2].reshape(fov, fov)
-        self._set_epsilon(self.settings.epsilon)
+        self._const[0], self._const[1] = self.a.ravel(), self.a2.ravel()  # row 2: epsilon
         self._fstate = np.zeros((5, fov * fov))
-        self._p, self._pe_prev, self._v_prev = (x.reshape(fov, fov) for x in self._fstate[:3])
-        self._vy = self._fstate[3:].reshape(2, fov, fov)  # [v, y]
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
         fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
@@ -232,10 +237,64 @@ class FastAndFurious:
         self._applied_prev = np.zeros((n, n))
         self._command = np.zeros((n, n))
         self._shifted = np.empty((fov, fov))
+        if self.basis is not None:
+            self._pack()
+        self._bind_views()
+        # y = a p_o / (2 a^2 + eps): the ratio is fixed until epsilon changes.
+        self._set_epsilon(self.settings.epsilon)
+        self.reset()
+
+    def _pack(self) -> None:
+        """Move the modal step's arrays into one aligned buffer per dtype (the slots of
+        kernels.F64_SLOTS, I64_SLOTS and F32_SLOTS; the attributes become views of them):
+        the compiled step then takes six arrays instead of thirty, and a fresh engine's
+        arrays sit at the same alignment (bitwise-reproducible vectorised sums). The
+        diversity transform's arrays are cast to float32 here."""
+        f = self.filter
+        self._scalars = np.array([self.a2_sum, self._core_norm, MIN_FLUX_SNR])
+        self._counts = np.array([self._n_pairs], dtype=np.int64)
+        owners = {  # slot: (object, attribute)
+            "filt": (self, "_filt"), "w_table": (f, "table"), "w_key": (f, "table_key"),
+            "applied_prev": (self, "_applied_prev"), "pupil": (self, "pupil"),
+            "fwd": (self, "_fwd"), "dwork": (self, "_dwork"), "quad": (self, "_quad"),
+            "const": (self, "_const"), "core_ref": (self, "_core_ref"),
+            "fstate": (self, "_fstate"), "folded": (self, "_folded"), "lift": (self, "_lift"),
+            "correction": (self, "_correction"), "command": (self, "_command"),
+            "scalars": (self, "_scalars"), "pix": (self, "_pix"),
+            "corner": (self, "_corner_pairs"), "reflect": (self, "_reflect_idx"),
+            "core": (self, "_core_idx"), "cols": (self, "_synth_cols"),
+            "counts": (self, "_counts"), "proj_v": (self, "_proj_v"),
+            "proj_y": (self, "_proj_y"), "synth_e": (self, "_synth_e"),
+            "synth_o": (self, "_synth_o"), "fwork": (self, "_fwork"),
+            "coefficients": (self, "coefficients"),
+        }
+        layout = []
+        buffers = []
+        for slots, dtype in [(kernels.F64_SLOTS, np.float64), (kernels.I64_SLOTS, np.int64),
+                             (kernels.F32_SLOTS, np.float32)]:
+            arrays = [np.asarray(getattr(*owners[slot]), dtype=dtype) for slot in slots]
+            per_line = _CACHE_LINE // np.dtype(dtype).itemsize
+            offsets = np.cumsum([0] + [-(-a.size // per_line) * per_line for a in arrays])
+            buf = _aligned_zeros(int(offsets[-1]), dtype)
+            for slot, a, o in zip(slots, arrays, offsets):
+                view = buf[o: o + a.size].reshape(a.shape)
+                view[...] = a
+                setattr(*owners[slot], view)
+                layout.append((o, *a.shape, *(1,) * (3 - a.ndim)))
+            buffers.append(buf)
+        self._f64, self._i64, self._f32 = buffers
+        self._layout = np.array(layout, dtype=np.int64)
+
+    def _bind_views(self) -> None:
+        """Named views of the packed arrays (rebound after :meth:`_pack`)."""
+        fov = self.fov_px
+        self._y_gain = self._const[2].reshape(fov, fov)
+        self._p, self._pe_prev, self._v_prev = (x.reshape(fov, fov) for x in self._fstate[:3])
+        self._vy = self._fstate[3:].reshape(2, fov, fov)  # [v, y]
+        self._orient_idx, self._fold_pos = self._pix[0], self._pix[1]
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
         self._pupil_flat = self.pupil.ravel()
-        self.reset()
 
     def _set_modal_factors(self, proj_v: np.ndarray, proj_y: np.ndarray,
                            synth: np.ndarray) -> None:
@@ -267,6 +326,17 @@ class FastAndFurious:
         self._lift = np.ascontiguousarray(np.vstack([to_modes, np.hstack([le, lo]).T @ to_modes]))
         n_work = self._folded.size + len(rv) + len(ry) + len(re) + len(ro) + 2 * len(support_cols)
         self._fwork = np.zeros(n_work, dtype=np.float32)
+
+    @property
+    def a2_sum(self) -> float:
+        """Sum of a^2 over the normalisation window (the FOV)."""
+        return self._a2_sum
+
+    @a2_sum.setter
+    def a2_sum(self, value: float) -> None:
+        self._a2_sum = float(value)
+        if hasattr(self, "_scalars"):  # the modal step reads its packed copy
+            self._scalars[0] = self._a2_sum
 
     # -- configuration -------------------------------------------------------------
 
@@ -356,23 +426,25 @@ class FastAndFurious:
         s = self.settings
         f = self.filter
         applied = np.ascontiguousarray(applied_rad, dtype=float).ravel()
-        focal = (
-            self._frame(image), self._pix, self.a2_sum, self._corner_pairs, MIN_FLUX_SNR,
-            s.filter == "adaptive", -1.0 if s.noise_sigma is None else float(s.noise_sigma),
-            float(s.snr_threshold), float(s.filter_width_px), self._filt, f.table, f.table_key,
-            self.iteration > 0, applied, self._applied_prev_flat, self._pupil_flat, self._fwd,
-            self._dwork, self._quad, self._reflect_idx, self._const, self._core_idx,
-            self._core_ref, self._core_norm, self._fstate, self._n_pairs, self._folded,
-        )
+        frame = self._frame(image)
+        adaptive = s.filter == "adaptive"
+        noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
         if self.basis is not None:
             # One compiled call for the whole step: no Python between the stages.
-            status, _, sigma, rc, strehl = kernels.step_modal(
-                *focal, self._proj_v, self._proj_y, self._lift, self._synth_e, self._synth_o,
-                self._synth_cols, self._fwork, self.coefficients, self._correction,
-                float(s.gain), float(s.leak), self._command_flat,
+            status, sigma, rc, strehl = kernels.step_modal(
+                frame, applied, self._f64, self._i64, self._f32, self._layout, adaptive,
+                noise, float(s.snr_threshold), float(s.filter_width_px), self.iteration > 0,
+                float(s.gain), float(s.leak),
             )
         else:
-            status, _, sigma, rc, strehl = kernels.focal_stages(*focal)
+            status, _, sigma, rc, strehl = kernels.focal_stages(
+                frame, self._pix, self.a2_sum, self._corner_pairs, MIN_FLUX_SNR, adaptive,
+                noise, float(s.snr_threshold), float(s.filter_width_px), self._filt, f.table,
+                f.table_key, self.iteration > 0, applied, self._applied_prev_flat,
+                self._pupil_flat, self._fwd, self._dwork, self._quad, self._reflect_idx,
+                self._const, self._core_idx, self._core_ref, self._core_norm, self._fstate,
+                self._n_pairs, self._folded,
+            )
         if status != kernels.OK:
             raise ValueError(_REJECTED[status])
         self.last_noise_sigma = sigma

@@ -80,6 +80,11 @@ def window_table(rc, width, step, max_rc, radii, table, key):
     key[1] = width
 
 
+def diversity_work_size(n: int, na: int, nh: int) -> int:
+    """Floats of work space :func:`diversity_transform` needs."""
+    return n * n + 4 * nh * (nh + na)
+
+
 @njit(cache=True, nogil=True)
 def diversity_transform(applied, applied_prev, pupil, fwd, work, quad):
     """Forward MFT of the diversity A (applied - applied_prev), by parity blocks.
@@ -89,31 +94,34 @@ def diversity_transform(applied, applied_prev, pupil, fwd, work, quad):
     is folded into its four parity blocks (even/odd along y, even/odd along x), so the
     transform costs (na, nh) products instead of full (fov, n) ones. Writes ``quad``
     (4, na, na) = [EE, EO, OE, OO]; the field at (sy |u_y|, sx |u_x|) is
-    Re = EE - sy sx OO, Im = sx EO + sy OE. ``work`` holds >= 4 nh (nh + na) floats.
+    Re = EE - sy sx OO, Im = sx EO + sy OE. ``work`` holds >= :func:`diversity_work_size`
+    floats. ``fwd``, ``work`` and ``quad`` are all float64 or all float32 (the modal step).
     """
     na, nh = fwd.shape[1], fwd.shape[2]
     n = int(np.sqrt(applied.size))
-    if work.size < 4 * nh * (nh + na):
+    if work.size < n * n + 4 * nh * (nh + na):
         raise ValueError("diversity_transform: work array too small")
+    # The diversity in one contiguous pass first (it vectorises), then its folds read
+    # rows of it: four strided gathers per pixel cost twice as much.
+    d = work[: n * n]
+    for k in range(n * n):
+        d[k] = pupil[k] * (applied[k] - applied_prev[k])
     # [Dee; Doe] (even along x) and [Deo; Doo] (odd along x), each (2 nh, nh).
-    blocks = work[: 4 * nh * nh].reshape((2, 2 * nh, nh))
+    blocks = work[n * n: n * n + 4 * nh * nh].reshape((2, 2 * nh, nh))
     for j in range(nh):
         j2 = n - 1 - j
         cy = 0.0 if j2 == j else 1.0  # the centre row of an odd grid is its own mirror
+        row, mirror = d[j * n: j * n + n], d[j2 * n: j2 * n + n]
         for l in range(nh):
             l2 = n - 1 - l
             cx = 0.0 if l2 == l else 1.0
-            d00 = pupil[j * n + l] * (applied[j * n + l] - applied_prev[j * n + l])
-            d10 = pupil[j2 * n + l] * (applied[j2 * n + l] - applied_prev[j2 * n + l])
-            d01 = pupil[j * n + l2] * (applied[j * n + l2] - applied_prev[j * n + l2])
-            d11 = pupil[j2 * n + l2] * (applied[j2 * n + l2] - applied_prev[j2 * n + l2])
-            ep, om = d00 + cy * d10, d00 - d10  # even/odd along y, column l
-            ep2, om2 = d01 + cy * d11, d01 - d11  # the same for the mirror column l2
+            ep, om = row[l] + cy * mirror[l], row[l] - mirror[l]  # even/odd along y
+            ep2, om2 = row[l2] + cy * mirror[l2], row[l2] - mirror[l2]  # mirror column
             blocks[0, j, l] = ep + cx * ep2  # Dee
             blocks[0, nh + j, l] = om + cx * om2  # Doe
             blocks[1, j, l] = ep - ep2  # Deo
             blocks[1, nh + j, l] = om - om2  # Doo
-    half = work[4 * nh * nh: 4 * nh * (nh + na)].reshape((2, 2 * nh, na))
+    half = work[n * n + 4 * nh * nh: n * n + 4 * nh * (nh + na)].reshape((2, 2 * nh, na))
     re, im = fwd[0], fwd[1]
     np.dot(blocks[0], re.T, half[0])  # along x: cosine part of the x-even blocks
     np.dot(blocks[1], im.T, half[1])  # sine part of the x-odd blocks
@@ -338,23 +346,66 @@ def integrate(applied, correction, gain, leak, out, applied_prev):
         applied_prev[k] = applied[k]
 
 
+# The modal step's arrays are carved from three buffers, one per dtype, so that the
+# compiled call takes a handful of arguments (numba's dispatch costs ~0.15 us per array
+# argument). ``layout[slot]`` = (offset, d0, d1, d2) in that slot's buffer, unused
+# dimensions 1; the engine packs the buffers in this order (F64_SLOTS, then I64_SLOTS,
+# then F32_SLOTS, one layout row each).
+F64_SLOTS = ("filt", "w_table", "w_key", "applied_prev", "pupil", "const", "core_ref",
+             "fstate", "folded", "lift", "correction", "command", "scalars")
+I64_SLOTS = ("pix", "corner", "reflect", "core", "cols", "counts")
+F32_SLOTS = ("fwd", "dwork", "quad", "proj_v", "proj_y", "synth_e", "synth_o", "fwork",
+             "coefficients")
+(FILT, W_TABLE, W_KEY, APPLIED_PREV, PUPIL, CONST, CORE_REF, FSTATE, FOLDED, LIFT,
+ CORRECTION, COMMAND, SCALARS) = range(len(F64_SLOTS))
+PIX, CORNER, REFLECT, CORE, COLS, COUNTS = range(len(F64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS))
+FWD, DWORK, QUAD, PROJ_V, PROJ_Y, SYNTH_E, SYNTH_O, FWORK, COEFFICIENTS = range(
+    len(F64_SLOTS) + len(I64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS) + len(F32_SLOTS))
+# SCALARS holds [a^2 sum, core norm, min flux S/N]; COUNTS [n pixel pairs].
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _flat(buf, layout, slot):
+    o = layout[slot, 0]
+    return buf[o: o + layout[slot, 1] * layout[slot, 2] * layout[slot, 3]]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mat(buf, layout, slot):
+    return _flat(buf, layout, slot).reshape((layout[slot, 1], layout[slot, 2]))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cube(buf, layout, slot):
+    return _flat(buf, layout, slot).reshape((layout[slot, 1], layout[slot, 2], layout[slot, 3]))
+
+
 @njit(cache=True, nogil=True)
-def step_modal(image, pix, a2_sum, corner, min_flux_snr, adaptive, noise_sigma,
-               snr_threshold, width, filt, w_table, w_key, have_div, applied, applied_prev,
-               pupil, fwd, dwork, quad, reflect, const, core, core_ref, core_norm, fstate,
-               n_pairs, folded, proj_v, proj_y, lift, synth_e, synth_o, cols, fwork,
-               coefficients, correction, gain, leak, command):
+def step_modal(image, applied, f64, i64, f32, layout, adaptive, noise_sigma, snr_threshold,
+               width, have_div, gain, leak):
     """The whole F&F step with a modal basis: :func:`focal_stages`, then
-    :func:`modal_correction` and :func:`integrate`. Same return as :func:`focal_stages`;
-    a rejected frame leaves the command and the loop state as they were."""
-    res = focal_stages(image, pix, a2_sum, corner, min_flux_snr, adaptive, noise_sigma,
-                       snr_threshold, width, filt, w_table, w_key, have_div, applied,
-                       applied_prev, pupil, fwd, dwork, quad, reflect, const, core, core_ref,
-                       core_norm, fstate, n_pairs, folded)
-    if res[0] != OK:
-        return res
-    n_v = folded.size - n_pairs
-    modal_correction(folded, n_v, proj_v, proj_y, lift, synth_e, synth_o, cols, fwork,
-                     coefficients, correction)
-    integrate(applied, correction, gain, leak, command, applied_prev)
-    return res
+    :func:`modal_correction` and :func:`integrate`, on the packed buffers (see F64_SLOTS).
+    Returns (status, corner noise sigma, r_c, Strehl term); a rejected frame leaves the
+    command and the loop state as they were."""
+    scalars = _flat(f64, layout, SCALARS)
+    folded = _flat(f64, layout, FOLDED)
+    n_pairs = i64[layout[COUNTS, 0]]
+    status, _, sigma, rc, strehl = focal_stages(
+        image, _mat(i64, layout, PIX), scalars[0], _mat(i64, layout, CORNER), scalars[2],
+        adaptive, noise_sigma, snr_threshold, width, _mat(f64, layout, FILT),
+        _flat(f64, layout, W_TABLE), _flat(f64, layout, W_KEY), have_div, applied,
+        _flat(f64, layout, APPLIED_PREV), _flat(f64, layout, PUPIL), _cube(f32, layout, FWD),
+        _flat(f32, layout, DWORK), _cube(f32, layout, QUAD), _flat(i64, layout, REFLECT),
+        _mat(f64, layout, CONST), _flat(i64, layout, CORE), _flat(f64, layout, CORE_REF),
+        scalars[1], _mat(f64, layout, FSTATE), n_pairs, folded)
+    if status != OK:
+        return status, sigma, rc, strehl
+    correction = _flat(f64, layout, CORRECTION)
+    modal_correction(folded, folded.size - n_pairs, _mat(f32, layout, PROJ_V),
+                     _mat(f32, layout, PROJ_Y), _mat(f64, layout, LIFT),
+                     _mat(f32, layout, SYNTH_E), _mat(f32, layout, SYNTH_O),
+                     _flat(i64, layout, COLS), _flat(f32, layout, FWORK),
+                     _flat(f32, layout, COEFFICIENTS), correction)
+    integrate(applied, correction, gain, leak, _flat(f64, layout, COMMAND),
+              _flat(f64, layout, APPLIED_PREV))
+    return status, sigma, rc, strehl

@@ -10,19 +10,21 @@ from ffloop.optics.fourier import focal_coordinates, mft_folded, mft_matrix
 from ffloop.optics.pupils import clear_pupil, vlt_pupil
 
 
+@pytest.mark.parametrize("dtype, rtol", [(np.float64, 1e-12), (np.float32, 1e-6)])
 @pytest.mark.parametrize("n, fov", [(40, 32), (41, 33), (40, 33), (41, 32)])
-def test_diversity_transform_is_the_full_mft(n, fov):
-    """The parity-block transform gives FT[A dphi] on every pixel, even and odd grids."""
+def test_diversity_transform_is_the_full_mft(n, fov, dtype, rtol):
+    """The parity-block transform gives FT[A dphi] on every pixel, even and odd grids,
+    in float64 and in float32 (as the modal step runs it)."""
     q = 3.5
     rng = np.random.default_rng(1)
     pupil = clear_pupil(n)
     applied, prev = rng.standard_normal((2, n, n))
     fy = mft_matrix(n, fov, q)
     expected = fy @ (pupil * (applied - prev)) @ fy.T
-    fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q)))
+    fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q)), dtype=dtype)
     na, nh = fwd.shape[1:]
-    quad = np.zeros((4, na, na))
-    work = np.zeros(4 * nh * (nh + na))
+    quad = np.zeros((4, na, na), dtype=dtype)
+    work = np.zeros(kernels.diversity_work_size(n, na, nh), dtype=dtype)
     kernels.diversity_transform(applied.ravel(), prev.ravel(), pupil.ravel(), fwd, work, quad)
     ee, eo, oe, oo = quad
     c = fov // 2
@@ -31,8 +33,8 @@ def test_diversity_transform_is_the_full_mft(n, fov):
     got_re = ee[ay[:, None], ay[None, :]] - (sy[:, None] * sy[None, :]) * oo[ay[:, None], ay[None, :]]
     got_im = sy[None, :] * eo[ay[:, None], ay[None, :]] + sy[:, None] * oe[ay[:, None], ay[None, :]]
     scale = np.abs(expected).max()
-    np.testing.assert_allclose(got_re, expected.real, atol=1e-12 * scale)
-    np.testing.assert_allclose(got_im, expected.imag, atol=1e-12 * scale)
+    np.testing.assert_allclose(got_re, expected.real, atol=rtol * scale)
+    np.testing.assert_allclose(got_im, expected.imag, atol=rtol * scale)
 
 
 def test_odd_diversity_has_exactly_no_even_part():
@@ -45,7 +47,7 @@ def test_odd_diversity_has_exactly_no_even_part():
     na, nh = fwd.shape[1:]
     quad = np.ones((4, na, na))
     kernels.diversity_transform(tip.ravel(), np.zeros(n * n), pupil.ravel(), fwd,
-                                np.zeros(4 * nh * (nh + na)), quad)
+                                np.zeros(kernels.diversity_work_size(n, na, nh)), quad)
     assert np.all(quad[0] == 0.0) and np.all(quad[3] == 0.0)  # EE, OO
     assert np.abs(quad[1]).max() > 1e-3
 
