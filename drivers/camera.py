@@ -214,6 +214,8 @@ class Camera(abc.ABC):
         CameraError
             The camera is not running or the device failed.
         """
+        # Every check runs on every call (the caller may be anyone), each as cheaply as it can:
+        # at 2 kHz this is part of the frame budget.
         if not self._running:
             raise CameraError(f"{type(self).__name__} is not started; call start(rate_hz) first")
         if not isinstance(out, np.ndarray):
@@ -223,11 +225,15 @@ class Camera(abc.ABC):
                 f"out has shape {out.shape} dtype {out.dtype}; "
                 f"this camera needs shape {self.shape} dtype {self.dtype}"
             )
-        if not (out.flags.c_contiguous and out.flags.writeable):
+        flags = out.flags
+        if not (flags.c_contiguous and flags.writeable):
             raise ValueError("out must be C-contiguous and writeable")
-        timeout = as_real("timeout_s", timeout_s)
-        if timeout < 0.0:
-            raise ValueError(f"timeout_s must be >= 0, got {timeout_s!r}")
+        if type(timeout_s) is float and 0.0 <= timeout_s < math.inf:
+            timeout = timeout_s  # what as_real and the sign check below accept, without calls
+        else:
+            timeout = as_real("timeout_s", timeout_s)
+            if timeout < 0.0:
+                raise ValueError(f"timeout_s must be >= 0, got {timeout_s!r}")
         return self._read_into(out, timeout)
 
     # ------------------------------------------------------------------ format

@@ -149,6 +149,54 @@ class BenchSpec:
         return replace(base, **changes)  # type: ignore[arg-type]
 
 
+class TruthState:
+    """What the bench's true Strehl and residual RMS depend on, frozen at one instant.
+
+    Taken under the bench's lock by :meth:`OpticalBench.truth_state` (a copy of the corrector
+    surface, tens of us), computed from outside it (:meth:`strehl_and_rms_nm`, milliseconds
+    on the 240-px grid), so that whoever renders frames is not held up meanwhile.
+    """
+
+    __slots__ = ("_aberration_rad", "_amplitude", "_nm_to_rad", "_pupil", "_result", "_surface_rad")
+
+    def __init__(
+        self,
+        aberration_rad: np.ndarray,
+        surface_rad: np.ndarray,
+        pupil: np.ndarray,
+        amplitude: np.ndarray,
+        nm_to_rad: float,
+    ) -> None:
+        self._aberration_rad = aberration_rad
+        self._surface_rad = surface_rad
+        self._pupil = pupil
+        self._amplitude = amplitude
+        self._nm_to_rad = nm_to_rad
+        self._result: tuple[float, float] | None = None
+
+    def residual_phase_rad(self) -> np.ndarray:
+        """:meth:`OpticalBench.residual_phase_rad` of that instant (new array)."""
+        return _residual_phase_rad(self._aberration_rad, self._surface_rad, self._pupil)
+
+    def strehl_and_rms_nm(self) -> tuple[float, float]:
+        """(:meth:`OpticalBench.true_strehl`, :meth:`OpticalBench.rms_nm`) of that instant, the
+        same values; computed once."""
+        if self._result is None:
+            phi = self.residual_phase_rad()
+            strehl = metrics.true_strehl(phi, self._amplitude)
+            rms_nm = metrics.residual_rms(phi, self._pupil) / self._nm_to_rad
+            self._result = (strehl, rms_nm)
+        return self._result
+
+
+def _residual_phase_rad(
+    aberration_rad: np.ndarray, surface_rad: np.ndarray, pupil: np.ndarray
+) -> np.ndarray:
+    phi = aberration_rad + surface_rad
+    phi -= float((pupil * phi).sum()) / float(pupil.sum())
+    return phi
+
+
 def _fit_weight(kind: str, n_px: int, rotation_deg: float) -> np.ndarray:
     """Binary F&F-resolution pupil for the DM fit (pixel centres inside the aperture)."""
     return (make_pupil(kind, n_px, rotation_deg) >= 0.5).astype(float)
@@ -238,6 +286,7 @@ class OpticalBench:
         # known without comparing the 240x240 phase each frame.
         self._intensity_key: tuple[object, ...] | None = None
         self._static_version = 0
+        self._truth_cache: tuple[tuple[object, ...], TruthState] | None = None
 
         # Source brightness from the S/N of the diffraction-limited image.
         dl = detector.bin(self._native_intensity(np.zeros((n, n))))
@@ -394,10 +443,34 @@ class OpticalBench:
         Excludes the XAO halo, a random frame-to-frame term (its expected Strehl factor is
         ``exp(-(2 pi rms / lambda)^2)``). New (n, n) array in rad at the bench wavelength.
         """
-        phi = self.aberration_rad()
-        phi += self.corrector.surface_unwrapped_rad
-        phi -= float((self.pupil * phi).sum()) / float(self.pupil.sum())
-        return phi
+        return _residual_phase_rad(
+            self.aberration_rad(), self.corrector.surface_unwrapped_rad, self.pupil
+        )
+
+    def truth_state(self) -> TruthState:
+        """The inputs of :meth:`true_strehl` and :meth:`rms_nm` now, frozen (see
+        :class:`TruthState`): cheap enough to take under the lock a renderer shares.
+
+        The corrector surface is copied (it changes in place); the static aberration, the
+        pupil and the amplitude are shared, as they are replaced, never changed in place. On a
+        static bench whose corrector and static aberration have not changed since the last
+        call, that state (and its computed values) is returned again.
+        """
+        corrector = self.corrector
+        key = (corrector, corrector.surface_version, self._static_version, id(self._amplitude))
+        cached = self._truth_cache
+        if self.drifting_lwe is None and cached is not None and cached[0] == key:
+            return cached[1]
+        aberration = self._static_rad if self.drifting_lwe is None else self.aberration_rad()
+        state = TruthState(
+            aberration,
+            corrector.surface_unwrapped_rad.copy(),
+            self.pupil,
+            self._amplitude,
+            self._nm_to_rad,
+        )
+        self._truth_cache = (key, state)  # the state holds the amplitude: its id stays unique
+        return state
 
     def true_strehl(self) -> float:
         """``|sum A e^{i phi}|^2 / |sum A|^2`` of the residual phase (A: apodised pupil)."""
@@ -479,8 +552,8 @@ class OpticalBench:
         (fov, fov) background-subtracted frame in e-, optical axis on pixel fov // 2.
         """
         inten = self._exposure_intensity(include_halo=True)
-        np.multiply(inten, self.electrons_scale, out=self._expected)
-        frame = self.detector.readout(self._expected, out=out)
+        # readout(inten * electrons_scale) with the product fused into the noise pass
+        frame = self.detector._readout(inten, self.electrons_scale, self._expected, out)
         self.frames += 1
         self.advance(self.detector.frame_period_s)
         return frame

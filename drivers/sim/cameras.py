@@ -61,6 +61,7 @@ __all__ = [
 ]
 
 _NS = 1_000_000_000
+_FLOAT64 = np.dtype(np.float64)
 
 # ---------------------------------------------------------------------- CoolSnap HQ2 timing
 COOLSNAP_SENSOR_SHAPE = CoolSnapDetector.SENSOR_SHAPE  # (rows, cols) = (1040, 1392), Sony ICX285
@@ -237,7 +238,7 @@ class _SimCamera(Camera):
     # ------------------------------------------------------------------ format
     @property
     def dtype(self) -> np.dtype:
-        return np.dtype(np.float64)
+        return _FLOAT64
 
     # ------------------------------------------------------------------ exposure
     @property
@@ -300,20 +301,26 @@ class _SimCamera(Camera):
         return self._t0_ns + (index + 1) * self._period_ns
 
     def _read_into(self, out: np.ndarray, timeout_s: float) -> FrameMeta:
+        # The per-frame path (2 kHz on the DTTS): the fault knobs cost one test each when off.
         now = time.monotonic_ns()
         limit = now + round(timeout_s * _NS)
-        index = self._after_stall(self._next_index)
-        if index is None:
-            _sleep_until(limit)
-            raise FrameTimeout(f"{type(self).__name__}: no frame within {timeout_s} s (stalled)")
-        latest = (now - self._t0_ns) // self._period_ns - 1  # newest frame already read out
+        next_index = index = self._next_index
+        if self._stall_after is not None and not self._stall_done:
+            index = self._after_stall(index)
+            if index is None:
+                _sleep_until(limit)
+                raise FrameTimeout(
+                    f"{type(self).__name__}: no frame within {timeout_s} s (stalled)"
+                )
+        t0, period = self._t0_ns, self._period_ns
+        latest = (now - t0) // period - 1  # newest frame already read out
         # Like a real camera's FIFO, the last BUFFER_FRAMES frames wait for a late reader;
         # older ones are overwritten and counted as dropped.
         oldest_kept = latest - self.BUFFER_FRAMES + 1
         if oldest_kept > index:
             self.dropped_frames += oldest_kept - index
             index = oldest_kept
-        deadline = self._deadline_ns(index)
+        deadline = t0 + (index + 1) * period  # _deadline_ns(index)
         if deadline > limit:
             _sleep_until(limit)
             raise FrameTimeout(f"{type(self).__name__}: no frame within {timeout_s} s")
@@ -321,19 +328,21 @@ class _SimCamera(Camera):
         # then): render it from that moment and hand it over at its readout, so the rendering
         # time is not added to the frame's latency, as on a camera that reads out as it goes.
         exposure_start_ns = deadline - round(self._exposure_s * _NS)
-        _sleep_until(exposure_start_ns)
-        skipped = index - self._next_index
+        if exposure_start_ns > now:
+            _sleep_until(exposure_start_ns)
+        skipped = index - next_index
         self._next_index = index + 1
         frame_number = self._run_base + index
         self._next_frame_number = frame_number + 1
         self._reads += 1
-        failed = self._error_every is not None and self._reads % self._error_every == 0
+        error_every = self._error_every
+        failed = error_every is not None and self._reads % error_every == 0
         sim = self._sim
         with sim.lock:
             if skipped:
-                sim.bench.advance(skipped * self._period_ns / _NS)
+                sim.bench.advance(skipped * period / _NS)
             if failed:
-                sim.bench.advance(self._period_ns / _NS)
+                sim.bench.advance(period / _NS)
             else:
                 command_id = sim.settle(exposure_start_ns)
                 saturated = self._render(out)
@@ -347,8 +356,9 @@ class _SimCamera(Camera):
                 f"{type(self).__name__}: simulated driver error on frame {frame_number} "
                 f"(error_every_n_frames={self._error_every})"
             )
-        for y, x in self._nan_pixels:
-            out[y, x] = np.nan
+        if self._nan_pixels:
+            for y, x in self._nan_pixels:
+                out[y, x] = np.nan
         if self._saturated_pixels:
             level = self.saturation_level_e
             for y, x in self._saturated_pixels:
@@ -392,8 +402,9 @@ class _SimCamera(Camera):
 
     def _render(self, out: np.ndarray) -> bool:
         """Expose the bench into ``out``; return the saturation flag. Called under the lock."""
-        self._sim.bench.expose(out)
-        return bool(self._sim.bench.detector.last_saturated)
+        bench = self._sim.bench
+        bench.expose(out)
+        return bench.detector.last_saturated
 
 
 def _sleep_until(deadline_ns: int) -> None:

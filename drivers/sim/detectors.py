@@ -16,17 +16,189 @@ passed in (the bench's). Fault knobs: ``bad_pixels`` (pixel -> value, e.g. NaN o
 
 from __future__ import annotations
 
+import ctypes
 from collections.abc import Callable
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+from numba.np.random.distributions import random_standard_normal
+from numba.np.random.generator_core import next_double
 
 from ffloop.optics.fourier import rebin_matrix
 
 FrameHook = Callable[[np.ndarray, "Detector"], None]
 
 
+# numpy's Generator.poisson refuses lam above this (int64 max minus 10 sigma).
+POISSON_LAM_MAX = float(np.iinfo(np.int64).max - np.sqrt(np.iinfo(np.int64).max) * 10)
+_BITGEN_TYPE = types.NumPyRandomBitGeneratorType("bit_generator")
+
+
+def bitgen_pointers(rng: np.random.Generator) -> np.ndarray:
+    """(state, next_uint64, next_uint32, next_double) addresses of ``rng``'s bit generator,
+    for :func:`_bitgen`. Valid while the bit generator lives (the caller holds ``rng``)."""
+    iface = rng.bit_generator.ctypes
+    return np.array(
+        [
+            iface.state_address,
+            ctypes.cast(iface.next_uint64, ctypes.c_void_p).value,
+            ctypes.cast(iface.next_uint32, ctypes.c_void_p).value,
+            ctypes.cast(iface.next_double, ctypes.c_void_p).value,
+        ],
+        dtype=np.uint64,
+    )
+
+
+@intrinsic
+def _bitgen(typingctx, pointers):  # type: ignore[no-untyped-def]
+    """numba's bit-generator value from :func:`bitgen_pointers`: what numba builds when a
+    Generator is passed in (three ``ctypes.cast`` per call, ~10 us), built once instead."""
+    sig = _BITGEN_TYPE(pointers)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        ptrs = context.make_array(signature.args[0])(context, builder, args[0])
+
+        def load(i):  # type: ignore[no-untyped-def]
+            return builder.load(cgutils.gep(builder, ptrs.data, i))
+
+        struct = cgutils.create_struct_proxy(_BITGEN_TYPE)(context, builder)
+        struct.parent = cgutils.get_null_value(struct.parent.type)
+        struct.state_address = load(0)
+        struct.state = load(0)
+        struct.fnptr_next_uint64 = load(1)
+        struct.fnptr_next_uint32 = load(2)
+        struct.fnptr_next_double = load(3)
+        struct.bit_generator = cgutils.get_null_value(struct.bit_generator.type)
+        return struct._getvalue()
+
+    return sig, codegen
+
+
 @njit(cache=True, nogil=True)
+def _loggam(x: float) -> float:
+    """numpy's random_loggam, operation for operation (numba's allocates a list per call)."""
+    if x == 1.0 or x == 2.0:
+        return 0.0
+    n = int(7 - x) if x < 7.0 else 0
+    x0 = x + n
+    x2 = (1.0 / x0) * (1.0 / x0)
+    a = (
+        8.333333333333333e-02,
+        -2.777777777777778e-03,
+        7.936507936507937e-04,
+        -5.952380952380952e-04,
+        8.417508417508418e-04,
+        -1.917526917526918e-03,
+        6.410256410256410e-03,
+        -2.955065359477124e-02,
+        1.796443723688307e-01,
+        -1.39243221690590e00,
+    )
+    gl0 = a[9]
+    for k in range(8, -1, -1):
+        gl0 *= x2
+        gl0 += a[k]
+    gl = gl0 / x0 + 0.5 * 1.8378770664093453e00 + (x0 - 0.5) * np.log(x0) - x0
+    if x < 7.0:
+        for _ in range(n):
+            gl -= np.log(x0 - 1.0)
+            x0 -= 1.0
+    return gl
+
+
+# Per-pixel constants of the Poisson draw, rows of a ``(POISSON_ROWS, n)`` table: the mean
+# they were computed for, then exp(-lam) (multiplication method, lam < 10) or log(lam) and
+# the PTRS set-up (lam >= 10). Each is what numpy computes at every draw, computed the same
+# way; a frame of an unchanged bench reuses them instead of an exp per pixel. Rows, not
+# columns: the common low-signal pixel reads two contiguous streams (lam, exp(-lam)).
+_LAM, _ENLAM_OR_LOGLAM, _B, _A, _VR, _LOG_INVALPHA = range(6)
+POISSON_ROWS = 6
+
+
+def poisson_table(n: int) -> np.ndarray:
+    """An empty constants table for ``n`` pixels (NaN means: not computed)."""
+    return np.full((POISSON_ROWS, n), np.nan)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _poisson(bitgen, lam: float, table: np.ndarray, i: int) -> int:  # type: ignore[no-untyped-def]
+    """numpy's random_poisson (multiplication below 10, PTRS above), the same draws; column
+    ``i`` of ``table`` caches the constants of ``lam``."""
+    if lam == 0:
+        return 0
+    if lam != table[_LAM, i]:
+        table[_LAM, i] = lam
+        if lam >= 10:
+            b = 0.931 + 2.53 * np.sqrt(lam)
+            table[_ENLAM_OR_LOGLAM, i] = np.log(lam)
+            table[_B, i] = b
+            table[_A, i] = -0.059 + 0.02483 * b
+            table[_VR, i] = 0.9277 - 3.6224 / (b - 2)
+            table[_LOG_INVALPHA, i] = np.log(1.1239 + 1.1328 / (b - 3.4))
+        else:
+            table[_ENLAM_OR_LOGLAM, i] = np.exp(-lam)
+    if lam >= 10:
+        loglam, b, a = table[_ENLAM_OR_LOGLAM, i], table[_B, i], table[_A, i]
+        vr, log_invalpha = table[_VR, i], table[_LOG_INVALPHA, i]
+        while True:
+            u = next_double(bitgen) - 0.5
+            v = next_double(bitgen)
+            us = 0.5 - np.fabs(u)
+            k = int(np.floor((2 * a / us + b) * u + lam + 0.43))  # numpy floors (numba truncates)
+            if us >= 0.07 and v <= vr:
+                return k
+            if k < 0 or (us < 0.013 and v > us):
+                continue
+            if np.log(v) + log_invalpha - np.log(a / (us * us) + b) <= (
+                -lam + k * loglam - _loggam(k + 1)
+            ):
+                return k
+    enlam = table[_ENLAM_OR_LOGLAM, i]
+    x = 0
+    prod = 1.0
+    while True:
+        prod *= next_double(bitgen)
+        if prod > enlam:
+            x += 1
+        else:
+            return x
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _draw_noise(
+    signal: np.ndarray,
+    scale: float,
+    dark_mean_e: float,
+    draw_read_noise: bool,
+    pointers: np.ndarray,
+    table: np.ndarray,
+    expected: np.ndarray,
+    e: np.ndarray,
+    noise: np.ndarray,
+) -> bool:
+    """``expected = signal * scale``, then ``e`` = Poisson(max(expected + dark, 0)) and (if
+    ``draw_read_noise``) ``noise`` = standard normal, from the bit generator of ``pointers``:
+    the numpy steps of :meth:`Detector.readout`, the same draws in the same order, without
+    the GIL. 1-D, ``table`` from :func:`poisson_table`. False (nothing drawn) when a mean is
+    NaN or above numpy's limit (numpy raises then)."""
+    n = signal.size
+    for i in range(n):
+        if not signal[i] * scale + dark_mean_e <= POISSON_LAM_MAX:  # NaN fails too
+            return False
+    bitgen = _bitgen(pointers)
+    for i in range(n):
+        x = signal[i] * scale
+        expected[i] = x
+        e[i] = float(_poisson(bitgen, max(0.0, x + dark_mean_e), table, i))
+    if draw_read_noise:
+        for i in range(n):
+            noise[i] = random_standard_normal(bitgen)
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _noise_chain(
     e: np.ndarray,
     noise: np.ndarray,
@@ -66,6 +238,36 @@ def _noise_chain(
         v = v * gain
         e[i] = v - dark_mean_e
     return n_full, n_adc
+
+
+@njit(cache=True, nogil=True)
+def _readout_pass(
+    signal: np.ndarray,
+    scale: float,
+    pointers: np.ndarray,
+    table: np.ndarray,
+    expected: np.ndarray,
+    e: np.ndarray,
+    noise: np.ndarray,
+    raw: np.ndarray,
+    read_noise_e: float,
+    full_well_e: float,
+    inv_gain: float,
+    gain: float,
+    bias_adu: float,
+    adc_max_adu: float,
+    dark_mean_e: float,
+) -> tuple[bool, int, int]:
+    """:func:`_draw_noise` then :func:`_noise_chain`: one call per frame. Returns (drawn,
+    full-well and ADC saturated counts)."""
+    if not _draw_noise(
+        signal, scale, dark_mean_e, read_noise_e > 0.0, pointers, table, expected, e, noise
+    ):
+        return False, 0, 0
+    n_full, n_adc = _noise_chain(
+        e, noise, read_noise_e, full_well_e, inv_gain, gain, bias_adu, adc_max_adu, dark_mean_e, raw
+    )
+    return True, n_full, n_adc
 
 
 class Detector:
@@ -142,6 +344,13 @@ class Detector:
         self._e = np.empty((n, n))
         self._raw = np.empty((n, n))
         self._noise = np.empty((n, n))
+        self._lam = np.empty((n, n))
+        self._e1d, self._raw1d, self._noise1d = (
+            a.reshape(-1) for a in (self._e, self._raw, self._noise)
+        )
+        self._pointers_rng: np.random.Generator | None = None
+        self._pointers = np.zeros(4, dtype=np.uint64)
+        self._poisson_table = poisson_table(n * n)
         self._binning = self._make_binning()
 
     # -- geometry ------------------------------------------------------------------
@@ -232,26 +441,43 @@ class Detector:
         n = self.native_fov_px
         if expected_e.shape != (n, n):
             raise ValueError(f"expected_e must have shape {(n, n)}, got {expected_e.shape}")
+        return self._readout(np.ascontiguousarray(expected_e, dtype=float), 1.0, self._lam, out)
+
+    def _readout(
+        self, signal: np.ndarray, scale: float, expected: np.ndarray, out: np.ndarray | None
+    ) -> np.ndarray:
+        """:meth:`readout` of ``signal * scale`` (C-contiguous float64 of the native shape),
+        whose product is left in ``expected``; the bench's per-frame path."""
+        rng = self.rng
+        if rng is not self._pointers_rng:  # the rng attribute may be replaced
+            self._pointers = bitgen_pointers(rng)
+            self._pointers_rng = rng
+        # Poisson and read-noise draws exactly as rng.poisson(max(expected + dark, 0)) then
+        # rng.standard_normal would make them (same generator, same order, same values), then
+        # full well, read noise, ADC and background subtraction (bias, mean dark): one
+        # compiled pass without the GIL instead of a dozen small numpy calls, the same
+        # arithmetic.
+        with rng.bit_generator.lock:
+            drawn, n_full, n_adc = _readout_pass(
+                signal.reshape(-1),
+                scale,
+                self._pointers,
+                self._poisson_table,
+                expected.reshape(-1),
+                self._e1d,
+                self._noise1d,
+                self._raw1d,
+                self.read_noise_e,
+                -1.0 if self.full_well_e is None else self.full_well_e,
+                1.0 / self.gain_e_per_adu,
+                self.gain_e_per_adu,
+                self.bias_adu,
+                -1.0 if self.adc_bits is None else self.adc_max_adu,
+                self.dark_mean_e,
+            )
+        if not drawn:
+            raise ValueError("expected electrons are NaN or too large for a Poisson draw")
         e = self._e
-        np.add(expected_e, self.dark_mean_e, out=e)
-        np.maximum(e, 0.0, out=e)
-        e[...] = self.rng.poisson(e)
-        if self.read_noise_e > 0:
-            self.rng.standard_normal(out=self._noise)
-        # Full well, read noise, ADC, then background subtraction (bias and mean dark): one
-        # compiled pass instead of a dozen small numpy calls, the same arithmetic.
-        n_full, n_adc = _noise_chain(
-            e.reshape(-1),
-            self._noise.reshape(-1),
-            self.read_noise_e,
-            -1.0 if self.full_well_e is None else self.full_well_e,
-            1.0 / self.gain_e_per_adu,
-            self.gain_e_per_adu,
-            self.bias_adu,
-            -1.0 if self.adc_bits is None else self.adc_max_adu,
-            self.dark_mean_e,
-            self._raw.reshape(-1),
-        )
         n_sat = max(n_full, n_adc) if self.adc_bits is not None else n_full
         self.last_n_saturated = n_sat
         self.last_saturated = n_sat > 0
@@ -268,8 +494,9 @@ class Detector:
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the noise chain now, not on the first frame:
         that takes tens to hundreds of ms. No draw, no state change."""
-        scratch = np.zeros(1)
-        _noise_chain(scratch, scratch.copy(), 1.0, 1.0, 1.0, 1.0, 0.0, 1.0, 0.0, scratch.copy())
+        empty = np.zeros(0)
+        pointers, table = bitgen_pointers(self.rng), poisson_table(0)
+        _readout_pass(empty, 1.0, pointers, table, *[empty] * 4, *[1.0] * 7)
 
     @property
     def raw_adu(self) -> np.ndarray:

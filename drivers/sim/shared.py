@@ -50,7 +50,7 @@ from ffloop.config import (
 if TYPE_CHECKING:
     from ffloop.config import Config
 
-__all__ = ["SimulatedBench", "bench_spec"]
+__all__ = ["BenchTruth", "SimulatedBench", "bench_spec"]
 
 
 def bench_spec(cfg: Config, *, camera_frames: bool = False) -> BenchSpec:
@@ -224,6 +224,8 @@ class SimulatedBench:
 
     def settle(self, at_ns: int | None = None) -> int:
         """Commit every command settled by ``at_ns`` (default now); return the id in effect."""
+        if not self._pending:  # most frames: nothing to commit, no lock to take
+            return self._command_id
         when = time.monotonic_ns() if at_ns is None else at_ns
         with self.lock:
             while True:
@@ -240,6 +242,42 @@ class SimulatedBench:
         with self.lock:
             self.settle()
             return self.bench.true_strehl()
+
+    def truth(self, *, settle: bool = True) -> BenchTruth:
+        """True Strehl and residual RMS of the command the bench holds, and that command.
+
+        ``settle`` first commits the commands settled by now (as :meth:`true_strehl`); without
+        it, the truth is that of what the camera's frames were last exposed with. The lock is
+        held only to copy the bench's state (:meth:`OpticalBench.truth_state`, tens of us):
+        the computation, milliseconds, runs outside it, so a camera rendering from another
+        thread is not held up.
+        """
+        with self.lock:
+            command_id = self.settle() if settle else self._command_id
+            state = self.bench.truth_state()
+            at_ns = time.monotonic_ns()
+        strehl, rms_nm = state.strehl_and_rms_nm()
+        return BenchTruth(command_id, float(strehl), float(rms_nm), at_ns)
+
+
+@dataclass(frozen=True, slots=True)
+class BenchTruth:
+    """What :meth:`SimulatedBench.truth` returns.
+
+    Attributes
+    ----------
+    command_id : int
+        The command the bench held (``-1``: none yet).
+    true_strehl, rms_nm : float
+        Its true Strehl ratio and residual wavefront RMS (nm).
+    at_ns : int
+        ``time.monotonic_ns()`` when the bench's state was taken.
+    """
+
+    command_id: int
+    true_strehl: float
+    rms_nm: float
+    at_ns: int
 
 
 def _build_bench(cfg: Config) -> OpticalBench:

@@ -13,11 +13,17 @@ clock when the frame came out of the driver. The worker compares it with the act
 applied timestamps (same host, same clock) to skip frames exposed while a command settles.
 
 On the simulated bench the node also reports the bench's true Strehl ratio (``telemetry.bench``
-after each new command, at most every ``control.bench_interval_s``, and in ``status``).
+after each new command, at most every ``control.bench_interval_s``, and in ``status``). Each
+computation takes milliseconds on the bench's grid: a thread of its own does it, from a copy
+of the bench's state taken under the bench's lock in tens of microseconds, once per new
+command on the frames (at most every ``bench_interval_s``) and at least every
+``TRUTH_REFRESH_S``. The frame loop only publishes the latest value and ``status`` serves it
+with its age (``bench_age_s``), so neither holds up the frames.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -35,7 +41,7 @@ __all__ = ["CameraNode"]
 
 READ_TIMEOUT_S = 0.25  # bounds how long a command or a stop waits for the next frame
 ERROR_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
-STATUS_TRUTH_MAX_AGE_S = 0.5
+TRUTH_REFRESH_S = 0.5  # the truth in status is at most this old (plus one computation)
 
 
 class CameraNode(Node):
@@ -97,8 +103,13 @@ class CameraNode(Node):
         self._encode = bus.FrameEncoder(self.topic, bus.KIND_FRAME, self._spare)
         self._next_buffer = 0
         self._pub: zmq.Socket | None = None
-        self._bench_command_id: int | None = None
-        self._truth: tuple[int, dict[str, Any]] | None = None
+        self._send_part = zmq.backend.Socket.send  # below the per-call checks of pyzmq's sugar
+        self._bench_command_id: int | None = None  # of the last telemetry.bench sent
+        self._frames_command_id: int | None = None  # on the last frame
+        self._truth: Any = None  # drivers.sim.shared.BenchTruth, replaced whole by _truth_loop
+        self._truth_wanted = threading.Event()
+        self._truth_stop = threading.Event()
+        self._truth_thread: threading.Thread | None = None
         self._bench_sent_ns = 0
         self._errors_in_row = 0
         self._retry_at_ns = 0
@@ -118,19 +129,25 @@ class CameraNode(Node):
         try:
             if self.bench is not None:
                 # The simulated camera warms the bench up itself when it starts (_start_hw).
-                truth = self._bench_truth()
+                truth = self._truth = self.bench.truth()
                 self.log.info(
                     "simulated bench",
-                    true_strehl=round(truth["true_strehl"], 4),
-                    rms_nm=round(truth["rms_nm"], 2),
+                    true_strehl=round(truth.true_strehl, 4),
+                    rms_nm=round(truth.rms_nm, 2),
                 )
             self.camera.start(self.frame_rate_hz)
         except BaseException:
             self._pub.close(linger=0)
             raise
+        if self.bench is not None:
+            self._truth_thread = threading.Thread(
+                target=self._truth_loop, name=f"ffloop-{self.name}-truth", daemon=True
+            )
+            self._truth_thread.start()
 
     def _teardown(self) -> None:
         try:
+            self._stop_truth()
             self.camera.stop()
         finally:
             if self._pub is not None:
@@ -146,7 +163,7 @@ class CameraNode(Node):
         if self._errors_in_row and not self.camera.is_running:
             self._restart()
             return
-        index, buf = self._free_buffer()
+        index, buf = (-1, self._spare) if self._small else self._free_buffer()
         try:
             meta = self.camera.read_into(buf, READ_TIMEOUT_S)
         except FrameTimeout:
@@ -173,16 +190,22 @@ class CameraNode(Node):
             "host_ns": host_ns,
         }
         frames = self._encode(header, buf)  # checked once, then packed per frame
-        assert self._pub is not None
+        pub = self._pub
+        assert pub is not None
         if self._small:
             # pyzmq copies parts below its threshold whatever we ask: say so, track nothing.
-            self._pub.send_multipart(frames, copy=True)
+            # Part by part through the socket's own send: send_multipart's checks and the
+            # wrappers are most of the cost of three small parts, paid at every frame.
+            send, last = self._send_part, len(frames) - 1
+            for part in frames[:last]:
+                send(pub, part, zmq.SNDMORE)
+            send(pub, frames[last], 0)
         elif index < 0:
             # Every pool buffer is still held by ZeroMQ (a slow subscriber): ZeroMQ copies.
-            self._pub.send_multipart(frames, copy=True)
+            pub.send_multipart(frames, copy=True)
             self.frames_copied += 1
         else:
-            self._trackers[index] = self._pub.send_multipart(frames, copy=False, track=True)
+            self._trackers[index] = pub.send_multipart(frames, copy=False, track=True)
         self.frames_published += 1
         if self.last_frame_number >= 0 and meta.frame_number > self.last_frame_number + 1:
             # Frames the driver never delivered (a late read, a stall): lost before the bus.
@@ -227,45 +250,55 @@ class CameraNode(Node):
             self._event("camera_restarted", frame_rate_hz=self.frame_rate_hz)
 
     def _bench_telemetry(self, command_id: int) -> None:
-        now = time.monotonic_ns()
-        if (
-            command_id == self._bench_command_id
-            or now - self._bench_sent_ns < self._bench_interval_ns
-        ):
+        """Per frame: ask for the truth of a new command, publish a new truth once."""
+        if command_id != self._frames_command_id:
+            self._frames_command_id = command_id
+            self._truth_wanted.set()
+        truth = self._truth
+        if truth.command_id == self._bench_command_id:
             return
-        self._bench_command_id = command_id
+        now = time.monotonic_ns()
+        if now - self._bench_sent_ns < self._bench_interval_ns:
+            return
+        self._bench_command_id = truth.command_id
         self._bench_sent_ns = now
         header = {
             "kind": bus.KIND_BENCH,
-            "timestamp_ns": now,
+            "timestamp_ns": truth.at_ns,
             "seq": self._next_seq(bus.TOPIC_BENCH),
-            **self._bench_truth(),
+            "true_strehl": truth.true_strehl,
+            "rms_nm": truth.rms_nm,
+            "command_id": truth.command_id,
         }
         assert self._pub is not None
         bus.send(self._pub, bus.TOPIC_BENCH, header)
 
-    def _bench_truth(self, max_age_s: float = 0.0) -> dict[str, Any]:
-        """True Strehl ratio and residual RMS of the bench, and the command it holds.
+    def _truth_loop(self) -> None:
+        """The truth thread: recompute when a frame shows a new command (at most every
+        ``bench_interval_s``) or when the value is ``TRUTH_REFRESH_S`` old."""
+        sim, stop, wanted = self.bench, self._truth_stop, self._truth_wanted
+        interval_s = self._bench_interval_ns / 1e9
+        while not stop.is_set():
+            wanted.wait(TRUTH_REFRESH_S)
+            wanted.clear()
+            if stop.is_set():
+                return
+            try:
+                # No settling here: the camera commits each command as its frames' exposures
+                # start; committing it earlier would put it on a late frame exposed before.
+                self._truth = sim.truth(settle=not self.camera.is_running)
+            except Exception:
+                self.log.exception("bench truth failed")
+            stop.wait(interval_s)
 
-        A value computed less than ``max_age_s`` ago for the same command is reused: each
-        computation holds the bench (which the camera needs to render) for milliseconds, and
-        clients may poll ``status`` fast.
-        """
-        sim = self.bench
-        cached = self._truth
-        if (
-            cached is not None
-            and time.monotonic_ns() - cached[0] < max_age_s * 1e9
-            and cached[1]["command_id"] == sim.command_id
-        ):
-            return cached[1]
-        with sim.lock:  # the bench's own lock: the camera renders and the actuator commits
-            strehl = sim.true_strehl()  # commits the commands that have settled by now
-            rms_nm = sim.bench.rms_nm()
-            command_id = sim.command_id
-        truth = {"true_strehl": float(strehl), "rms_nm": float(rms_nm), "command_id": command_id}
-        self._truth = (time.monotonic_ns(), truth)
-        return truth
+    def _stop_truth(self) -> None:
+        thread = self._truth_thread
+        if thread is None:
+            return
+        self._truth_stop.set()
+        self._truth_wanted.set()
+        thread.join(5.0)
+        self._truth_thread = None
 
     def _event(self, event: str, **fields: Any) -> None:
         if self._pub is not None:
@@ -315,11 +348,13 @@ class CameraNode(Node):
             "shape": list(self.camera.shape),
             "dtype": self.camera.dtype.str,
         }
-        if self.bench is not None:
-            truth = self._bench_truth(STATUS_TRUTH_MAX_AGE_S)
-            status["true_strehl"] = truth["true_strehl"]
-            status["rms_nm"] = truth["rms_nm"]
-            status["bench_command_id"] = truth["command_id"]
+        truth = self._truth
+        if self.bench is not None and truth is not None:
+            # The truth thread's latest value: computing it here would stall the frames.
+            status["true_strehl"] = truth.true_strehl
+            status["rms_nm"] = truth.rms_nm
+            status["bench_command_id"] = truth.command_id
+            status["bench_age_s"] = round((time.monotonic_ns() - truth.at_ns) / 1e9, 3)
         return status
 
     def _get(self, args: NoArgs) -> dict[str, Any]:

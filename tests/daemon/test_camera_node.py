@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import threading
 import time
 
 import numpy as np
@@ -110,6 +111,81 @@ def test_set_frame_rate_restarts_the_camera_between_frames():
         with pytest.raises(CommandFailed, match="frame_rate_hz only"):
             set_(SetArgs(gain=0.5))
         assert camera.rate_hz == 100.0
+    finally:
+        node.stop()
+        ctx.destroy(linger=0)
+
+
+def start_on_a_simulated_bench(rate_hz: float = 200.0):
+    from drivers.sim.bench import BenchSpec, OpticalBench
+    from drivers.sim.cameras import SimHawaiiCamera
+    from drivers.sim.shared import SimulatedBench
+
+    sim = SimulatedBench.of(OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=3)))
+    camera = SimHawaiiCamera(bench=sim, exposure_s=1.0 / rate_hz)
+    ctx = zmq.Context()
+    endpoint = f"inproc://camera-test-{next(_names)}"
+    camera.open()
+    node = CameraNode(
+        ctx, camera, publish=endpoint, frame_rate_hz=rate_hz, bench=sim, bench_interval_s=0.0
+    )
+    node.start()
+    return ctx, endpoint, node, sim
+
+
+def test_a_new_command_on_the_bench_reaches_telemetry_bench_and_status_with_its_truth():
+    ctx, endpoint, node, sim = start_on_a_simulated_bench()
+    sub = bus.make_sub(ctx, endpoint, bus.TOPIC_BENCH, 100)
+    try:
+        n = sim.bench.corrector.ff_px
+        command = 0.2 * np.random.default_rng(0).standard_normal((n, n))
+        time.sleep(0.2)  # the subscription is in place
+        sim.schedule(7, time.monotonic_ns(), lambda: sim.bench.apply(command))
+
+        def truth_of_7():
+            while sub.poll(0):
+                header = bus.recv(sub).header
+                if header["command_id"] == 7:
+                    return header
+            return None
+
+        header = wait_until(truth_of_7, 3.0, "telemetry.bench of command 7")
+        with sim.lock:
+            want_strehl, want_rms = sim.bench.true_strehl(), sim.bench.rms_nm()
+        assert header["true_strehl"] == pytest.approx(want_strehl, rel=1e-12)
+        assert header["rms_nm"] == pytest.approx(want_rms, rel=1e-12)
+        assert header["timestamp_ns"] <= time.monotonic_ns()
+        status = node.handlers()["status"](NoArgs())
+        assert status["bench_command_id"] == 7 and status["true_strehl"] == header["true_strehl"]
+        assert 0.0 <= status["bench_age_s"] < 1.0
+    finally:
+        sub.close(linger=0)
+        node.stop()
+        ctx.destroy(linger=0)
+
+
+def test_a_slow_truth_computation_holds_up_neither_frames_nor_status(monkeypatch):
+    ctx, _, node, sim = start_on_a_simulated_bench()
+    computing = threading.Event()
+    real_truth = sim.truth
+
+    def slow_truth(**kwargs):
+        computing.set()
+        time.sleep(0.6)
+        return real_truth(**kwargs)
+
+    monkeypatch.setattr(sim, "truth", slow_truth)
+    try:
+        n = sim.bench.corrector.ff_px
+        sim.schedule(1, time.monotonic_ns(), lambda: sim.bench.apply(np.zeros((n, n))))
+        assert computing.wait(3.0)
+        published = node.frames_published
+        started = time.monotonic()
+        status = node.handlers()["status"](NoArgs())
+        assert time.monotonic() - started < 0.1  # served from the latest value
+        assert status["bench_command_id"] == -1  # the new truth is not there yet
+        time.sleep(0.4)
+        assert node.frames_published - published >= 40  # 200 Hz: frames flowed meanwhile
     finally:
         node.stop()
         ctx.destroy(linger=0)

@@ -785,3 +785,20 @@ def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
             ids.append(meta.command_id)
         timer.join()
     assert ids == shown
+
+
+def test_the_shared_bench_truth_is_that_of_the_command_it_holds():
+    from drivers.sim.bench import BenchSpec, OpticalBench
+    from drivers.sim.shared import SimulatedBench
+
+    sim = SimulatedBench.of(OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=2)))
+    n = sim.bench.corrector.ff_px
+    command = np.full((n, n), 0.1)
+    sim.schedule(4, time.monotonic_ns(), lambda: sim.bench.apply(command))
+    held = sim.truth(settle=False)  # the camera has not committed it yet
+    assert held.command_id == -1 and sim.pending == 1
+    settled = sim.truth()
+    assert settled.command_id == 4 and sim.pending == 0
+    assert (settled.true_strehl, settled.rms_nm) == (sim.bench.true_strehl(), sim.bench.rms_nm())
+    assert settled.true_strehl != held.true_strehl
+    assert held.at_ns <= settled.at_ns <= time.monotonic_ns()

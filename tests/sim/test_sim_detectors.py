@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from drivers.sim import detectors
 from drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector, coolsnap_native_fov
 
 
@@ -154,3 +155,34 @@ def test_the_compiled_noise_chain_equals_the_numpy_steps_to_the_bit(options):
         np.testing.assert_array_equal(frame, want)
         np.testing.assert_array_equal(det.raw_adu, raw)
         assert det.last_n_saturated == n_sat and det.last_saturated == (n_sat > 0)
+
+
+def test_the_compiled_poisson_and_normal_draws_are_numpys_to_the_bit():
+    # Both Poisson branches (multiplication below 10, PTRS above) and the Gaussian tail.
+    lam = np.concatenate(
+        [
+            [0.0, 1e-300, 1e-3, 9.999999, 10.0, 10.000001],
+            np.random.default_rng(1).uniform(0.0, 12.0, 20_000),
+            10.0 ** np.random.default_rng(2).uniform(-3.0, 9.0, 20_000),
+        ]
+    )
+    mine, ref = np.random.default_rng(11), np.random.default_rng(11)
+    expected, e, noise = np.empty_like(lam), np.empty_like(lam), np.empty_like(lam)
+    pointers, table = detectors.bitgen_pointers(mine), detectors.poisson_table(lam.size)
+    for _ in range(2):  # the per-pixel constants computed, then reused
+        assert detectors._draw_noise(lam, 1.0, 0.0, True, pointers, table, expected, e, noise)
+        np.testing.assert_array_equal(expected, lam)
+        np.testing.assert_array_equal(e, ref.poisson(lam))
+        np.testing.assert_array_equal(noise, ref.standard_normal(lam.size))
+    assert mine.random() == ref.random()  # the generator state moved on identically
+
+
+def test_a_nan_or_huge_expected_signal_is_refused_before_any_draw():
+    det = Hawaii1Detector(np.random.default_rng(3))
+    state = det.rng.bit_generator.state
+    for bad in (np.nan, 1e30):
+        expected = np.zeros((32, 32))
+        expected[3, 4] = bad
+        with pytest.raises(ValueError, match="Poisson"):
+            det.readout(expected)
+    assert det.rng.bit_generator.state == state
