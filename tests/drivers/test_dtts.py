@@ -10,6 +10,7 @@ import pytest
 import structlog
 import zmq
 from dtts_publisher import DROP, TOPIC, DttsTestPublisher
+from polling import wait_until
 
 from drivers.dtts import DttsStreamCamera
 from drivers.errors import FrameTimeout, NotSupported
@@ -179,6 +180,8 @@ def test_stop_start_resyncs_after_a_gateway_restart(
         read(camera, 0.1)
     assert camera.rejected == {"non_monotonic_frame_number": 1}
     camera.stop()
+    # the old subscription must be gone first, or wait_subscribed could answer for it
+    wait_until(lambda: not publisher.subscribed.is_set(), 5.0, "the old subscription to go")
     camera.start(100.0)
     publisher.wait_subscribed()
     publisher.send_frame(1)
