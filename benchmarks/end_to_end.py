@@ -48,9 +48,11 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import numpy as np
+from _ipc_hop import one_way_us
 
 from ffloop import Client
 from ffloop.client import ClientError, ClientTimeout, TelemetrySubscriber
+from ffloop.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "configs" / "sphere-dtts-sim.toml"
@@ -382,6 +384,9 @@ def run_rate(
 
     n_iter = (iterations[-1] - iterations[0]) if len(iterations) > 1 else 0
     span = (last_t - first_t) if (first_t is not None and last_t is not None) else 0.0
+    rate_it = n_iter / span if span > 0 else 0.0
+    floor = ipc_floor(config, extra, rate, rate_it) if layout == "separate" else None
+
     return {
         "layout": layout,
         "rate_hz": rate,
@@ -391,7 +396,8 @@ def run_rate(
         "seconds": wall,
         "metrics_received": len(iterations),
         "metrics_lost_seq_gaps": sum(max(0, b - a - 1) for a, b in itertools.pairwise(seqs)),
-        "iterations_per_s": n_iter / span if span > 0 else 0.0,
+        "iterations_per_s": rate_it,
+        "ipc_floor_us": floor,
         "camera_frame_rate_hz_status": status.get("frame_rate_hz"),
         "frame_to_applied_us": percentiles(latencies.get("frame_to_applied", [])),
         "stages_us_median": {k: percentiles(v)["median"] for k, v in sorted(latencies.items())},
@@ -409,6 +415,25 @@ def run_rate(
         "cpu_percent_bench_client": 100.0 * own / wall,
         "rss_kib_start": rss_start,
         "rss_kib_end": rss_end,
+    }
+
+
+def ipc_floor(
+    config: Path, extra: list[str], rate_hz: float, iterations_per_s: float
+) -> dict[str, Any]:
+    """The bare transport's share of frame->applied here, measured right after the run: one
+    frame-sized message every frame period and one command-sized message every iteration,
+    between two processes over ipc:// with no work at either end (benchmarks/_ipc_hop.py)."""
+    cfg = load_config(config, extra)
+    frame_bytes = cfg.camera.fov_px**2 * 8
+    command_bytes = cfg.ff.pupil_px**2 * 8
+    command_gap = 1.0 / iterations_per_s if iterations_per_s > 0 else 0.025
+    frames = one_way_us(frame_bytes, 1.0 / rate_hz, n=400)
+    commands = one_way_us(command_bytes, min(command_gap, 0.1), n=100)
+    return {
+        "frame_hop": frames,
+        "command_hop": commands,
+        "two_hops_median": frames["median"] + commands["median"],
     }
 
 
@@ -529,6 +554,15 @@ def print_result(r: dict[str, Any]) -> None:
     )
     stages = "  ".join(f"{k} {_f(v)}" for k, v in r["stages_us_median"].items())
     print(f"  stage medians us      {stages}")
+    floor = r.get("ipc_floor_us")
+    if floor:
+        ratio = lat["median"] / floor["two_hops_median"] if lat["median"] else None
+        print(
+            f"  bare ipc hop us       frame {_f(floor['frame_hop']['median'])}"
+            f" + command {_f(floor['command_hop']['median'])}"
+            f" = {_f(floor['two_hops_median'])} (pyzmq, two processes, no work: the"
+            f" transport's floor here; frame->applied is {_f(ratio, '{:.2f}')}x it)"
+        )
     print(
         f"  frames                received {r['frames_received']}  dropped "
         f"{r['frames_dropped']}  skipped (settling, by design) {r['frames_skipped']}  unused "

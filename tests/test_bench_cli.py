@@ -17,3 +17,17 @@ def test_bench_refuses_an_unknown_benchmark(capsys: pytest.CaptureFixture[str]) 
     with pytest.raises(SystemExit):
         main(["bench", "nonsense"])
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_the_bare_ipc_hop_measures_every_message() -> None:
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    try:
+        from _ipc_hop import one_way_us
+    finally:
+        sys.path.pop(0)
+    hop = one_way_us(1024, 0.001, n=20)
+    assert hop["n"] == 20
+    assert 0 < hop["median"] <= hop["p90"] < 1e6  # microseconds, on one host's clock
