@@ -407,6 +407,10 @@ def run_rate(
         "frames_skipped": delta("frames_skipped"),
         "frames_unused": delta("frames_unused"),
         "frames_missed_camera": delta("frames_missed"),
+        # where the dropped ones went: gaps in the numbers the worker saw (the camera's misses
+        # and anything lost on the bus) and the ring's overflow
+        "frames_lost_upstream": worker_delta(status0, status, "frames_lost_upstream"),
+        "frames_dropped_ring": worker_delta(status0, status, "ring", "dropped"),
         "commands_applied": delta("commands_applied"),
         "commands_refused": delta("commands_refused"),
         "true_strehl_before": before.get("true_strehl"),
@@ -416,6 +420,19 @@ def run_rate(
         "rss_kib_start": rss_start,
         "rss_kib_end": rss_end,
     }
+
+
+def worker_delta(before: dict[str, Any], after: dict[str, Any], *path: str) -> int | None:
+    """Change of a counter of the worker's own status (``nodes.worker...``)."""
+
+    def get(status: dict[str, Any]) -> Any:
+        value: Any = (status.get("nodes") or {}).get("worker") or {}
+        for key in path:
+            value = value.get(key) if isinstance(value, dict) else None
+        return value
+
+    a, b = get(before), get(after)
+    return None if a is None or b is None else int(b) - int(a)
 
 
 def ipc_floor(
@@ -567,6 +584,8 @@ def print_result(r: dict[str, Any]) -> None:
         f"  frames                received {r['frames_received']}  dropped "
         f"{r['frames_dropped']}  skipped (settling, by design) {r['frames_skipped']}  unused "
         f"{r['frames_unused']}  missed by camera {r['frames_missed_camera']}"
+        f"  (dropped: gaps seen by the worker {r['frames_lost_upstream']}, ring overflow"
+        f" {r['frames_dropped_ring']})"
     )
     print(
         f"  commands              applied {r['commands_applied']}  refused "
