@@ -83,7 +83,12 @@ class FrameReceiver:
         self.log = log
         self.ring: RingBuffer | None = None
         self.socket: zmq.Socket | None = None
-        self.received = 0  # committed to the ring
+        self.received = 0  # accepted: committed to the ring, or skipped as told below
+        # Frames whose exposure started before this (monotonic ns) cannot drive a step: the
+        # consumer sets it (a command is being applied or settling) and they are counted in
+        # ``skipped`` instead of queued, so that a wait for the actuator never fills the ring.
+        self.skip_exposed_before_ns = 0
+        self.skipped = 0
         self.lost_upstream = 0  # gaps in frame_number
         self.frame_number_resets = 0  # the camera started counting again
         self.rejected = ReasonCounts(FRAME_REJECT_REASONS)
@@ -143,49 +148,42 @@ class FrameReceiver:
         if ring is None:
             self._make_ring(sock)
             return  # the first frame only sized the ring
-        try:
-            with ring.write_slot() as slot:
-                message = bus.recv(sock, zmq.NOBLOCK)
-                header = message.header
-                if message.topic != self.topic:
-                    raise _WrongTopic
-                if header["kind"] != bus.KIND_FRAME:
-                    raise bus.MalformedMessage("kind", f"expected a frame, got {header['kind']!r}")
-                if len(message.arrays) != 1:
-                    raise bus.MalformedMessage(
-                        "mismatch", f"expected one array, got {len(message.arrays)}"
-                    )
-                self.last_frame_ns = time.monotonic_ns()  # used or not: the camera is alive
-                number: int = header["frame_number"]
-                previous = self._last_number
-                self._sequence(number)
-                frame = message.arrays[0]
-                if frame.shape != self.frame_shape:
-                    raise _Rejected(
-                        "shape",
-                        f"frame {number} is {list(frame.shape)}, not {list(self.frame_shape)}",
-                    )
-                if frame.dtype != ring.dtype:
-                    raise _Rejected(
-                        "dtype", f"frame {number} is {frame.dtype.str}, not {ring.dtype.str}"
-                    )
-                assert self.checker is not None  # made with the ring
-                reason = self.checker.check(frame, header["saturated"])
-                if reason is not None:
-                    raise _Rejected(reason, f"frame {number}")
+        message = bus.recv(sock, zmq.NOBLOCK)
+        header = message.header
+        if message.topic != self.topic:
+            raise _WrongTopic
+        if header["kind"] != bus.KIND_FRAME:
+            raise bus.MalformedMessage("kind", f"expected a frame, got {header['kind']!r}")
+        if len(message.arrays) != 1:
+            raise bus.MalformedMessage("mismatch", f"expected one array, got {len(message.arrays)}")
+        self.last_frame_ns = time.monotonic_ns()  # used or not: the camera is alive
+        number: int = header["frame_number"]
+        previous = self._last_number
+        self._sequence(number)
+        frame = message.arrays[0]
+        if frame.shape != self.frame_shape:
+            raise _Rejected(
+                "shape", f"frame {number} is {list(frame.shape)}, not {list(self.frame_shape)}"
+            )
+        if frame.dtype != ring.dtype:
+            raise _Rejected("dtype", f"frame {number} is {frame.dtype.str}, not {ring.dtype.str}")
+        assert self.checker is not None  # made with the ring
+        reason = self.checker.check(frame, header["saturated"])
+        if reason is not None:
+            raise _Rejected(reason, f"frame {number}")
+        timestamp_ns: int = header["timestamp_ns"]
+        if previous == number - 1 and timestamp_ns > self._last_timestamp_ns:
+            self.frame_period_ns = timestamp_ns - self._last_timestamp_ns
+        self._last_timestamp_ns = timestamp_ns
+        # host_ns: the camera node's monotonic clock, comparable with applied times.
+        host_ns = header.get("host_ns", timestamp_ns)
+        exposure_s = header["exposure_s"]
+        if host_ns - exposure_s * 1e9 < self.skip_exposed_before_ns:
+            self.skipped += 1  # it could never drive a step (the consumer said so): not queued
+        else:
+            with ring.write_slot() as slot:  # RingFull under "reject": the ring counts it
                 np.copyto(slot.data, frame, casting="no")
-                # host_ns: the camera node's monotonic clock, comparable with applied times.
-                host_ns = header.get("host_ns", header["timestamp_ns"])
-                slot.set_meta(
-                    number, host_ns, header["exposure_s"], header["saturated"], header["command_id"]
-                )
-                timestamp_ns: int = header["timestamp_ns"]
-                if previous == number - 1 and timestamp_ns > self._last_timestamp_ns:
-                    self.frame_period_ns = timestamp_ns - self._last_timestamp_ns
-                self._last_timestamp_ns = timestamp_ns
-        except RingFull:
-            sock.recv_multipart(zmq.NOBLOCK, copy=False)  # the reject policy: drop it here
-            raise
+                slot.set_meta(number, host_ns, exposure_s, header["saturated"], header["command_id"])
         self.received += 1
 
     def _sequence(self, number: int) -> None:

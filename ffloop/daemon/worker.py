@@ -249,7 +249,7 @@ class Worker(Node):
 
         # Counters (read by status from the command server thread; plain ints).
         self.frames_used = 0
-        self.frames_skipped = 0  # exposed while a command settled: by design
+        self._frames_skipped = 0  # exposed while a command settled: by design (and receiver's)
         self.frames_skipped_ahead = 0  # exposed under a command not yet reported applied
         self.frames_unused = 0  # loop open or paused, or a stack restarted
         self.steps_rejected = 0  # engine refused the image: the command is held
@@ -353,6 +353,7 @@ class Worker(Node):
         receiver = self.receiver
         while not self._stopping.is_set():
             ring = receiver.ring
+            receiver.skip_exposed_before_ns = self._unusable_before_ns()
             receiver.drain(None if ring is None else ring.capacity - len(ring))
             ring = receiver.ring
             if ring is None or not len(ring):
@@ -402,6 +403,7 @@ class Worker(Node):
             if take_frames and self._pending is None:
                 self._take_frames()
             else:
+                self.receiver.skip_exposed_before_ns = self._unusable_before_ns()
                 self.receiver.drain()
 
     def _on_frame(self, slot: Any) -> None:
@@ -428,7 +430,7 @@ class Worker(Node):
                 slot.command_id, exposure_start_ns, self.applied_command_id, self._usable_from_ns
             )
         if verdict is Verdict.SETTLING:
-            self.frames_skipped += 1
+            self._frames_skipped += 1
             return
         if verdict is Verdict.AHEAD:
             self.frames_skipped_ahead += 1
@@ -874,8 +876,24 @@ class Worker(Node):
         return self.receiver.ring
 
     @property
+    def frames_skipped(self) -> int:
+        """Frames exposed while a command was applied or settling: skipped by design, at
+        receipt (``_unusable_before_ns``) or by the settling gate."""
+        return self._frames_skipped + self.receiver.skipped
+
+    def _unusable_before_ns(self) -> int:
+        """Frames exposed before this cannot drive a step, whatever comes: the loop is closed
+        and waits for a command it sent (frames older than the send show an older command) or
+        for one to settle (the gate would skip them)."""
+        if self.state is not LoopState.CLOSED:
+            return 0
+        if self._pending is not None:
+            return self._pending.sent_ns
+        return self._usable_from_ns if self._applied_fresh else 0
+
+    @property
     def frames_received(self) -> int:
-        """Frames committed to the ring."""
+        """Frames accepted: queued in the ring, or skipped at receipt by design."""
         return self.receiver.received
 
     @property

@@ -237,6 +237,31 @@ def test_ring_overflow_follows_its_policy_and_counts_every_drop(tmp_path, policy
         harness.close()
 
 
+def test_frames_older_than_a_pending_command_are_skipped_at_receipt_not_queued(tmp_path):
+    harness = Loop(tmp_path, ring_capacity=4, overflow="drop_oldest")
+    try:
+        harness.call("start")
+        harness.frame(command_id=-1, host_ns=time.monotonic_ns())
+        command_id = harness.correction().header["command_id"]
+        # No applied report yet; 20 frames exposed before the command was sent: they show
+        # the old command, can never drive a step, and must not overflow the ring.
+        past_ns = time.monotonic_ns() - 10**9
+        skipped0 = harness.worker.frames_skipped
+        for _ in range(20):
+            harness.frame(command_id=-1, host_ns=past_ns)
+        wait_until(
+            lambda: harness.worker.frames_skipped - skipped0 == 20, 3.0, "20 frames skipped"
+        )
+        assert harness.worker.frames_dropped == harness.dropped0
+        assert len(harness.worker.ring) == 0
+        # the loop goes on with frames of the new command
+        harness.applied(command_id, harness.zero, time.monotonic_ns())
+        harness.frame(command_id=command_id, host_ns=time.monotonic_ns() + 10**6)
+        assert harness.correction().header["command_id"] == command_id + 1
+    finally:
+        harness.close()
+
+
 def test_a_backlog_the_loop_works_through_is_not_dropped(tmp_path):
     harness = Loop(tmp_path, ring_capacity=4, overflow="drop_oldest")
     try:
