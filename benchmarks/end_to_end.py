@@ -171,7 +171,9 @@ def tune_threads(daemon: Daemon, realtime: int | None, pin: bool) -> dict[str, A
     for name, proc in daemon.procs.items():
         for tid, comm in busy_threads(proc.pid).items():
             if realtime is not None:
-                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(realtime))
+                # the camera one above the rest: its FIFO must be read out whatever else runs
+                prio = min(realtime + 1, 99) if comm == "camera" else realtime
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
             if pin and len(cpus) > 1:
                 worker_side = comm.startswith("worker") or proc is daemon.procs.get("worker")
                 cpu = cpus[-1] if worker_side else cpus[0]
@@ -413,6 +415,7 @@ def run_rate(
         "frames_dropped_ring": worker_delta(status0, status, "ring", "dropped"),
         "commands_applied": delta("commands_applied"),
         "commands_refused": delta("commands_refused"),
+        "applied_timeouts": worker_delta(status0, status, "applied_timeouts"),
         "true_strehl_before": before.get("true_strehl"),
         "true_strehl_after": status.get("true_strehl"),
         "cpu_percent": {name: cpu_percent(cpu0[name], cpu1[name], wall) for name in daemon.procs},
@@ -589,7 +592,8 @@ def print_result(r: dict[str, Any]) -> None:
     )
     print(
         f"  commands              applied {r['commands_applied']}  refused "
-        f"{r['commands_refused']}   true Strehl {_f(r['true_strehl_before'], '{:.3f}')}"
+        f"{r['commands_refused']}  applied reports timed out {r['applied_timeouts']}"
+        f"   true Strehl {_f(r['true_strehl_before'], '{:.3f}')}"
         f" -> {_f(r['true_strehl_after'], '{:.3f}')}"
     )
     for proc, cpu in r["cpu_percent"].items():
@@ -634,7 +638,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         metavar="PRIO",
-        help="SCHED_FIFO priority for the camera, actuator and worker threads",
+        help="SCHED_FIFO priority for the actuator, worker and ZeroMQ I/O threads; the camera's one higher",
     )
     p.add_argument(
         "--pin",
