@@ -6,6 +6,7 @@ import itertools
 import threading
 import time
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 import pytest
@@ -302,6 +303,12 @@ class _Waits:
         pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
         self.worker._poll = lambda poller, ms, **_: self.calls.append((pollers[id(poller)], ms))
 
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.ctx.destroy(linger=0)
+
     def wait(self, *, period_us: int, closed: bool, settled_in_ms: float) -> tuple[str, int]:
         w = self.worker
         w.receiver.frame_period_ns = period_us * 1000
@@ -313,8 +320,7 @@ class _Waits:
 
 
 def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
-    waits = _Waits(tmp_path)
-    try:
+    with _Waits(tmp_path) as waits:
         # settling at 2 kHz: frames wait in ZeroMQ until shortly before the command has
         # settled (BATCH_LEAD_MS, to work through them before the first usable frame)
         assert waits.wait(period_us=500, closed=True, settled_in_ms=5.5) == ("commands", 3)
@@ -328,21 +334,16 @@ def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
         assert waits.wait(period_us=500, closed=True, settled_in_ms=0.5)[0] == "frames"
         # frame rate not known yet: woken by each frame
         assert waits.wait(period_us=0, closed=False, settled_in_ms=-1)[0] == "frames"
-    finally:
-        waits.ctx.destroy(linger=0)
 
 
 def test_a_small_ring_bounds_the_batch(tmp_path):
-    waits = _Waits(tmp_path, capacity=8)
-    try:
+    with _Waits(tmp_path, capacity=8) as waits:
         # 8 frames at 1 kHz: half the ring comes in 4 ms
         assert waits.wait(period_us=1000, closed=False, settled_in_ms=-1) == ("commands", 4)
         # at 4 kHz half the ring comes in 1 ms: batches of at most 1 ms
         assert waits.wait(period_us=250, closed=False, settled_in_ms=-1) == ("commands", 1)
         # at 10 kHz it would overflow within a millisecond: woken by each frame
         assert waits.wait(period_us=100, closed=False, settled_in_ms=-1)[0] == "frames"
-    finally:
-        waits.ctx.destroy(linger=0)
 
 
 def test_set_takes_effect_at_a_frame_boundary(tmp_path):
