@@ -262,10 +262,9 @@ class Actuator(abc.ABC):
 
     def _reproduce(self, device_command: Any) -> tuple[np.ndarray, bool]:
         """The ``(N, N)`` phase the device reproduces from ``device_command`` (just accepted),
-        and whether a device limit changed it; for conversions with ``applied_rad=None``."""
-        raise NotImplementedError(
-            f"{type(self).__name__} returned no applied_rad and has no _reproduce"
-        )
+        and whether a device limit changed it; for conversions with ``applied_rad=None``.
+        A driver that returns such conversions overrides it (checked before each send)."""
+        raise ActuatorError(f"{type(self).__name__} has no model of what its device reproduces")
 
     @abc.abstractmethod
     def _apply_hw(self, device_command: Any, command_id: int) -> None:
@@ -328,6 +327,11 @@ class Actuator(abc.ABC):
         applied = None
         if conversion.applied_rad is not None:  # checked before anything is sent
             applied = self._valid_applied(conversion.applied_rad, "conversion produced")
+        elif type(self)._reproduce is Actuator._reproduce:
+            # a driver bug, found before the device holds a command nobody can report
+            raise ActuatorError(
+                f"{type(self).__name__} gave no applied_rad and has no _reproduce: nothing sent"
+            )
         try:
             self._apply_hw(conversion.device, command_id)
         except (CommandRejected, ActuatorError):

@@ -93,3 +93,20 @@ def test_a_failed_reproduction_after_the_send_says_the_device_holds_it(
             actuator.apply(np.zeros((N, N)), 1)
         # what the device does with it is unknown: current is not replaced by a guess
         assert actuator.current is not None and actuator.current.command_id == -1
+
+
+class NoModelActuator(ModelActuator):
+    """Defers the reproduction but never says how (a driver bug)."""
+
+    _reproduce = Actuator._reproduce
+
+
+def test_a_deferred_reproduction_without_a_model_is_refused_before_the_send() -> None:
+    actuator = NoModelActuator(reproduce_after_send=False)
+    actuator.open()  # the flat of open() reproduces itself
+    actuator.reproduce_after_send = True
+    sent = len(actuator.sent_ns)
+    with pytest.raises(ActuatorError, match="no applied_rad and has no _reproduce: nothing sent"):
+        actuator.apply(np.zeros((N, N)), 1)
+    assert len(actuator.sent_ns) == sent
+    assert actuator.current is not None and actuator.current.command_id == -1
