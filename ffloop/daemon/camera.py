@@ -17,8 +17,9 @@ after each new command, at most every ``control.bench_interval_s``, and in ``sta
 computation takes milliseconds on the bench's grid: a thread of its own does it, from a copy
 of the bench's state taken under the bench's lock in tens of microseconds, once per new
 command on the frames (at most every ``bench_interval_s``) and at least every
-``TRUTH_REFRESH_S``. The frame loop only publishes the latest value and ``status`` serves it
-with its age (``bench_age_s``), so neither holds up the frames.
+``TRUTH_REFRESH_S``. The frame loop only publishes the latest value; ``status``, whose thread
+can wait, asks for a truth taken after the request (``TRUTH_STATUS_WAIT_S`` at most, else the
+latest) and says how old it is (``bench_age_s``). Neither holds up the frames.
 """
 
 from __future__ import annotations
@@ -41,7 +42,10 @@ __all__ = ["CameraNode"]
 
 READ_TIMEOUT_S = 0.25  # bounds how long a command or a stop waits for the next frame
 ERROR_BACKOFF_S = (0.5, 1.0, 2.0, 5.0)
-TRUTH_REFRESH_S = 0.5  # the truth in status is at most this old (plus one computation)
+TRUTH_REFRESH_S = 0.5  # the truth is recomputed at least this often
+# status waits this long at most for a truth newer than its request (one computation is a
+# few ms), then serves the latest: a slow computation must not hold up the command thread
+TRUTH_STATUS_WAIT_S = 0.05
 
 
 class CameraNode(Node):
@@ -108,6 +112,8 @@ class CameraNode(Node):
         self._frames_command_id: int | None = None  # on the last frame
         self._truth: Any = None  # drivers.sim.shared.BenchTruth, replaced whole by _truth_loop
         self._truth_wanted = threading.Event()
+        self._truth_updated = threading.Condition()
+        self._truth_asked = threading.Event()  # by status: skip the bench_interval_s pause
         self._truth_stop = threading.Event()
         self._truth_thread: threading.Thread | None = None
         self._bench_sent_ns = 0
@@ -275,7 +281,8 @@ class CameraNode(Node):
 
     def _truth_loop(self) -> None:
         """The truth thread: recompute when a frame shows a new command (at most every
-        ``bench_interval_s``) or when the value is ``TRUTH_REFRESH_S`` old."""
+        ``bench_interval_s``), when ``status`` asks, or when the value is ``TRUTH_REFRESH_S``
+        old."""
         sim, stop, wanted = self.bench, self._truth_stop, self._truth_wanted
         interval_s = self._bench_interval_ns / 1e9
         while not stop.is_set():
@@ -283,13 +290,32 @@ class CameraNode(Node):
             wanted.clear()
             if stop.is_set():
                 return
+            self._truth_asked.clear()
             try:
                 # No settling here: the camera commits each command as its frames' exposures
                 # start; committing it earlier would put it on a late frame exposed before.
-                self._truth = sim.truth(settle=not self.camera.is_running)
+                truth = sim.truth(settle=not self.camera.is_running)
             except Exception:
                 self.log.exception("bench truth failed")
-            stop.wait(interval_s)
+            else:
+                with self._truth_updated:
+                    self._truth = truth
+                    self._truth_updated.notify_all()
+            self._truth_asked.wait(interval_s)  # telemetry's rate limit; status need not wait
+
+    def _fresh_truth(self) -> Any:
+        """A truth taken after this call, from the truth thread (computing it here would
+        stall the frames): the latest one if none comes within ``TRUTH_STATUS_WAIT_S``."""
+        asked_ns = time.monotonic_ns()
+        if self._truth_thread is not None:
+            self._truth_asked.set()
+            self._truth_wanted.set()
+            with self._truth_updated:
+                self._truth_updated.wait_for(
+                    lambda: self._truth is not None and self._truth.at_ns >= asked_ns,
+                    TRUTH_STATUS_WAIT_S,
+                )
+        return self._truth
 
     def _stop_truth(self) -> None:
         thread = self._truth_thread
@@ -297,6 +323,7 @@ class CameraNode(Node):
             return
         self._truth_stop.set()
         self._truth_wanted.set()
+        self._truth_asked.set()
         thread.join(5.0)
         self._truth_thread = None
 
@@ -348,9 +375,8 @@ class CameraNode(Node):
             "shape": list(self.camera.shape),
             "dtype": self.camera.dtype.str,
         }
-        truth = self._truth
-        if self.bench is not None and truth is not None:
-            # The truth thread's latest value: computing it here would stall the frames.
+        truth = self._fresh_truth() if self.bench is not None else None
+        if truth is not None:
             status["true_strehl"] = truth.true_strehl
             status["rms_nm"] = truth.rms_nm
             status["bench_command_id"] = truth.command_id

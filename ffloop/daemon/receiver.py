@@ -83,11 +83,7 @@ class FrameReceiver:
         self.log = log
         self.ring: RingBuffer | None = None
         self.socket: zmq.Socket | None = None
-        self.received = 0  # accepted: committed to the ring, or skipped as told below
-        # Frames whose exposure started before this (monotonic ns) cannot drive a step: the
-        # consumer sets it (a command is being applied or settling) and they are counted in
-        # ``skipped`` instead of queued, so that a wait for the actuator never fills the ring.
-        self.skip_exposed_before_ns = 0
+        self.received = 0  # accepted: committed to the ring, or skipped (see drain)
         self.skipped = 0
         self.lost_upstream = 0  # gaps in frame_number
         self.frame_number_resets = 0  # the camera started counting again
@@ -120,19 +116,24 @@ class FrameReceiver:
         if self.ring is not None:
             self.ring.close()
 
-    def drain(self, limit: int | None = None) -> int:
+    def drain(self, limit: int | None = None, unusable_before_ns: int = 0) -> int:
         """Take the frames waiting on the socket into the ring, at most ``limit`` messages
-        (``None``: all), never waiting; returns how many frames were committed."""
+        (``None``: all), never waiting; returns how many frames were accepted.
+
+        Frames whose exposure started before ``unusable_before_ns`` (monotonic) cannot drive a
+        step (the consumer knows: a command is being applied or settling): they are checked
+        and counted in ``skipped`` instead of queued, so a wait for the actuator never fills
+        the ring."""
         sock = self.socket
         if sock is None:
             return 0
         before = self.received
         taken = 0
-        # EVENTS, not a NOBLOCK receive that fails: a slot is taken only for a frame.
+        # EVENTS rather than a NOBLOCK receive that fails: no exception per drain
         while (limit is None or taken < limit) and readable(sock):
             taken += 1
             try:
-                self._receive_one(sock)
+                self._receive_one(sock, unusable_before_ns)
             except zmq.Again:
                 break
             except bus.MalformedMessage as exc:
@@ -143,7 +144,7 @@ class FrameReceiver:
                 pass  # another camera's frame, or the ring's refusal (counted by the ring)
         return self.received - before
 
-    def _receive_one(self, sock: zmq.Socket) -> None:
+    def _receive_one(self, sock: zmq.Socket, unusable_before_ns: int) -> None:
         ring = self.ring
         if ring is None:
             self._make_ring(sock)
@@ -178,7 +179,7 @@ class FrameReceiver:
         # host_ns: the camera node's monotonic clock, comparable with applied times.
         host_ns = header.get("host_ns", timestamp_ns)
         exposure_s = header["exposure_s"]
-        if host_ns - exposure_s * 1e9 < self.skip_exposed_before_ns:
+        if host_ns - exposure_s * 1e9 < unusable_before_ns:
             self.skipped += 1  # it could never drive a step (the consumer said so): not queued
         else:
             with ring.write_slot() as slot:  # RingFull under "reject": the ring counts it

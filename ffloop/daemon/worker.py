@@ -353,8 +353,8 @@ class Worker(Node):
         receiver = self.receiver
         while not self._stopping.is_set():
             ring = receiver.ring
-            receiver.skip_exposed_before_ns = self._unusable_before_ns()
-            receiver.drain(None if ring is None else ring.capacity - len(ring))
+            room = None if ring is None else ring.capacity - len(ring)
+            receiver.drain(room, self._unusable_before_ns())
             ring = receiver.ring
             if ring is None or not len(ring):
                 return
@@ -403,8 +403,7 @@ class Worker(Node):
             if take_frames and self._pending is None:
                 self._take_frames()
             else:
-                self.receiver.skip_exposed_before_ns = self._unusable_before_ns()
-                self.receiver.drain()
+                self.receiver.drain(None, self._unusable_before_ns())
 
     def _on_frame(self, slot: Any) -> None:
         self.last_frame_number = slot.frame_number

@@ -116,7 +116,7 @@ def test_set_frame_rate_restarts_the_camera_between_frames():
         ctx.destroy(linger=0)
 
 
-def start_on_a_simulated_bench(rate_hz: float = 200.0):
+def start_on_a_simulated_bench(rate_hz: float = 200.0, bench_interval_s: float = 0.0):
     from drivers.sim.bench import BenchSpec, OpticalBench
     from drivers.sim.cameras import SimHawaiiCamera
     from drivers.sim.shared import SimulatedBench
@@ -127,7 +127,12 @@ def start_on_a_simulated_bench(rate_hz: float = 200.0):
     endpoint = f"inproc://camera-test-{next(_names)}"
     camera.open()
     node = CameraNode(
-        ctx, camera, publish=endpoint, frame_rate_hz=rate_hz, bench=sim, bench_interval_s=0.0
+        ctx,
+        camera,
+        publish=endpoint,
+        frame_rate_hz=rate_hz,
+        bench=sim,
+        bench_interval_s=bench_interval_s,
     )
     node.start()
     return ctx, endpoint, node, sim
@@ -186,6 +191,23 @@ def test_a_slow_truth_computation_holds_up_neither_frames_nor_status(monkeypatch
         assert status["bench_command_id"] == -1  # the new truth is not there yet
         time.sleep(0.4)
         assert node.frames_published - published >= 40  # 200 Hz: frames flowed meanwhile
+    finally:
+        node.stop()
+        ctx.destroy(linger=0)
+
+
+def test_status_gets_a_truth_taken_after_it_asked_whatever_the_telemetry_interval():
+    # telemetry.bench at most every 30 s: status must not be held to that
+    ctx, _, node, sim = start_on_a_simulated_bench(bench_interval_s=30.0)
+    try:
+        time.sleep(0.1)  # the first truth of the run is taken; the next waits 30 s for frames
+        n = sim.bench.corrector.ff_px
+        sim.schedule(5, time.monotonic_ns(), lambda: sim.bench.apply(np.zeros((n, n))))
+        time.sleep(0.05)  # frames exposed under command 5
+        asked = time.monotonic()
+        status = node.handlers()["status"](NoArgs())
+        assert status["bench_command_id"] == 5
+        assert status["bench_age_s"] <= time.monotonic() - asked + 1e-3
     finally:
         node.stop()
         ctx.destroy(linger=0)
