@@ -104,6 +104,12 @@ class FrameReceiver:
         lost_in_ring = 0 if ring is None else ring.dropped + ring.counters["rejected"]
         return self.lost_upstream + lost_in_ring
 
+    @property
+    def last_frame_number(self) -> int:
+        """The last frame number off the socket in sequence: queued, skipped, or rejected for its
+        content (-1: none yet)."""
+        return -1 if self._last_number is None else self._last_number
+
     def attach(self, sock: zmq.Socket) -> None:
         """Receive from ``sock`` (made by the caller, so a bad endpoint fails there)."""
         self.socket = sock

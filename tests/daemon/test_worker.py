@@ -64,15 +64,28 @@ class Loop:
         self.image = np.ascontiguousarray(self.engine.a2 * 1e4)
         self.handlers = self.worker.handlers()
         self.frame_number = 0
-        # Slow joiners: repeat until the worker has heard both publishers and we hear it.
-        wait_until(self._probe, 5.0, "the worker to hear the camera and the actuator")
-        wait_until(self._hear_worker, 5.0, "the test to hear the worker")
-        # The probe frames went to the open loop; a last one marks when they are all gone.
-        marker = self.frame(command_id=0, host_ns=time.monotonic_ns())
-        wait_until(lambda: self.worker.last_frame_number == marker, 5.0, "the probes consumed")
+        try:
+            self._join()
+        except BaseException:
+            self.close()  # no sockets left for the garbage collector to warn about in another test
+            raise
         self.dropped0 = self.worker.frames_dropped
         self.received0 = self.worker.frames_received
         self.engine.calls.clear()  # the warm-up step at start-up
+
+    def _join(self) -> None:
+        # Slow joiners: repeat until the worker has heard both publishers and we hear it.
+        wait_until(self._probe, 5.0, "the worker to hear the camera and the actuator")
+        wait_until(self._hear_worker, 5.0, "the test to hear the worker")
+        # The probe frames went to the loop; a last one marks when they are all gone. Handled,
+        # or skipped at receipt: a closed loop (autostart) may have stepped on a probe and now
+        # skips every frame until the command it sent is applied.
+        marker = self.frame(command_id=0, host_ns=time.monotonic_ns())
+        wait_until(
+            lambda: marker in (self.worker.last_frame_number, self.worker.receiver.last_frame_number),
+            5.0,
+            "the probes consumed",
+        )
 
     def _probe(self) -> bool:
         self.applied(0, self.zero, time.monotonic_ns() - 10**9)
