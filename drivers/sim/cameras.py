@@ -10,7 +10,8 @@ Timing
 ``t0 + (k + 1) / rate_hz`` on ``time.monotonic_ns()`` (a fixed grid, so nothing drifts) and was
 exposed during the ``exposure_s`` before. :meth:`read_into` sleeps until the next frame's
 exposure has started (what it shows is fixed then), renders the bench, and returns at the
-frame's readout (``time.sleep``, no polling). A reader that comes back later than one
+frame's readout (``time.sleep``, no polling; the reading thread's timer slack is set to
+1 us, as Linux's default lets a sleeper wake up to 50 us late). A reader that comes back later than one
 frame period finds the latest frame, as on a camera with a one-frame buffer; the frames it
 missed are counted in :attr:`dropped_frames` and leave a gap in ``frame_number``.
 
@@ -38,7 +39,9 @@ Fault knobs (constructor options, and attributes that can be changed at run time
 
 from __future__ import annotations
 
+import ctypes
 import math
+import threading
 import time
 from collections.abc import Iterable
 from typing import Literal
@@ -62,6 +65,8 @@ __all__ = [
 
 _NS = 1_000_000_000
 _FLOAT64 = np.dtype(np.float64)
+_PR_SET_TIMERSLACK = 29  # linux/prctl.h
+READOUT_TIMER_SLACK_NS = 1_000
 
 # ---------------------------------------------------------------------- CoolSnap HQ2 timing
 COOLSNAP_SENSOR_SHAPE = CoolSnapDetector.SENSOR_SHAPE  # (rows, cols) = (1040, 1392), Sony ICX285
@@ -302,6 +307,8 @@ class _SimCamera(Camera):
 
     def _read_into(self, out: np.ndarray, timeout_s: float) -> FrameMeta:
         # The per-frame path (2 kHz on the DTTS): the fault knobs cost one test each when off.
+        if not _reader.slack_set:
+            _set_timer_slack()
         now = time.monotonic_ns()
         limit = now + round(timeout_s * _NS)
         next_index = index = self._next_index
@@ -405,6 +412,23 @@ class _SimCamera(Camera):
         bench = self._sim.bench
         bench.expose(out)
         return bench.detector.last_saturated
+
+
+class _ReaderThread(threading.local):
+    slack_set = False
+
+
+_reader = _ReaderThread()
+
+
+def _set_timer_slack() -> None:
+    """Let this thread's sleeps end on time: the default timer slack (50 us, for batching
+    wake-ups) made frames come 70 us after their readout here, 20 us with 1 us of slack."""
+    _reader.slack_set = True
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, READOUT_TIMER_SLACK_NS, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass  # not Linux: the platform's own timer precision it is
 
 
 def _sleep_until(deadline_ns: int) -> None:

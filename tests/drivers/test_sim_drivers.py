@@ -9,7 +9,9 @@ fault knob does what it says.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +30,7 @@ from drivers.sim.actuators import SimSaxoActuator, SimSlmActuator
 from drivers.sim.bench import BenchSpec, OpticalBench
 from drivers.sim.cameras import (
     COOLSNAP_FULL_FRAME_RATE_HZ,
+    READOUT_TIMER_SLACK_NS,
     SimCoolsnapCamera,
     SimHawaiiCamera,
     coolsnap_readout_s,
@@ -439,6 +442,29 @@ def test_frames_follow_the_clock_without_drift() -> None:
     periods = np.diff([m.timestamp_ns for m in metas])
     assert np.all(periods == 5_000_000)
     assert [m.frame_number for m in metas] == list(range(40))
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl timer slack is Linux's")
+def test_the_thread_that_reads_frames_wakes_on_time_and_no_other_is_changed() -> None:
+    pr_get_timerslack = 30
+    libc = ctypes.CDLL(None, use_errno=True)
+    camera = SimHawaiiCamera(bench=hawaii_bench())
+    out = np.empty(camera.shape)
+    slack_ns: dict[str, int] = {}
+
+    def read(name: str, frames: int) -> None:
+        for _ in range(frames):
+            camera.read_into(out, 1.0)
+        slack_ns[name] = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
+
+    with camera:
+        camera.start(100.0)
+        for name, frames in (("reader", 2), ("bystander", 0)):
+            thread = threading.Thread(target=read, args=(name, frames))
+            thread.start()
+            thread.join()
+    assert slack_ns["reader"] == READOUT_TIMER_SLACK_NS
+    assert slack_ns["bystander"] == libc.prctl(pr_get_timerslack, 0, 0, 0, 0) != 1_000
 
 
 # ---------------------------------------------------------------------- camera specifics
