@@ -47,6 +47,7 @@ from typing import Any, Literal, NamedTuple, Self
 import numpy as np
 import structlog
 
+from drivers._limits import clip_step, copy_finite_peak
 from drivers._validate import as_int, non_negative, positive
 from drivers.errors import ActuatorError, CommandRejected
 
@@ -198,10 +199,10 @@ class Actuator(abc.ABC):
             cid = as_int("command_id", command_id)
         except (TypeError, ValueError) as exc:
             raise CommandRejected(str(exc)) from None
-        command = self._checked(command_rad)
+        command, peak = self._checked(command_rad)
         with self._lock:
             self._require_open()
-            command, clipped = self._limit(command)
+            command, clipped = self._limit(command, peak)
             return self._convert_and_apply(command, cid, clipped=clipped)
 
     def flat(self, command_id: int = -1) -> Applied:
@@ -279,7 +280,8 @@ class Actuator(abc.ABC):
         if not self._is_open:
             raise ActuatorError(f"{type(self).__name__} is not open")
 
-    def _checked(self, command_rad: object) -> np.ndarray:
+    def _checked(self, command_rad: object) -> tuple[np.ndarray, float]:
+        """A float64 copy of the command, and its largest |value|."""
         try:
             array = np.asarray(command_rad)
         except (TypeError, ValueError) as exc:  # ragged nested sequences
@@ -288,38 +290,39 @@ class Actuator(abc.ABC):
             raise CommandRejected(f"command must be a real numeric array, got dtype {array.dtype}")
         if array.shape != self.shape:
             raise CommandRejected(f"command has shape {array.shape}, expected {self.shape}")
-        command = np.array(array, dtype=np.float64, order="C", copy=True)
-        if not np.isfinite(command).all():
-            bad = int(np.count_nonzero(~np.isfinite(command)))
+        if array.dtype != np.float64 or not array.flags.c_contiguous:
+            array = np.ascontiguousarray(array, dtype=np.float64)
+        command = np.empty(self.shape)
+        bad, peak = copy_finite_peak(array.reshape(-1), command.reshape(-1))
+        if bad:
             raise CommandRejected(f"command has {bad} non-finite value(s) (NaN or inf)")
-        return command
+        return command, peak
 
-    def _limit(self, command: np.ndarray) -> tuple[np.ndarray, bool]:
+    def _limit(self, command: np.ndarray, peak: float) -> tuple[np.ndarray, bool]:
+        """Apply the stroke, then the step from the current command, to the fresh array and
+        peak from :meth:`_checked`."""
         assert self._current is not None  # set by open()
-        refuse = self._limit_policy == "refuse"
+        clip = self._limit_policy != "refuse"
         clipped = False
         stroke = self._stroke_rad
-        peak = float(np.abs(command).max())
         if peak > stroke:
-            if refuse:
+            if not clip:
                 raise CommandRejected(f"max |command| = {peak:.4g} rad exceeds stroke {stroke} rad")
             np.clip(command, -stroke, stroke, out=command)
             clipped = True
-        current = self._current.command_rad
-        delta = command - current
-        step = float(np.abs(delta).max())
-        if step > self._max_step_rad:
-            if refuse:
-                raise CommandRejected(
-                    f"max |command - current| = {step:.4g} rad exceeds max_step "
-                    f"{self._max_step_rad} rad"
-                )
-            np.clip(delta, -self._max_step_rad, self._max_step_rad, out=delta)
-            np.add(current, delta, out=command)
-            # current may sit a quantisation step outside the stroke; stay inside it
-            np.clip(command, -stroke, stroke, out=command)
-            clipped = True
-        return command, clipped
+        step, step_clipped = clip_step(
+            command.reshape(-1),
+            self._current.command_rad.reshape(-1),
+            stroke,
+            self._max_step_rad,
+            clip,
+        )
+        if step > self._max_step_rad and not clip:
+            raise CommandRejected(
+                f"max |command - current| = {step:.4g} rad exceeds max_step "
+                f"{self._max_step_rad} rad"
+            )
+        return command, clipped or step_clipped
 
     def _convert_and_apply(self, command: np.ndarray, command_id: int, *, clipped: bool) -> Applied:
         conversion = self._to_device_units(command)

@@ -48,6 +48,7 @@ import numpy as np
 import scipy.sparse as sp
 import zmq
 
+from drivers._limits import limited_product
 from drivers._validate import as_bool, as_int, as_real, positive
 from drivers.actuator import Actuator, Conversion, LimitPolicy
 from drivers.errors import ActuatorError, CommandRejected
@@ -239,17 +240,31 @@ class ShackHartmannModel:
         """The part of ``phase_rad`` the SH (and hence SAXO) can reproduce."""
         return self.reconstruct(self.slopes(phase_rad))
 
-    def limit_slopes(self, slopes_px: np.ndarray, policy: LimitPolicy) -> tuple[np.ndarray, bool]:
-        """Apply ``max_slope_px``: clip in place (returns ``clipped``) or raise ``CommandRejected``."""
-        peak = float(np.abs(slopes_px).max())
+    def offsets_into(self, phase_rad: np.ndarray, policy: LimitPolicy, out: np.ndarray) -> bool:
+        """The slope offsets SAXO receives for an ``(N, N)`` float64 C-contiguous phase, into
+        ``out`` ((2, n_valid), float32): :meth:`slopes`, then ``max_slope_px`` clipped
+        (returns ``True``) or refused (``CommandRejected``, ``out`` unchanged), in one
+        compiled pass (the per-command path: see :mod:`drivers._limits`)."""
+        if phase_rad.shape != (self.n_pupil, self.n_pupil):
+            raise ValueError(f"phase has shape {phase_rad.shape}, expected {(self.n_pupil,) * 2}")
+        g = self._gradient
+        peak = limited_product(
+            g.indptr,
+            g.indices,
+            g.data,
+            self.px_per_rad_per_pixel,
+            phase_rad.reshape(-1),
+            self.max_slope_px,
+            policy != "refuse",
+            out.reshape(-1),
+        )
         if peak <= self.max_slope_px:
-            return slopes_px, False
+            return False
         if policy == "refuse":
             raise CommandRejected(
                 f"max |slope| = {peak:.4g} px exceeds max_slope_px {self.max_slope_px}"
             )
-        np.clip(slopes_px, -self.max_slope_px, self.max_slope_px, out=slopes_px)
-        return slopes_px, True
+        return True
 
     def _checked(self, phase_rad: np.ndarray) -> np.ndarray:
         phase = np.asarray(phase_rad, dtype=np.float64)
@@ -518,9 +533,7 @@ class SaxoActuator(Actuator):
         self._socket = None
 
     def _to_device_units(self, command_rad: np.ndarray) -> Conversion:
-        slopes = self.model.slopes(command_rad)
-        slopes, clipped = self.model.limit_slopes(slopes, self._limit_policy)
-        np.copyto(self._slopes32, slopes, casting="same_kind")
+        clipped = self.model.offsets_into(command_rad, self._limit_policy, self._slopes32)
         # what SAXO makes of the offsets is worked out once they are sent (_reproduce)
         return Conversion(device=self._slopes32, applied_rad=None, clipped=clipped)
 

@@ -573,7 +573,6 @@ class SimSaxoActuator(_SimActuator):
         self._to_loop_px = m.pixel_scale_arcsec_per_px
         self._g_ff = _influence(n_pupil, dm.actuator_positions_d, dm.sigma_d)
         self._g_ff_t = self._g_ff.T.copy()
-        self._slopes32 = np.empty((2, m.n_valid), dtype=np.float32)
         self.stuck_actuators = stuck_actuators
         self.actuator_stroke_rad = actuator_stroke_rad
         self.last_slopes_px: np.ndarray | None = None
@@ -609,10 +608,8 @@ class SimSaxoActuator(_SimActuator):
 
     # ------------------------------------------------------------------ conversion
     def _to_device_units(self, command_rad: np.ndarray) -> Conversion:
-        slopes = self.model.slopes(command_rad)
-        slopes, clipped = self.model.limit_slopes(slopes, self._limit_policy)
-        np.copyto(self._slopes32, slopes, casting="same_kind")  # what SAXO receives
-        offsets = self._slopes32.copy()
+        offsets = np.empty((2, self.model.n_valid), dtype=np.float32)  # what SAXO receives
+        clipped = self.model.offsets_into(command_rad, self._limit_policy, offsets)
         # SAXO's loop finds the DM shape by itself: in the simulation it is worked out after
         # the send (by _reproduce, or by the bench if the command settles first).
         settled = _SettledShape(

@@ -166,16 +166,24 @@ def test_reconstruct_checks_the_shape(model: ShackHartmannModel) -> None:
         model.slopes(np.zeros((N, N + 1)))
 
 
-def test_slope_limits(model: ShackHartmannModel) -> None:
+def test_offsets_are_the_slopes_in_float32_clipped_or_refused_at_the_limit(
+    model: ShackHartmannModel,
+) -> None:
     limited = ShackHartmannModel(pixel_scale_arcsec_per_px=PIXEL_SCALE, max_slope_px=0.5)
-    slopes = np.full((2, limited.n_valid), 0.2)
-    slopes[0, 3] = 0.9
-    same, clipped = limited.limit_slopes(slopes.copy(), "clip")
-    assert clipped and same.max() == 0.5
-    _untouched, clipped = model.limit_slopes(slopes.copy(), "refuse")
-    assert not clipped
-    with pytest.raises(CommandRejected):
-        limited.limit_slopes(slopes.copy(), "refuse")
+    phase = np.random.default_rng(4).normal(size=(N, N))
+    slopes = limited.slopes(phase)
+    assert np.abs(slopes).max() > 0.5  # the limit matters for this phase
+    out = np.full((2, limited.n_valid), 7.0, dtype=np.float32)
+    assert not model.offsets_into(phase, "refuse", out)  # no limit: the slopes as they are
+    np.testing.assert_array_equal(out, model.slopes(phase).astype(np.float32))
+    assert limited.offsets_into(phase, "clip", out)
+    np.testing.assert_array_equal(out, np.clip(slopes, -0.5, 0.5).astype(np.float32))
+    untouched = np.full_like(out, 7.0)
+    with pytest.raises(CommandRejected, match="max_slope_px"):
+        limited.offsets_into(phase, "refuse", untouched)
+    assert np.all(untouched == 7.0)  # nothing written: nothing could be sent
+    with pytest.raises(ValueError):
+        model.offsets_into(np.zeros((N, N + 1)), "clip", out)
 
 
 # ---------------------------------------------------------------------- actuator

@@ -446,7 +446,7 @@ def test_frames_follow_the_clock_without_drift() -> None:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="prctl timer slack is Linux's")
 def test_the_thread_that_reads_frames_wakes_on_time_and_no_other_is_changed() -> None:
-    pr_get_timerslack = 30
+    pr_set_timerslack, pr_get_timerslack, linux_default_ns = 29, 30, 50_000
     libc = ctypes.CDLL(None, use_errno=True)
     camera = SimHawaiiCamera(bench=hawaii_bench())
     out = np.empty(camera.shape)
@@ -457,14 +457,21 @@ def test_the_thread_that_reads_frames_wakes_on_time_and_no_other_is_changed() ->
             camera.read_into(out, 1.0)
         slack_ns[name] = libc.prctl(pr_get_timerslack, 0, 0, 0, 0)
 
-    with camera:
-        camera.start(100.0)
+    def parent() -> None:
+        # threads start with their creator's slack: start both from a thread with Linux's
+        # default, whatever this test's thread read before
+        libc.prctl(pr_set_timerslack, linux_default_ns, 0, 0, 0)
         for name, frames in (("reader", 2), ("bystander", 0)):
             thread = threading.Thread(target=read, args=(name, frames))
             thread.start()
             thread.join()
-    assert slack_ns["reader"] == READOUT_TIMER_SLACK_NS
-    assert slack_ns["bystander"] == libc.prctl(pr_get_timerslack, 0, 0, 0, 0) != 1_000
+
+    with camera:
+        camera.start(100.0)
+        thread = threading.Thread(target=parent)
+        thread.start()
+        thread.join()
+    assert slack_ns == {"reader": READOUT_TIMER_SLACK_NS, "bystander": linux_default_ns}
 
 
 # ---------------------------------------------------------------------- camera specifics

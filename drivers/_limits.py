@@ -1,0 +1,70 @@
+"""Compiled per-command checks and limits of the actuator drivers (numba).
+
+A command comes every 20-25 ms in the closed loop, and code that runs that rarely runs cold:
+the handful of numpy calls that checked and limited a 40x40 command took 200 us each time
+here (22 us back to back), scipy's sparse product for the SAXO slopes 280 us (45 us). One
+compiled pass each touches far less code: 50 and 100 us cold. Arrays are flat, C-contiguous
+float64 (float32 for the SAXO offsets); the callers reshape and raise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def copy_finite_peak(src, dst):
+    """dst = src; returns (number of NaN/inf values, max |finite value|)."""
+    n_bad = 0
+    peak = 0.0
+    for k in range(src.size):
+        x = src[k]
+        dst[k] = x
+        if np.isfinite(x):
+            a = abs(x)
+            peak = max(peak, a)
+        else:
+            n_bad += 1
+    return n_bad, peak
+
+
+@njit(cache=True, nogil=True)
+def clip_step(command, current, stroke, max_step, clip):
+    """The largest |command - current|; above ``max_step`` with ``clip``, command becomes
+    current + the clipped difference, kept inside +-stroke (current may sit a quantisation
+    step outside it). Returns (step before clipping, whether it clipped)."""
+    step = 0.0
+    for k in range(command.size):
+        d = abs(command[k] - current[k])
+        step = max(step, d)
+    if step <= max_step or not clip:
+        return step, False
+    for k in range(command.size):
+        c = current[k]
+        x = min(max(command[k] - c, -max_step), max_step) + c
+        command[k] = min(max(x, -stroke), stroke)
+    return step, True
+
+
+@njit(cache=True, nogil=True)
+def limited_product(indptr, indices, data, scale, x, limit, clip, out):
+    """out = clip(scale * (A @ x), +-limit) for the CSR matrix A, rounded to ``out``'s type;
+    returns max |scale * (A @ x)| before clipping. Above ``limit`` without ``clip``, ``out``
+    is left as it was (the caller refuses the command)."""
+    rows = indptr.size - 1
+    work = np.empty(rows)
+    peak = 0.0
+    for i in range(rows):
+        s = 0.0
+        for j in range(indptr[i], indptr[i + 1]):
+            s += data[j] * x[indices[j]]
+        s *= scale
+        work[i] = s
+        a = abs(s)
+        peak = max(peak, a)
+    if peak > limit and not clip:
+        return peak
+    for i in range(rows):
+        out[i] = min(max(work[i], -limit), limit)
+    return peak

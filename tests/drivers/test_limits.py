@@ -1,0 +1,55 @@
+"""The compiled command checks and limits against the numpy they replace."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from drivers._limits import clip_step, copy_finite_peak, limited_product
+
+
+def test_copy_finite_peak_counts_every_nan_and_inf_and_peaks_on_the_rest() -> None:
+    src = np.array([0.5, -3.0, np.nan, np.inf, -np.inf, 2.0])
+    dst = np.zeros_like(src)
+    bad, peak = copy_finite_peak(src, dst)
+    assert (bad, peak) == (3, 3.0)
+    np.testing.assert_array_equal(dst, src)  # NaN == NaN for assert_array_equal
+
+
+def test_clip_step_matches_the_numpy_limit_and_stays_inside_the_stroke() -> None:
+    rng = np.random.default_rng(1)
+    stroke, max_step = 1.0, 0.1
+    current = rng.uniform(-1.0, 1.0, 500)
+    current[:3] = [1.0 + 1e-9, -1.0 - 1e-9, 0.0]  # a quantisation step outside the stroke
+    command = np.clip(current + rng.normal(0.0, 0.3, 500), -stroke, stroke)
+    expected = np.clip(current + np.clip(command - current, -max_step, max_step), -stroke, stroke)
+    step_before = np.abs(command - current).max()
+
+    refused = command.copy()
+    assert clip_step(refused, current, stroke, max_step, False) == (step_before, False)
+    np.testing.assert_array_equal(refused, command)  # refusing changes nothing
+
+    step, clipped = clip_step(command, current, stroke, max_step, True)
+    assert (step, clipped) == (step_before, True)
+    np.testing.assert_array_equal(command, expected)
+    assert np.abs(command).max() <= stroke
+
+    small = current + 0.5 * max_step
+    assert clip_step(small.copy(), current, stroke, max_step, True)[1] is False
+
+
+def test_limited_product_is_the_scaled_sparse_product_clipped_or_left_alone() -> None:
+    rng = np.random.default_rng(2)
+    a = sp.random(300, 400, density=0.02, random_state=3, format="csr")
+    x = rng.normal(size=400)
+    exact = 2.5 * (a @ x)
+    limit = 0.5 * np.abs(exact).max()
+    out = np.zeros(300, dtype=np.float32)
+    peak = limited_product(a.indptr, a.indices, a.data, 2.5, x, np.inf, False, out)
+    assert np.isclose(peak, np.abs(exact).max(), rtol=1e-14, atol=0.0)
+    np.testing.assert_allclose(out, exact.astype(np.float32), rtol=1e-6)
+    limited_product(a.indptr, a.indices, a.data, 2.5, x, limit, True, out)
+    np.testing.assert_allclose(out, np.clip(exact, -limit, limit).astype(np.float32), rtol=1e-6)
+    kept = np.full(300, 9.0, dtype=np.float32)
+    assert limited_product(a.indptr, a.indices, a.data, 2.5, x, limit, False, kept) > limit
+    assert np.all(kept == 9.0)
