@@ -141,6 +141,19 @@ HEADER_FIELDS: Mapping[str, Mapping[str, str]] = {
 }
 
 _RESERVED_KEYS = ("v", "kind", "arrays")
+_TAG_TYPES: Mapping[str, tuple[type, ...]] = {
+    "int": (int,),  # exact types: a bool is not an int here
+    "float": (int, float),
+    "bool": (bool,),
+    "str": (str,),
+    "map": (dict,),
+}
+# HEADER_FIELDS as (name, accepted exact types) pairs, the form a received header is checked in
+_FIELD_TYPES: Mapping[str, tuple[tuple[str, tuple[type, ...]], ...]] = {
+    kind: tuple((name, _TAG_TYPES[tag]) for name, tag in fields.items())
+    for kind, fields in HEADER_FIELDS.items()
+}
+_MISSING = object()
 _TOPIC_RE = re.compile(r"[A-Za-z0-9_-]+(\.[A-Za-z0-9_-]+)*")
 _PREFIX_RE = re.compile(r"[A-Za-z0-9_.-]*")
 _ENDPOINT_RE = re.compile(r"(inproc|ipc|tcp)://(.+)")
@@ -420,15 +433,27 @@ def _buffer(frame: Any) -> memoryview:
     return view
 
 
+# Topics already validated: a node hears a handful, and the check (a regular expression)
+# was a sixth of decoding a correction.
+_KNOWN_TOPICS: dict[bytes, str] = {}
+_MAX_KNOWN_TOPICS = 1024
+
+
 def _decode_topic(buf: memoryview) -> str:
+    raw = bytes(buf)
+    known = _KNOWN_TOPICS.get(raw)
+    if known is not None:
+        return known
     if buf.nbytes > MAX_TOPIC_BYTES:
         raise MalformedMessage("topic", f"topic is {buf.nbytes} bytes, at most {MAX_TOPIC_BYTES}")
     try:
-        topic = bytes(buf).decode("ascii")
+        topic = raw.decode("ascii")
     except UnicodeDecodeError as exc:
         raise MalformedMessage("topic", "topic is not ASCII") from exc
     if not _TOPIC_RE.fullmatch(topic):
         raise MalformedMessage("topic", f"topic {topic!r} is not a dotted name")
+    if len(_KNOWN_TOPICS) < _MAX_KNOWN_TOPICS:
+        _KNOWN_TOPICS[raw] = topic
     return topic
 
 
@@ -447,15 +472,15 @@ def _decode_header(buf: memoryview) -> dict[str, Any]:
         )
     except Exception as exc:  # msgpack raises many unrelated types on garbage
         raise MalformedMessage("header", f"header is not valid msgpack: {exc}") from exc
-    if not isinstance(header, dict):
+    if type(header) is not dict:
         raise MalformedMessage("header", f"header must be a map, got {type(header).__name__}")
     for key in _RESERVED_KEYS:
         if key not in header:
             raise MalformedMessage("header", f"header is missing {key!r}")
     version = header["v"]
-    if type(version) is not int:
-        raise MalformedMessage("version", f"header 'v' must be an integer, got {version!r}")
-    if version != PROTOCOL_VERSION:
+    if version != PROTOCOL_VERSION or type(version) is not int:
+        if type(version) is not int:
+            raise MalformedMessage("version", f"header 'v' must be an integer, got {version!r}")
         raise MalformedMessage(
             "version", f"protocol version {version}, this node speaks {PROTOCOL_VERSION}"
         )
@@ -465,31 +490,36 @@ def _decode_header(buf: memoryview) -> dict[str, Any]:
     return header
 
 
-_TYPE_CHECKS = {
-    "int": lambda x: type(x) is int,
-    "float": lambda x: type(x) in (int, float),
-    "bool": lambda x: type(x) is bool,
-    "str": lambda x: type(x) is str,
-    "map": lambda x: type(x) is dict,
-}
-
-
 def _kind_problem(kind: Any, header: Mapping[str, Any]) -> tuple[str, str] | None:
-    if not isinstance(kind, str):
-        return "kind", f"header 'kind' must be a string, got {kind!r}"
-    fields = HEADER_FIELDS.get(kind)
+    fields = _FIELD_TYPES.get(kind) if type(kind) is str else None
     if fields is None:
+        if not isinstance(kind, str):
+            return "kind", f"header 'kind' must be a string, got {kind!r}"
         return "kind", f"unknown kind {kind!r}; known kinds: {', '.join(sorted(HEADER_FIELDS))}"
-    for name, tag in fields.items():
-        if name not in header:
-            return "field", f"{kind} header is missing {name!r}"
-        if not _TYPE_CHECKS[tag](header[name]):
-            return "field", f"{kind} header {name!r} must be {tag}, got {header[name]!r}"
+    for name, types in fields:
+        value = header.get(name, _MISSING)
+        if type(value) not in types:
+            if value is _MISSING:
+                return "field", f"{kind} header is missing {name!r}"
+            tag = HEADER_FIELDS[kind][name]
+            return "field", f"{kind} header {name!r} must be {tag}, got {value!r}"
     return None
 
 
+def _sizes(shape: list[Any]) -> bool:
+    for n in shape:
+        if type(n) is not int or n < 0:
+            return False
+    return True
+
+
 def _decode_array(index: int, descriptor: Any, buf: memoryview) -> np.ndarray:
-    if not isinstance(descriptor, dict) or set(descriptor) != {"dtype", "shape"}:
+    if (
+        type(descriptor) is not dict
+        or len(descriptor) != 2
+        or "dtype" not in descriptor
+        or "shape" not in descriptor
+    ):
         raise MalformedMessage(
             "header", f"arrays[{index}] must be a map with exactly 'dtype' and 'shape'"
         )
@@ -501,11 +531,7 @@ def _decode_array(index: int, descriptor: Any, buf: memoryview) -> np.ndarray:
             f"{', '.join(sorted(ALLOWED_DTYPES))}",
         )
     shape = descriptor["shape"]
-    if (
-        not isinstance(shape, list)
-        or len(shape) > MAX_NDIM
-        or not all(type(n) is int and n >= 0 for n in shape)
-    ):
+    if type(shape) is not list or len(shape) > MAX_NDIM or not _sizes(shape):
         raise MalformedMessage(
             "shape",
             f"arrays[{index}] shape {shape!r} must be a list of at most {MAX_NDIM} "
