@@ -55,6 +55,7 @@ from ffloop.daemon.references import (
 from ffloop.daemon.watchdog import Divergence, DivergenceWatchdog, WatchdogSettings
 from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
+from ffloop.ff.residual import reconstructed_rms
 from ffloop.ringbuffer import RingBuffer
 
 __all__ = ["LoopState", "Worker"]
@@ -205,8 +206,6 @@ class Worker(Node):
         self._encode_telemetry_correction = bus.FrameEncoder(
             bus.TOPIC_TELEMETRY_CORRECTION, bus.KIND_CORRECTION, self._correction
         )
-        self._residual = np.zeros(self.command_shape)
-        self._residual_sq = np.zeros(self.command_shape)
         pupil = np.asarray(self.engine.pupil, dtype=float)
         self._pupil_weight = pupil / pupil.sum()
         self._telemetry_frame: np.ndarray | None = None
@@ -631,15 +630,15 @@ class Worker(Node):
         self._event("corrections_clipped", count=new, total=total, first=first, detail=detail)
 
     def _residual_rms(self, settings: FFSettings) -> float:
-        # The reconstructed wavefront: command = (1 - leak) applied - gain correction.
-        r = self._residual
-        np.multiply(self._applied, 1.0 - settings.leak, out=r)
-        r -= self._correction
-        r /= settings.gain
-        mean = float(np.vdot(self._pupil_weight, r))
-        np.multiply(r, r, out=self._residual_sq)
-        ms = float(np.vdot(self._pupil_weight, self._residual_sq))
-        return float(np.sqrt(max(ms - mean * mean, 0.0)))
+        return float(
+            reconstructed_rms(
+                self._applied.reshape(-1),
+                self._correction.reshape(-1),
+                1.0 - settings.leak,
+                settings.gain,
+                self._pupil_weight.reshape(-1),
+            )
+        )
 
     def _send_command(self, iteration: int) -> int:
         """Publish ``self._correction`` as the next command; returns its id."""
