@@ -68,3 +68,17 @@ def limited_product(indptr, indices, data, scale, x, limit, clip, out):
     for i in range(rows):
         out[i] = min(max(work[i], -limit), limit)
     return peak
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) each kernel for the arrays it will get, so that
+    the first command costs what every command costs: commands decoded off the bus are
+    read-only, those handed in by a caller writable, and each is its own compilation."""
+    writable = np.zeros(4)
+    readonly = np.zeros(4)
+    readonly.flags.writeable = False
+    for src in (writable, readonly):
+        copy_finite_peak(src, np.empty(4))
+        clip_step(np.zeros(4), src, 1.0, 1.0, True)
+    indptr, indices = np.zeros(2, dtype=np.int32), np.zeros(0, dtype=np.int32)
+    limited_product(indptr, indices, np.zeros(0), 1.0, writable, 1.0, True, np.empty(1, np.float32))

@@ -48,6 +48,7 @@ import numpy as np
 import structlog
 
 from drivers._limits import clip_step, copy_finite_peak
+from drivers._limits import warm_up as warm_up_limits
 from drivers._validate import as_int, non_negative, positive
 from drivers.errors import ActuatorError, CommandRejected
 
@@ -139,6 +140,7 @@ class Actuator(abc.ABC):
         with self._lock:
             if self._is_open:
                 return
+            warm_up_limits()
             self._open_hw()
             self._is_open = True
             try:

@@ -275,9 +275,9 @@ class Worker(Node):
     # Loop thread
 
     def _warm_up(self) -> None:
-        """One step on the reference PSF, then forget it: the first real step then costs what
-        every step costs (compiled kernels loaded, pages touched), instead of stalling the loop
-        while frames pile up."""
+        """One step on the reference PSF, then forget it, and the residual it would report: the
+        first real step then costs what every step costs (compiled kernels loaded, pages
+        touched), instead of stalling the loop while frames pile up."""
         engine = self.engine
         image = np.asarray(engine.a2, dtype=float) * 1e4
         try:
@@ -285,6 +285,7 @@ class Worker(Node):
         except ValueError as exc:
             self.log.warning("engine warm-up step refused", error=str(exc))
         engine.reset()
+        self._residual_rms(engine.settings)
 
     def _setup(self) -> None:
         self._warm_up()

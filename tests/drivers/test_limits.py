@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -53,3 +57,35 @@ def test_limited_product_is_the_scaled_sparse_product_clipped_or_left_alone() ->
     kept = np.full(300, 9.0, dtype=np.float32)
     assert limited_product(a.indptr, a.indices, a.data, 2.5, x, limit, False, kept) > limit
     assert np.all(kept == 9.0)
+
+
+def test_after_open_no_command_compiles_anything() -> None:
+    # A fresh interpreter: in this one other tests may have compiled the kernels already.
+    script = textwrap.dedent(
+        """
+        import numpy as np
+        from drivers import _limits
+        from drivers.actuator import Actuator, Conversion
+
+        class Plain(Actuator):
+            def _open_hw(self): pass
+            def _close_hw(self): pass
+            def _apply_hw(self, device_command, command_id): pass
+
+        kernels = (_limits.copy_finite_peak, _limits.clip_step, _limits.limited_product)
+        actuator = Plain(n_pupil=8, stroke_rad=10.0)
+        actuator.open()
+        compiled = [len(k.signatures) for k in kernels]
+        decoded = np.full((8, 8), 0.1)
+        decoded.flags.writeable = False  # as bus.decode hands it over
+        actuator.apply(decoded, 1)
+        actuator.apply(np.full((8, 8), 0.2), 2)
+        actuator.apply(np.full((8, 8), 0.3, dtype=np.float32), 3)
+        assert [len(k.signatures) for k in kernels] == compiled, compiled
+        print("ok")
+        """
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr
