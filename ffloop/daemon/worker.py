@@ -254,6 +254,7 @@ class Worker(Node):
         self.steps_rejected = 0  # engine refused the image: the command is held
         self.steps_rejected_by = ReasonCounts(STEP_REJECT_REASONS)
         self.commands_sent = 0
+        self.last_sent_ns = 0  # monotonic time the last command was handed to ZeroMQ
         self.commands_confirmed = 0
         self.commands_refused = 0
         self.commands_refused_by = ReasonCounts(REFUSED_REASONS)
@@ -480,7 +481,7 @@ class Worker(Node):
             self._diverged(divergence)
             return
         command_id = self._send_command(self.iteration)
-        sent_ns = time.monotonic_ns()
+        sent_ns = self.last_sent_ns
         self._pending = _Pending(
             command_id=command_id,
             iteration=self.iteration,
@@ -652,8 +653,11 @@ class Worker(Node):
             "iteration": iteration,
         }
         assert self._pub is not None
+        parts = self._encode_correction(header, self._correction)
+        # sent: handed to ZeroMQ, whose I/O thread may deliver it before this thread runs again
+        self.last_sent_ns = time.monotonic_ns()
         # Copied by ZeroMQ: the buffer is rewritten by the next step.
-        self._pub.send_multipart(self._encode_correction(header, self._correction), copy=True)
+        self._pub.send_multipart(parts, copy=True)
         self.commands_sent += 1
         if (
             self._correction_interval_ns == 0
