@@ -15,13 +15,15 @@ Prints iterations/s, frame->applied latency (median/p90/p99 from the metrics'
 ``latencies_us``), frames received/dropped/skipped by design (settling)/missed by the camera,
 CPU per process and per thread as % of one core (``/proc/<pid>/task/*/stat``), resident memory,
 the machine and the library versions. ``--startup N`` times N cold starts (process spawn to the
-control socket answering, and to the first closed-loop command applied); ``--memory-minutes M``
+control socket answering, and to the first closed-loop command applied; with ``--rates``
+given no value only the cold starts run); ``--memory-minutes M``
 runs M minutes at ``--memory-rate-hz`` and prints each process's resident memory over time.
 Quote medians: these machines are shared and noisy.
 
     python benchmarks/end_to_end.py [--config configs/sphere-dtts-sim.toml]
         [--rates 100 1000 2000] [--seconds 30] [--layout one separate] [--settle-s S]
         [--startup 3] [--memory-minutes 10] [--json]
+    python benchmarks/end_to_end.py --startup 5 --rates --layout one   # start-up only
 """
 
 from __future__ import annotations
@@ -460,14 +462,24 @@ def ipc_floor(
 # -- start-up and memory -------------------------------------------------------------------
 
 
+# How often the start-up probes retry connecting to the daemon's sockets before it binds them:
+# libzmq's default (100 ms) would add up to 100 ms of the probe's own to what is measured.
+STARTUP_RECONNECT_MS = 5
+
+
 def startup(config: Path, extra: list[str]) -> dict[str, float]:
     """One cold start, all nodes in one process: spawn -> control answering -> first
     closed-loop command applied (the first ``telemetry.metrics``)."""
+    import zmq
+
+    ctx = zmq.Context()
+    ctx.setsockopt(zmq.RECONNECT_IVL, STARTUP_RECONNECT_MS)  # for the sockets made from here
     t0 = time.perf_counter()
     with (
+        ctx,  # terminated last, once the client and the subscriber closed
         running(config, "one", base_overrides(100.0, None, extra)) as daemon,
-        Client(daemon.commands, timeout_s=2.0) as client,
-        TelemetrySubscriber(daemon.telemetry, "telemetry.metrics") as sub,
+        Client(daemon.commands, timeout_s=2.0, ctx=ctx) as client,
+        TelemetrySubscriber(daemon.telemetry, "telemetry.metrics", ctx=ctx) as sub,
     ):
         deadline = t0 + 60.0
         while True:

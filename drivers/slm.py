@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from scipy import ndimage
 
 from drivers._validate import as_bool, as_int, as_real, positive
 from drivers.actuator import Actuator, Conversion, LimitPolicy
@@ -134,6 +133,11 @@ class SlmMapping:
         if order not in (1, 3):
             raise ValueError(f"order must be 1 or 3, got {order!r}")
         self.order = order
+        # Imported here, not with the module: the sim-saxo bench imports this module for its
+        # types and needs no interpolation, and scipy.ndimage slows the daemon's start-up.
+        from scipy.ndimage import map_coordinates
+
+        self._map_coordinates = map_coordinates
         radius = self.pupil_diameter_px / 2.0
         if not (
             center[0] - radius >= -0.5
@@ -280,7 +284,7 @@ class SlmMapping:
         elif grey_out.shape != self.panel_shape or grey_out.dtype != np.uint8:
             raise ValueError(f"grey_out must be a {self.panel_shape} uint8 array")
         interp, work = self._interp, self._work
-        ndimage.map_coordinates(
+        self._map_coordinates(
             command,
             self._coords,
             output=interp,

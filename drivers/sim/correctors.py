@@ -13,8 +13,6 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg import lapack
-from scipy.ndimage import map_coordinates
 
 from drivers.sim.opcache import load_or_build
 from ffloop.optics.fourier import rebin_matrix
@@ -37,6 +35,10 @@ def interpolation_matrix(m_in: int, n_out: int, order: int = 1) -> np.ndarray:
     mode) on unit vectors, so ``R_y @ X @ R_x.T`` equals 2-D ``map_coordinates`` of X at the
     output pixel centres: both grids share the centre and span one pupil diameter.
     """
+    # Here, not at import: only the SLM benches resample (not SAXO's), and importing
+    # scipy.ndimage costs the daemon's start-up a tenth of a second.
+    from scipy.ndimage import map_coordinates
+
     coords = grid_coordinates(n_out) * m_in + (m_in - 1) / 2  # input pixel index units
     eye = np.eye(m_in)
     cols = [
@@ -210,6 +212,8 @@ def spd_inverse(normal: np.ndarray) -> np.ndarray:
     Cholesky then LAPACK ``potri``: a third of the work of solving against the identity
     (about a second less start-up for the 41x41 DM).
     """
+    from scipy.linalg import lapack  # only when an inverse is built (not cached on disk)
+
     c, info = lapack.dpotrf(normal, lower=False, clean=True)
     if info != 0:
         raise np.linalg.LinAlgError(f"matrix not positive definite (potrf info {info})")
@@ -327,7 +331,10 @@ class DmCorrector:
             raise ValueError(f"fit_weight must have shape {(ff_px, ff_px)}")
         self.fit_weight = w
         w_bytes = np.ascontiguousarray(w, dtype=float).tobytes()
-        self._reconstructor = _fit_inverse(ff_px, w_bytes, k, coupling, smoothness, regularisation)
+        # The fit inverse (k^2 x k^2, 22 MB for 41x41, from the disk cache or a second to
+        # build) is read at the first fit: SAXO sets the actuators directly and never fits.
+        self._fit_key = (ff_px, w_bytes, k, coupling, smoothness, regularisation)
+        self._inverse: np.ndarray | None = None
         self._weighted = np.empty((ff_px, ff_px))
         self._rhs_mk = np.empty((ff_px, k))
         self._rhs = np.empty((k, k))
@@ -349,6 +356,13 @@ class DmCorrector:
 
     def _influence_1d(self, n: int) -> np.ndarray:
         return _gaussian_influence(n, self.actuator_positions_d, self.sigma_d)
+
+    @property
+    def _reconstructor(self) -> np.ndarray:
+        """The inverse of the fit's normal matrix (k^2, k^2), read or built on first use."""
+        if self._inverse is None:
+            self._inverse = _fit_inverse(*self._fit_key)
+        return self._inverse
 
     @property
     def surface_rad(self) -> np.ndarray:
