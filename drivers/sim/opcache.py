@@ -1,8 +1,10 @@
 """Operators of the simulated bench kept on disk between runs, as FFTW wisdom is.
 
 The DM fit inverse and SAXO's loop operators depend on the geometry only and take about a
-second of start-up to build; they are kept as ``.npz`` files in ``FFLOOP_CACHE`` (default
-``~/.cache/ffloop``), named by a digest of everything they depend on. A missing, unreadable or
+second of start-up to build; they are kept in ``FFLOOP_CACHE`` (default ``~/.cache/ffloop``),
+one directory of ``.npy`` files per operator set, named by a digest of everything they depend
+on, and memory-mapped when loaded: a start-up reads only the pages it uses (copying 54 MB out
+of ``.npz`` files was a quarter of the simulated bench's start-up). A missing, unreadable or
 unwritable cache only costs the rebuild.
 """
 
@@ -11,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import zipfile
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,8 +21,9 @@ import numpy as np
 
 __all__ = ["cache_dir", "load_or_build"]
 
-# Bump when what a builder computes changes: old files are then simply not found.
-VERSION = 1
+# Bump when what a builder computes, or how it is stored, changes: old entries are then
+# simply not found. 2: a directory of memory-mapped .npy files (1: one .npz).
+VERSION = 2
 
 
 def cache_dir() -> Path:
@@ -35,24 +38,44 @@ def load_or_build(
     ``build`` must be a pure function of ``key``. Arrays come back read-only.
     """
     digest = hashlib.sha256(b"%d:%s:" % (VERSION, name.encode()) + key).hexdigest()[:32]
-    path = cache_dir() / f"sim-{name}-{digest}.npz"
-    arrays: dict[str, np.ndarray] | None = None
-    try:
-        with np.load(path, allow_pickle=False) as stored:
-            arrays = {k: stored[k] for k in stored.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
-        arrays = None
+    path = cache_dir() / f"sim-{name}-{digest}"
+    arrays = _load(path)
     if arrays is None:
         arrays = build()
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with tmp.open("wb") as f:
-                np.savez(f, **arrays)
-            os.replace(tmp, path)  # readers never see a partial file
-        except OSError:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
+        _store(path, arrays)
     for array in arrays.values():
         array.setflags(write=False)
     return arrays
+
+
+def _load(path: Path) -> dict[str, np.ndarray] | None:
+    try:
+        names = [entry for entry in os.listdir(path) if entry.endswith(".npy")]
+        if not names:
+            return None
+        # plain ndarrays over the mappings (np.memmap's subclass would follow into results)
+        return {
+            entry[: -len(".npy")]: np.asarray(
+                np.load(path / entry, mmap_mode="r", allow_pickle=False)
+            )
+            for entry in names
+        }
+    except (OSError, ValueError, EOFError):
+        return None  # absent, unreadable, truncated: rebuilt
+
+
+def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.mkdir(parents=True, exist_ok=True)
+        for name, array in arrays.items():
+            np.save(tmp / f"{name}.npy", array, allow_pickle=False)
+        # Readers never see a partial entry: it appears whole, by one rename. What was there
+        # could not be read (or another process just stored the same): replace it.
+        shutil.rmtree(path, ignore_errors=True)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    finally:
+        with contextlib.suppress(OSError):
+            shutil.rmtree(tmp)

@@ -29,7 +29,8 @@ def test_the_second_request_is_served_from_disk(cache) -> None:
     assert calls == [1]
     np.testing.assert_array_equal(second["a"], first["a"])
     assert int(second["n"]) == 4 and not second["a"].flags.writeable
-    assert len(list(cache.glob("sim-op-*.npz"))) == 1
+    assert type(second["a"]) is np.ndarray  # over the file's mapping, not an np.memmap
+    assert len(list(cache.glob("sim-op-*"))) == 1
     opcache.load_or_build("op", b"other key", counting_build(calls))
     assert calls == [1, 1]
 
@@ -39,15 +40,22 @@ def test_a_corrupt_file_is_rebuilt_and_an_unusable_cache_only_costs_the_build(
 ) -> None:
     calls: list[int] = []
     opcache.load_or_build("op", b"key", counting_build(calls))
-    (path,) = cache.glob("sim-op-*.npz")
-    path.write_bytes(b"not a zip file")
+    (path,) = cache.glob("sim-op-*")
+    (path / "a.npy").write_bytes(b"not an npy file")
     again = opcache.load_or_build("op", b"key", counting_build(calls))
     assert calls == [1, 1] and again["a"].shape == (2, 3)
+    stored = (path / "a.npy").read_bytes()
+    (path / "a.npy").write_bytes(stored[:-8])  # truncated: the mapping would overrun it
+    assert opcache.load_or_build("op", b"key", counting_build(calls))["a"].shape == (2, 3)
+    assert calls == [1, 1, 1]
+    reloaded = opcache.load_or_build("op", b"key", counting_build(calls))
+    assert calls == [1, 1, 1]  # the rebuilt entry replaced the broken one
+    np.testing.assert_array_equal(reloaded["a"], again["a"])
     not_a_dir = tmp_path / "file"
     not_a_dir.write_text("")
     monkeypatch.setenv("FFLOOP_CACHE", str(not_a_dir))
     assert opcache.load_or_build("op", b"key", counting_build(calls))["a"].shape == (2, 3)
-    assert calls == [1, 1, 1]
+    assert calls == [1, 1, 1, 1]
 
 
 def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
@@ -62,7 +70,10 @@ def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
     _fit_inverse.cache_clear()
     _ao_loop.cache_clear()
     built = saxo()
-    assert len(list(cache.glob("sim-*.npz"))) == 2  # the DM fit inverse, SAXO's loop
+    # SAXO's loop; the DM fit inverse only once something fits (SAXO sets the actuators)
+    assert len(list(cache.glob("sim-*"))) == 1
+    assert built.bench.corrector._reconstructor.ndim == 2
+    assert len(list(cache.glob("sim-*"))) == 2
     _fit_inverse.cache_clear()
     _ao_loop.cache_clear()
     loaded = saxo()
