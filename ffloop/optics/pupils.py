@@ -11,6 +11,7 @@ Conventions (shared by the F&F engine and the simulated bench):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,14 +76,27 @@ def vlt_pupil(
     supersample: int = 4,
 ) -> np.ndarray:
     """VLT-like pupil: 14% central obscuration and four offset spider vanes."""
-    y, x = pupil_coordinates(n_px, supersample)
+    return _vlt_pupil(n_px, rotation_deg, obscuration_ratio, spiders, supersample).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _vlt_pupil(
+    n_px: int, rotation_deg: float, obscuration_ratio: float, spiders: bool, supersample: int
+) -> np.ndarray:
+    # The bench asks for the same pupil twice at start-up (its aperture, the LWE support);
+    # a column and a row of coordinates broadcast give the meshgrid's values, at half the cost.
+    n = n_px * supersample
+    c = (np.arange(n) - (n - 1) / 2) / n
+    y, x = c[:, None], c[None, :]
     r = np.hypot(x, y)
     mask = (r <= 0.5) & (r >= obscuration_ratio / 2)
     if spiders:
         for leg in vlt_spider_legs(rotation_deg):
             vane = (np.abs(leg.signed_distance(y, x)) <= leg.width_d / 2) & (leg.along(y, x) > 0)
             mask &= ~vane
-    return _downsample(mask.astype(float), supersample)
+    pupil = _downsample(mask.astype(float), supersample)
+    pupil.setflags(write=False)  # shared by the cache: callers get copies
+    return pupil
 
 
 def segment_labels(n_px: int, rotation_deg: float = 0.0) -> np.ndarray:
