@@ -15,10 +15,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
 
 from ffloop.ff import kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
+from ffloop.ff.smoothing import gaussian_filter  # scipy.ndimage's, without its import
 from ffloop.optics.fourier import (
     focal_coordinates,
     mft_folded,

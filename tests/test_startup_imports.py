@@ -1,0 +1,28 @@
+"""What the daemon's start-up imports: heavy modules only some paths need stay out of it."""
+
+import subprocess
+import sys
+
+# The daemon, the engine and every simulated driver module of the SPHERE/DTTS bench.
+STARTUP_MODULES = (
+    "ffloop.daemon.runner",
+    "ffloop.ff.engine",
+    "drivers.sim.shared",
+    "drivers.sim.cameras",
+    "drivers.sim.actuators",
+    "drivers.sim.correctors",
+    "drivers.slm",
+)
+
+
+def test_the_daemon_and_the_simulated_drivers_do_not_import_scipy_ndimage():
+    # scipy.ndimage (a tenth of a second or more) is imported where it is used: the SLM
+    # resampling, and never by the engine (ffloop.ff.smoothing has its gaussian_filter).
+    code = (
+        f"import sys\nfor m in {STARTUP_MODULES!r}:\n    __import__(m)\n"
+        "print(sorted(m for m in sys.modules if m.startswith('scipy.ndimage')))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]"
