@@ -85,11 +85,12 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
     e.step(frames[1], commands[1])
     f = e.filter
     applied = commands[1].ravel()
-    p, pe_prev, v_prev, v, y = e._fstate
     n_v = e._folded.size - e._n_pairs
+    inv_scale = 1.0 / e._image_scale
     stages = {
-        "normalise + noise": lambda k: kernels.gather_normalise(
-            frames[k].ravel(), e._orient_idx, e.a2_sum, e._corner_pairs, p),
+        # The flux and the noise; the fields normalise the pixels as they read them.
+        "normalise + noise": lambda k: kernels.flux_noise(frames[k].ravel(), e.a2_sum,
+                                                          e._corner_src),
         # r_c moves with the flux from frame to frame: the sigmoid table is recomputed
         # whenever its 0.05 px step changes, as in the loop.
         "filter cut-off + window": lambda k: kernels.window_table(kernels.cutoff_radius(
@@ -98,9 +99,8 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
         "diversity MFT": lambda k: kernels.diversity_transform(
             applied, e._applied_prev_flat, e._pupil_flat, e._fwd, e._dwork, e._quad),
         "fields (Eqs. 4-8)": lambda k: kernels.fields(
-            p, f.table, e._pix[2], e._reflect_idx, e._const, e._core_idx, e._core_ref,
-            e._core_norm, e._quad, True, pe_prev, v_prev, e._fold_pos, e._n_pairs,
-            e.fov_px % 2 == 0, v, y, e._folded),
+            frames[k].ravel(), inv_scale, f.table, e._slot_idx, e._slot_const, e._core,
+            e._core_ref, e._core_norm, e._quad, True, e._pstate, e._swork, e._folded),
         "projection + synthesis": lambda k: kernels.modal_correction(
             e._folded, n_v, e._proj_v, e._proj_y, e._lift, e._synth_e, e._synth_o,
             e._synth_cols, e._fwork, e.coefficients, e._correction),

@@ -8,6 +8,7 @@ the normalisation window.
 import numpy as np
 import pytest
 
+from ffloop.ff import engine as engine_module
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.reference import FftwReferenceFF, ReferenceFF
 from ffloop.optics.fourier import mft_matrix, point_reflect, point_reflect_index
@@ -104,6 +105,25 @@ def test_optimised_step_matches_reference_step(vlt):
             cmd = c_engine
 
 
+def test_optimised_step_matches_reference_step_on_an_odd_grid(vlt):
+    """On an odd grid every pixel has a mirror and the axis is the array centre."""
+    fov = FOV + 1
+    w = mft_matrix(N_PX, fov, SAMPLING)
+    aberration = lwe_like(vlt, 2.0) + low_order(vlt, 0.3)
+    rng = np.random.default_rng(6)
+    for basis in ("ptt+zernike", "none"):
+        geometry = FFGeometry(pupil=vlt, fov_px=fov, sampling_px_per_lod=SAMPLING, basis=basis)
+        engine, ref = FastAndFurious(geometry), ReferenceFF(geometry)
+        cmd = np.zeros((N_PX, N_PX))
+        for _ in range(4):
+            img = np.abs(w @ (vlt * np.exp(1j * (aberration + cmd))) @ w.T) ** 2 / engine.a0**2
+            img = img * 2e3 + rng.normal(0, 1.0, img.shape)
+            c_ref = ref.step(img, cmd)
+            c_engine = engine.step(img, cmd).copy()
+            np.testing.assert_allclose(c_engine, c_ref, atol=2e-5 * np.abs(c_ref).max())
+            cmd = c_engine
+
+
 def test_even_aberration_improves_from_the_first_iteration():
     """sign(v0) = sign(a) with no diversity yet; the diversity then resolves the sign."""
     pupil = clear_pupil(N_PX)
@@ -123,7 +143,7 @@ def test_reflection_is_about_the_zero_frequency_pixel(vlt):
     np.testing.assert_array_equal(a.ravel()[idx].reshape(a.shape), point_reflect(a))
 
 
-def test_wrong_reflection_centre_breaks_the_loop(vlt):
+def test_wrong_reflection_centre_breaks_the_loop(vlt, monkeypatch):
     """Failing case: reflecting with x[::-1, ::-1] on an even grid stalls the loop.
 
     The plain flip reflects about a point half a pixel off the axis, so F&F converges to
@@ -131,10 +151,10 @@ def test_wrong_reflection_centre_breaks_the_loop(vlt):
     """
     aberration = lwe_like(vlt, 2.0) + low_order(vlt, 0.3)
     good = run_loop(make_engine(vlt), TinyBench(vlt, aberration), 15)
-    bad_engine = make_engine(vlt)
-    plain_flip = np.arange(FOV * FOV).reshape(FOV, FOV)[::-1, ::-1].ravel().copy()
-    bad_engine._reflect_idx[:] = plain_flip  # in place: the step reads its packed copy
-    bad = run_loop(bad_engine, TinyBench(vlt, aberration), 15)
+    # The engine builds its pixel pairs (kernels.fields' slots) from this index.
+    monkeypatch.setattr(engine_module, "point_reflect_index",
+                        lambda shape: np.arange(shape[0] * shape[1])[::-1].copy())
+    bad = run_loop(make_engine(vlt), TinyBench(vlt, aberration), 15)
     assert good[-1] > 0.97
     assert bad[-1] < 0.92
 

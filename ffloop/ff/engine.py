@@ -117,6 +117,24 @@ def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarra
     return np.ascontiguousarray(idx).ravel()
 
 
+def focal_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
+    """The focal pixels F&F computes its fields on, one slot per point-reflection pair
+    (k < r = reflect[k]) and then one per self-symmetric pixel: (k, r) per slot.
+
+    On an even grid the first row and column have no mirror pixel: their even/odd split
+    is meaningless, so they carry no wavefront information and get no slot.
+    """
+    k = np.arange(fov * fov)
+    informative = np.ones(fov * fov, dtype=bool)
+    if fov % 2 == 0:
+        iy, ix = np.divmod(k, fov)
+        informative = (iy > 0) & (ix > 0)
+    keep = informative & informative[reflect]
+    pairs, selves = keep & (k < reflect), keep & (k == reflect)
+    ks = np.concatenate([k[pairs], k[selves]])
+    return ks, reflect[ks]
+
+
 class FastAndFurious:
     """Sequential phase-diversity wavefront estimator and integrator.
 
@@ -142,8 +160,11 @@ class FastAndFurious:
         # axis (kernels.diversity_transform), the 1/a0 split over both axes. The modal
         # step does it in float32 (kernels.F32_SLOTS): the diversity only decides the sign
         # of v, and float32 halves the transform's data and doubles its SIMD width.
-        self._fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))) / np.sqrt(self.a0)
-        na, nh = self._fwd.shape[1:]
+        # Only the distances |u| some slot has: an even grid's unpaired first row and
+        # column (|u| = fov / 2) have none, and 16 rows suit the SIMD width better than 17.
+        na = (fov + 1) // 2
+        self._fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))[:, :na]) / np.sqrt(self.a0)
+        nh = self._fwd.shape[2]
         self._quad = np.zeros((4, na, na))
         self._dwork = np.zeros(kernels.diversity_work_size(n, na, nh))
         self.a = a / self.a0
@@ -175,28 +196,43 @@ class FastAndFurious:
 
         # Index gathers instead of flips: no allocation per frame.
         self._reflect_idx = point_reflect_index((fov, fov))
-        k = np.arange(fov * fov)
-        self._self_idx = k[self._reflect_idx == k]
-        self._pair_lo = k[k < self._reflect_idx]
-        self._pair_hi = self._reflect_idx[self._pair_lo]
-        m, h = len(self._self_idx), len(self._pair_lo)
-        self._n_pairs = h
-        # Per-pixel gathers: [orientation, slot in the folded fields, radius class].
-        self._pix = np.full((3, fov * fov), -1, dtype=np.int64)
-        self._pix[0] = orientation_index((fov, fov), g.orientation)
-        self._pix[1, self._self_idx] = np.arange(m)
-        self._pix[1, self._pair_lo] = m + np.arange(h)
-        self._pix[2] = f.radius_class.ravel()
-        self._folded = np.zeros(m + 2 * h)
+        self._orient_idx = orientation_index((fov, fov), g.orientation)
+        # The step reads the camera image where these land: no oriented copy per frame.
+        self._corner_src = self._orient_idx[self._corner_pairs]
+        self._core = np.stack([self._orient_idx[self._core_idx],
+                               f.radius_class.ravel()[self._core_idx]])
+        # The fields are computed once per pixel pair (v is even, y odd): on one slot per
+        # pair, then one per self-symmetric pixel, each slot with its pixels, radius
+        # class, place in the diversity's parity blocks and signs (kernels.fields).
+        ks, rs = focal_slots(self._reflect_idx, fov)
+        n_v = ks.size
+        self._n_pairs = h = int(np.count_nonzero(ks != rs))
+        self._pair_lo, self._pair_hi, self._self_idx = ks[:h], rs[:h], ks[h:]
+        iy_, ix_ = np.divmod(ks, fov)
+        c = fov // 2
+        sy, sx = np.where(iy_ >= c, 1.0, -1.0), np.where(ix_ >= c, 1.0, -1.0)
+        na = self._quad.shape[1]
+        if max(np.abs(iy_ - c).max(), np.abs(ix_ - c).max()) >= na:
+            raise ValueError("a slot lies beyond the diversity transform's distances")
+        self._slot_idx = np.stack([ks, rs, f.radius_class.ravel()[ks],
+                                   np.abs(iy_ - c) * na + np.abs(ix_ - c),
+                                   self._orient_idx[ks], self._orient_idx[rs]]).astype(np.int64)
+        # [a^2, y gain (set with epsilon), a, sy sx, sx, sy] per slot.
+        self._slot_const = np.stack([self.a2.ravel()[ks], np.zeros(n_v), self.a.ravel()[ks],
+                                     sy * sx, sx, sy])
+        self._pstate = np.zeros((2, n_v))  # [p_e, v] of the last step
+        self._swork = np.zeros((4, n_v))
+        self._folded = np.zeros(n_v + h)  # [v on each slot, y on each pair slot]
         oy, ox = g.reference_offset_px
         self._recentre = None
         if oy or ox:
             self._recentre = (shift_matrix(fov, -oy), shift_matrix(fov, -ox).T.copy())
 
-        # Focal-plane constants [a, a^2, y gain] and state [p, pe_prev, v_prev, v, y].
-        self._const = np.empty((3, fov * fov))
-        self._const[0], self._const[1] = self.a.ravel(), self.a2.ravel()  # row 2: epsilon
-        self._fstate = np.zeros((5, fov * fov))
+        # Focal-plane state [image, v, y]: the last image (as normalise() leaves it, or
+        # the step's copy of the camera's), v and y on the grid for the no-basis path.
+        self._fstate = np.zeros((3, fov * fov))
+        self._image_scale = None  # the step's flux scale: row 0 is its camera image
+        self._image_filtered = False
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
         fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
@@ -211,9 +247,9 @@ class FastAndFurious:
             weighted = self.basis * self.pupil
             gmat = np.einsum("yk,myx,xl->mkl", iy, weighted, iy, optimize=True) * inv_scale
             pv, py = gmat.real.reshape(n_modes, -1), gmat.imag.reshape(n_modes, -1)
-            # v is even and y odd: fold each pixel pair onto one representative.
+            # v is even and y odd: fold each pixel pair onto its slot (kernels.fields).
             lo, hi = self._pair_lo, self._pair_hi
-            proj_v = np.hstack([pv[:, self._self_idx], pv[:, lo] + pv[:, hi]])
+            proj_v = np.hstack([pv[:, lo] + pv[:, hi], pv[:, self._self_idx]])
             proj_y = py[:, lo] - py[:, hi]
             smoothed = np.stack([self._smooth(b, sigma) for b in self.basis])
             # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
@@ -252,18 +288,18 @@ class FastAndFurious:
         diversity transform's arrays are cast to float32 here."""
         f = self.filter
         self._scalars = np.array([self.a2_sum, self._core_norm, MIN_FLUX_SNR])
-        self._counts = np.array([self._n_pairs], dtype=np.int64)
         owners = {  # slot: (object, attribute)
             "filt": (self, "_filt"), "w_table": (f, "table"), "w_key": (f, "table_key"),
             "applied_prev": (self, "_applied_prev"), "pupil": (self, "pupil"),
             "fwd": (self, "_fwd"), "dwork": (self, "_dwork"), "quad": (self, "_quad"),
-            "const": (self, "_const"), "core_ref": (self, "_core_ref"),
-            "fstate": (self, "_fstate"), "folded": (self, "_folded"), "lift": (self, "_lift"),
+            "slot_const": (self, "_slot_const"), "core_ref": (self, "_core_ref"),
+            "fstate": (self, "_fstate"), "pstate": (self, "_pstate"),
+            "swork": (self, "_swork"), "folded": (self, "_folded"), "lift": (self, "_lift"),
             "correction": (self, "_correction"), "command": (self, "_command"),
-            "scalars": (self, "_scalars"), "pix": (self, "_pix"),
-            "corner": (self, "_corner_pairs"), "reflect": (self, "_reflect_idx"),
-            "core": (self, "_core_idx"), "cols": (self, "_synth_cols"),
-            "counts": (self, "_counts"), "proj_v": (self, "_proj_v"),
+            "scalars": (self, "_scalars"),
+            "corner": (self, "_corner_src"), "slot_idx": (self, "_slot_idx"),
+            "core": (self, "_core"), "cols": (self, "_synth_cols"),
+            "proj_v": (self, "_proj_v"),
             "proj_y": (self, "_proj_y"), "synth_e": (self, "_synth_e"),
             "synth_o": (self, "_synth_o"), "fwork": (self, "_fwork"),
             "coefficients": (self, "coefficients"),
@@ -288,10 +324,9 @@ class FastAndFurious:
     def _bind_views(self) -> None:
         """Named views of the packed arrays (rebound after :meth:`_pack`)."""
         fov = self.fov_px
-        self._y_gain = self._const[2].reshape(fov, fov)
-        self._p, self._pe_prev, self._v_prev = (x.reshape(fov, fov) for x in self._fstate[:3])
-        self._vy = self._fstate[3:].reshape(2, fov, fov)  # [v, y]
-        self._orient_idx, self._fold_pos = self._pix[0], self._pix[1]
+        self._p = self._fstate[0].reshape(fov, fov)
+        self._vy = self._fstate[1:].reshape(2, fov, fov)  # [v, y]
+        self._pe_prev, self._v_prev = self._pstate
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
         self._pupil_flat = self.pupil.ravel()
@@ -308,8 +343,6 @@ class FastAndFurious:
         n_px = synth.shape[1]
         lv, rv = _low_rank(proj_v)
         ly, ry = _low_rank(proj_y)
-        self._proj_v = np.ascontiguousarray(rv, dtype=np.float32)
-        self._proj_y = np.ascontiguousarray(ry, dtype=np.float32)
         # Pupil pixel k and its point reflection n*n - 1 - k (an odd grid's centre: itself).
         reps = np.arange((n_px + 1) // 2)
         even = 0.5 * (synth[:, reps] + synth[:, n_px - 1 - reps])
@@ -323,7 +356,26 @@ class FastAndFurious:
         # c = [lv ly] [rv v; ry y]; the map's even part is (le^T c) re, its odd part
         # (lo^T c) ro: one small matrix gives c and the synthesis weights t = [le lo]^T c.
         to_modes = np.hstack([lv, ly])
-        self._lift = np.ascontiguousarray(np.vstack([to_modes, np.hstack([le, lo]).T @ to_modes]))
+        weights = np.hstack([le, lo]).T @ to_modes
+        r_v, r_e = len(rv), len(re)
+        w_ev, w_oy = weights[:r_e, :r_v], weights[r_e:, r_v:]
+        cross = max(np.abs(weights[:r_e, r_v:]).max(initial=0.0),
+                    np.abs(weights[r_e:, :r_v]).max(initial=0.0))
+        if (cross <= 1e-12 * np.abs(weights).max() and w_ev.shape[0] == w_ev.shape[1]
+                and w_oy.shape[0] == w_oy.shape[1]
+                and max(np.linalg.cond(w_ev), np.linalg.cond(w_oy)) < 1e6):
+            # The mode space is closed under point reflection (every mode even or odd, or
+            # paired with its mirror), so the even weights depend on v only and the odd
+            # ones on y only: fold them into the projections, which then give t directly,
+            # and the small matrix gives c from t alone.
+            rv, ry = w_ev @ rv, w_oy @ ry
+            blocks = np.zeros_like(weights)
+            blocks[:r_e, :r_v], blocks[r_e:, r_v:] = np.linalg.inv(w_ev), np.linalg.inv(w_oy)
+            self._lift = np.ascontiguousarray(to_modes @ blocks)
+        else:
+            self._lift = np.ascontiguousarray(np.vstack([to_modes, weights]))
+        self._proj_v = np.ascontiguousarray(rv, dtype=np.float32)
+        self._proj_y = np.ascontiguousarray(ry, dtype=np.float32)
         n_work = self._folded.size + len(rv) + len(ry) + len(re) + len(ro) + 2 * len(support_cols)
         self._fwork = np.zeros(n_work, dtype=np.float32)
 
@@ -341,7 +393,8 @@ class FastAndFurious:
     # -- configuration -------------------------------------------------------------
 
     def _set_epsilon(self, epsilon: float) -> None:
-        np.divide(self.a, 2 * self.a2 + epsilon, out=self._y_gain)
+        a, a2 = self._slot_const[2], self._slot_const[0]
+        np.divide(a, 2 * a2 + epsilon, out=self._slot_const[1])
         self._epsilon = epsilon
 
     @staticmethod
@@ -367,7 +420,7 @@ class FastAndFurious:
         self.iteration = 0
         self._applied_prev[:] = 0.0
         self._pe_prev[:] = 0.0
-        np.sign(self.a, out=self._v_prev)  # sign(v0) = sign(a), scaled below
+        np.sign(self._slot_const[2], out=self._v_prev)  # sign(v0) = sign(a)
         self.coefficients[:] = 0.0
         self.last_strehl = float("nan")
         self.last_cutoff_px = float("nan")
@@ -393,7 +446,7 @@ class FastAndFurious:
         ``last_noise_sigma`` (image units, estimated from the corners).
         """
         scale, sigma = kernels.gather_normalise(
-            self._frame(image), self._orient_idx, self.a2_sum, self._corner_pairs,
+            self._frame(image), self._orient_idx, self.a2_sum, self._corner_src,
             self._fstate[0],
         )
         if scale <= 0.0:
@@ -402,12 +455,21 @@ class FastAndFurious:
         if scale * self.a2_sum < MIN_FLUX_SNR * noise * self.fov_px:
             raise ValueError(_REJECTED[kernels.LOW_FLUX])
         self.last_noise_sigma = sigma
+        self._image_scale = None
+        self._image_filtered = False
         return scale
 
     @property
     def image(self) -> np.ndarray:
         """The last normalised (and filtered) image, in the F&F frame."""
-        return self._p
+        p = self._p
+        if self._image_scale is not None:  # the step reads the camera image at its slots
+            p = self._fstate[0][self._orient_idx].reshape(p.shape) / self._image_scale
+        if not self._image_filtered:
+            return p
+        # The step filters the pixel pairs, not the image: apply its window here.
+        w = self.filter.table[self.filter.radius_class]
+        return self.a2 + w * (p - self.a2)
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         """One F&F iteration.
@@ -429,24 +491,27 @@ class FastAndFurious:
         frame = self._frame(image)
         adaptive = s.filter == "adaptive"
         noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
+        self._image_filtered = False
         if self.basis is not None:
             # One compiled call for the whole step: no Python between the stages.
-            status, sigma, rc, strehl = kernels.step_modal(
+            status, scale, sigma, rc, strehl = kernels.step_modal(
                 frame, applied, self._f64, self._i64, self._f32, self._layout, adaptive,
                 noise, float(s.snr_threshold), float(s.filter_width_px), self.iteration > 0,
                 float(s.gain), float(s.leak),
             )
         else:
-            status, _, sigma, rc, strehl = kernels.focal_stages(
-                frame, self._pix, self.a2_sum, self._corner_pairs, MIN_FLUX_SNR, adaptive,
-                noise, float(s.snr_threshold), float(s.filter_width_px), self._filt, f.table,
-                f.table_key, self.iteration > 0, applied, self._applied_prev_flat,
-                self._pupil_flat, self._fwd, self._dwork, self._quad, self._reflect_idx,
-                self._const, self._core_idx, self._core_ref, self._core_norm, self._fstate,
-                self._n_pairs, self._folded,
+            status, scale, sigma, rc, strehl = kernels.focal_stages(
+                frame, self.a2_sum, self._corner_src, MIN_FLUX_SNR, adaptive, noise,
+                float(s.snr_threshold), float(s.filter_width_px), self._filt,
+                f.table, f.table_key, self.iteration > 0, applied, self._applied_prev_flat,
+                self._pupil_flat, self._fwd, self._dwork, self._quad, self._slot_idx,
+                self._slot_const, self._core, self._core_ref, self._core_norm,
+                self._fstate, self._pstate, self._swork, self._folded, True,
             )
+        self._image_scale = scale if scale > 0.0 else 1.0
         if status != kernels.OK:
             raise ValueError(_REJECTED[status])
+        self._image_filtered = adaptive
         self.last_noise_sigma = sigma
         if s.filter == "adaptive":
             self.last_cutoff_px = rc

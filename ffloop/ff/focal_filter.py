@@ -55,7 +55,8 @@ class AdaptiveFilter:
         # w depends on the radius only: one weight per distinct radius, gathered per pixel.
         self.radii_px, inverse = np.unique(radius_px, return_inverse=True)
         self.radius_class = np.ascontiguousarray(inverse.reshape(radius_px.shape))
-        self.table = np.ones(2 * self.radii_px.size)  # [w per radius, ones (no filter)]
+        # [w per radius, ones (no filter), exp(r / width) (window_table's factors)]
+        self.table = np.ones(3 * self.radii_px.size)
         self.table_key = np.array([-1.0, 0.0])  # (r_c index, width) the table is for
         self._window = np.empty_like(radius_px, dtype=float)
 

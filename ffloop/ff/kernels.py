@@ -3,8 +3,9 @@ call; each stage is also a kernel of its own (the benchmark times them one by on
 the engine's no-basis path calls :func:`focal_stages`). Kernels write into the buffers
 they are handed and allocate nothing.
 
-Array conventions: focal-plane arrays are flat (fov*fov,), ``reflect`` is the flat index
-of each pixel's point reflection through the optical axis. Pupil arrays are flat (n*n,).
+Array conventions: focal-plane arrays are flat (fov*fov,); the fields are computed on
+slots, one per pixel pair under point reflection through the optical axis (see
+:func:`fields`). Pupil arrays are flat (n*n,).
 """
 
 from __future__ import annotations
@@ -21,29 +22,65 @@ LOW_FLUX = 2
 
 
 @njit(cache=True, nogil=True)
-def gather_normalise(image, orient, a2_sum, corner, p):
-    """p = oriented image / flux scale; returns (scale, corner noise std in image units).
+def _sum(x):
+    """sum(x) in a fixed order, eight running sums: one sum is a chain of dependent adds
+    (about four cycles each); eight go in parallel (and vectorise). Not fastmath, so the
+    result is the same wherever ``x`` is allocated."""
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    m = x.size - x.size % 8
+    for k in range(0, m, 8):
+        s0 += x[k]
+        s1 += x[k + 1]
+        s2 += x[k + 2]
+        s3 += x[k + 3]
+        s4 += x[k + 4]
+        s5 += x[k + 5]
+        s6 += x[k + 6]
+        s7 += x[k + 7]
+    for k in range(m, x.size):
+        s0 += x[k]
+    return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+
+
+@njit(cache=True, nogil=True)
+def flux_noise(image, a2_sum, corner):
+    """(flux scale, corner noise std in image units) of an image; scale -1 if it has no
+    positive flux. The scale normalises the image to ``a2_sum``.
 
     The noise estimate uses differences of horizontally adjacent corner pixels, which
     cancels the smooth PSF halo that the plain std of the corners would count as noise.
+    ``corner`` holds those pairs as indices of ``image`` (orientation applied).
     """
-    total = 0.0
-    for k in range(p.size):
-        x = image[orient[k]]
-        p[k] = x
-        total += x
+    total = _sum(image)  # the orientation only permutes the pixels
     if not total > 0.0:
         return -1.0, 0.0
-    scale = total / a2_sum
-    inv = 1.0 / scale
-    for k in range(p.size):
-        p[k] *= inv
-    s2 = 0.0
     n = corner.shape[0]
-    for i in range(n):
-        d = image[orient[corner[i, 0]]] - image[orient[corner[i, 1]]]
-        s2 += d * d
-    sigma = np.sqrt(s2 / (2.0 * max(n, 1)))
+    s0 = s1 = s2 = s3 = 0.0
+    m = n - n % 4
+    for i in range(0, m, 4):
+        d0 = image[corner[i, 0]] - image[corner[i, 1]]
+        d1 = image[corner[i + 1, 0]] - image[corner[i + 1, 1]]
+        d2 = image[corner[i + 2, 0]] - image[corner[i + 2, 1]]
+        d3 = image[corner[i + 3, 0]] - image[corner[i + 3, 1]]
+        s0 += d0 * d0
+        s1 += d1 * d1
+        s2 += d2 * d2
+        s3 += d3 * d3
+    for i in range(m, n):
+        d = image[corner[i, 0]] - image[corner[i, 1]]
+        s0 += d * d
+    return total / a2_sum, np.sqrt(((s0 + s1) + (s2 + s3)) / (2.0 * max(n, 1)))
+
+
+@njit(cache=True, nogil=True)
+def gather_normalise(image, orient, a2_sum, corner, p):
+    """p = oriented image / flux scale (the raw oriented image if it has no positive
+    flux); returns :func:`flux_noise`'s (scale, sigma). The step does not form p:
+    :func:`fields` reads the image at its slots."""
+    scale, sigma = flux_noise(image, a2_sum, corner)
+    inv = 1.0 / scale if scale > 0.0 else 1.0
+    for k in range(p.size):
+        p[k] = image[orient[k]] * inv
     return scale, sigma
 
 
@@ -66,16 +103,30 @@ def window_table(rc, width, step, max_rc, radii, table, key):
 
     r_c is rounded to ``step``; the table is recomputed only when (r_c index, width),
     kept in ``key``, changes. Far outside r_c the weight is 0 to machine precision: the
-    exponent is clipped to +-60 to avoid overflow.
+    exponent is clipped to +-60 to avoid overflow. ``table`` is (3 * n radii,):
+    [w, ones (untouched), exp(r / width)]: exp((r - r_c) / width) is computed as
+    exp(r / width) exp(-r_c / width), one exponential per call instead of one per
+    radius (r_c moves with the flux, frame to frame), unless the factors could overflow.
     """
     i = float(round(min(max(rc, 0.0), max_rc) / step))
     if i == key[0] and width == key[1]:
         return
     r_c = i * step
+    n = radii.size
     inv = 1.0 / width
-    for j in range(radii.size):
-        x = min(max((radii[j] - r_c) * inv, -60.0), 60.0)
-        table[j] = 1.0 / (1.0 + exp(x))
+    if max(radii.max(), max_rc) * inv < 600.0:
+        factors = table[2 * n: 3 * n]
+        if width != key[1]:
+            for j in range(n):
+                factors[j] = exp(radii[j] * inv)
+        shift = exp(-r_c * inv)
+        lo, hi = exp(-60.0), exp(60.0)
+        for j in range(n):
+            table[j] = 1.0 / (1.0 + min(max(factors[j] * shift, lo), hi))
+    else:
+        for j in range(n):
+            x = min(max((radii[j] - r_c) * inv, -60.0), 60.0)
+            table[j] = 1.0 / (1.0 + exp(x))
     key[0] = i
     key[1] = width
 
@@ -131,105 +182,126 @@ def diversity_transform(applied, applied_prev, pupil, fwd, work, quad):
     np.dot(im, half[1, nh:], quad[3])  # OO
 
 
-@njit(cache=True, nogil=True)
-def fields(p, w_table, w_class, reflect, const, core, core_ref, core_norm, quad, have_div,
-           pe_prev, v_prev, fold_pos, n_pairs, unpaired, v_out, y_out, folded):
-    """Eqs. 4-8 in one pass: filter the image, then the odd field y and signed even field v.
+@njit(cache=True, nogil=True, error_model="numpy")
+def fields(image, inv_scale, w_table, slot_idx, slot_const, core, core_ref, core_norm, quad,
+           have_div, pstate, work, folded):
+    """Eqs. 4-8 on the pixel pairs: normalise and filter the image, then the odd field y
+    and signed even field v, written to ``folded`` = [v on each slot, y on each pair slot].
 
-    ``w_table[w_class[k]]`` is pixel k's sigmoid weight (Eq. 9; a table of ones for no
-    filter); ``p`` is filtered in place. ``const`` is (3, fov*fov): a, a^2 and the gain
-    a / (2 a^2 + eps). ``quad`` is the diversity's transform from
-    :func:`diversity_transform`: FT[A dphi] = v_d - i y_d.
-    v is even and y odd, so ``folded`` = [v on self-symmetric pixels, v on one pixel of
-    each pair, y on the same pixels]: ``fold_pos[k]`` is k's slot for v (-1 for the other
-    pixel of a pair) and ``fold_pos[k] + n_pairs`` its slot for y.
-    Each pixel pair is computed once, on its first pixel, as its fields are even (v) and
-    odd (y) under ``reflect``. Updates ``pe_prev`` and ``v_prev`` for the next call;
-    returns the Strehl term S.
+    ``image`` is the camera's (flat), p = image[orientation] * ``inv_scale``. The slots
+    are the pixels that carry information, one per pair under point reflection:
+    ``slot_idx`` is (6, n_v) int [pixel k, its mirror r (k itself for a self-symmetric
+    pixel), radius class, flat index of (|u_y|, |u_x|) in a ``quad`` block, k and r in
+    ``image`` (the orientation applied)], the pairs first, then the self-symmetric
+    pixels. ``slot_const`` is (6, n_v): [a^2, the gain
+    a / (2 a^2 + eps), a, sy sx, sx, sy] with sy, sx the signs of k's offsets from the
+    axis. ``w_table[class]`` is the sigmoid weight (Eq. 9; a table of ones for no filter).
+    ``quad`` is the diversity's transform (:func:`diversity_transform`).
+    ``core`` (2, n_core) int [pixel in ``image``, radius class] and ``core_ref`` (its
+    a^2) give the Strehl term. ``pstate`` (2, n_v) holds [p_e, v] of the last call and
+    is updated; ``work`` is (4, n_v). Returns the Strehl term S.
     """
-    a, a2, y_gain = const[0], const[1], const[2]
-    n = p.size
-    fov = int(np.sqrt(n))
-    c = fov // 2
-    for k in range(n):
-        p[k] = a2[k] + w_table[w_class[k]] * (p[k] - a2[k])
+    cls, qs, src_k, src_r = slot_idx[2], slot_idx[3], slot_idx[4], slot_idx[5]
+    a2, y_gain = slot_const[0], slot_const[1]
+    n_v = cls.size
+    n_pairs = folded.size - n_v
+    pe_w, y_w, vd_w, yd_w = work[0], work[1], work[2], work[3]
+    # The gathers in a loop of their own: the arithmetic below then runs on contiguous
+    # arrays and vectorises. w, a^2 and the gain are even, so the filter
+    # w p + (1 - w) a^2 acts on p_e and p_o separately.
+    for j in range(n_v):
+        pk, pr = image[src_k[j]] * inv_scale, image[src_r[j]] * inv_scale
+        w = w_table[cls[j]]
+        pe_w[j] = a2[j] + w * (0.5 * (pk + pr) - a2[j])
+        y_w[j] = w * (0.5 * (pk - pr)) * y_gain[j]
     s = 0.0
-    for j in range(core.size):
-        s += p[core[j]] * core_ref[j]
+    for i in range(core.shape[1]):
+        c, ref = core[0, i], core_ref[i]
+        s += (ref + w_table[core[1, i]] * (image[c] * inv_scale - ref)) * ref
     s /= core_norm
     s = min(max(s, 0.05), 1.0)
-    ee, eo, oe, oo = quad[0], quad[1], quad[2], quad[3]
-    # Pixel k is computed with its mirror r: p_e is even and p_o odd, a, a^2 and the y
-    # gain are even, v_d even and y_d odd, so r's v is k's and r's y is -k's.
-    for iy in range(fov):
-        ay = abs(iy - c)
-        sy = 1.0 if iy >= c else -1.0
-        for ix in range(fov):
-            k = iy * fov + ix
-            r = reflect[k]
-            if r < k:
-                continue  # done with its mirror
-            pe = 0.5 * (p[k] + p[r])
-            po = 0.5 * (p[k] - p[r])
-            y = po * y_gain[k]
-            vabs = np.sqrt(abs(pe - (s * a2[k] + y * y)))
-            if have_div:
-                ax = abs(ix - c)
-                sx = 1.0 if ix >= c else -1.0
-                vd = ee[ay, ax] - sy * sx * oo[ay, ax]
-                yd = -(sx * eo[ay, ax] + sy * oe[ay, ax])
-                if abs(vd) > 1e-9:
-                    num = (pe - pe_prev[k] + vd * vd + yd * yd - 2.0 * y * yd) * vd
-                else:
-                    # No even diversity here: predict the sign from the last even field.
-                    num = v_prev[k] + vd
-            else:
-                num = a[k]  # first iteration: sign(v0) = sign(a)
-            v = vabs if num > 0 else (-vabs if num < 0 else 0.0)
-            if unpaired and (iy == 0 or ix == 0):
-                # On an even grid the first row and column have no mirror pixel: their
-                # even/odd split is meaningless, so they carry no wavefront information.
-                v = 0.0
-                y = 0.0
-            v_out[k] = v
-            y_out[k] = y
-            pe_prev[k] = pe
-            v_prev[k] = v
-            fp = fold_pos[k]
-            if fp >= 0:
-                folded[fp] = v
-                if r != k:
-                    folded[fp + n_pairs] = y
-            if r != k:
-                v_out[r] = v
-                y_out[r] = -y
-                pe_prev[r] = pe
-                v_prev[r] = v
-                fp = fold_pos[r]
-                if fp >= 0:
-                    folded[fp] = v
-                    folded[fp + n_pairs] = -y
+    pe_prev, v_prev = pstate[0], pstate[1]
+    v_out = folded[:n_v]
+    if have_div:
+        qf = quad.ravel()
+        nb = quad.shape[1] * quad.shape[2]
+        sysx, sx, sy = slot_const[3], slot_const[4], slot_const[5]
+        for j in range(n_v):  # FT[A dphi] = v_d - i y_d at k: [EE, EO, OE, OO] by parity
+            q = qs[j]
+            vd_w[j] = qf[q] - sysx[j] * qf[q + 3 * nb]
+            yd_w[j] = -(sx[j] * qf[q + nb] + sy[j] * qf[q + 2 * nb])
+        _signed_even_field(pe_w, y_w, vd_w, yd_w, a2, pe_prev, v_prev, s, v_out)
+    else:
+        _signed_even_field_first(pe_w, y_w, slot_const[2], a2, s, v_out)
+    for j in range(n_v):
+        pe_prev[j] = pe_w[j]
+        v_prev[j] = v_out[j]
+    for j in range(n_pairs):
+        folded[n_v + j] = y_w[j]
     return s
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field(pe, y, vd, yd, a2, pe_prev, v_prev, s, v):
+    """|v| from Eq. 5, its sign from the diversity (Eq. 6), or where the diversity has no
+    even part, from the last even field. Contiguous arrays only (vectorises); a call of
+    its own, so that the compiler sees few arrays to check for overlap."""
+    for j in range(v.size):
+        vabs = np.sqrt(abs(pe[j] - (s * a2[j] + y[j] * y[j])))
+        d = vd[j]
+        num = (pe[j] - pe_prev[j] + d * d + yd[j] * yd[j] - 2.0 * y[j] * yd[j]) * d
+        num = num if abs(d) > 1e-9 else v_prev[j] + d
+        v[j] = vabs if num > 0.0 else (-vabs if num < 0.0 else 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field_first(pe, y, a, a2, s, v):
+    """The first iteration, no diversity yet: sign(v0) = sign(a)."""
+    for j in range(v.size):
+        vabs = np.sqrt(abs(pe[j] - (s * a2[j] + y[j] * y[j])))
+        v[j] = vabs if a[j] > 0.0 else (-vabs if a[j] < 0.0 else 0.0)
+
+
 @njit(cache=True, nogil=True)
-def focal_stages(image, pix, a2_sum, corner, min_flux_snr, adaptive, noise_sigma,
+def unfold_fields(folded, slot_idx, vy):
+    """The folded fields back on the focal grid: ``vy`` (2, fov*fov) = [v, y]. Pixels
+    without a slot (an even grid's unpaired first row and column) are left as they are."""
+    ks, rs = slot_idx[0], slot_idx[1]
+    n_v = ks.size
+    n_pairs = folded.size - n_v
+    v, y = vy[0], vy[1]
+    for j in range(n_v):
+        k, r = ks[j], rs[j]
+        v[k] = folded[j]
+        v[r] = folded[j]
+        yj = folded[n_v + j] if j < n_pairs else 0.0
+        y[k] = yj
+        y[r] = -yj
+
+
+@njit(cache=True, nogil=True)
+def focal_stages(image, a2_sum, corner, min_flux_snr, adaptive, noise_sigma,
                  snr_threshold, width, filt, w_table, w_key, have_div, applied, applied_prev,
-                 pupil, fwd, dwork, quad, reflect, const, core, core_ref, core_norm, fstate,
-                 n_pairs, folded):
+                 pupil, fwd, dwork, quad, slot_idx, slot_const, core, core_ref, core_norm,
+                 fstate, pstate, swork, folded, unfold):
     """Normalise, filter, transform the diversity and compute the fields (Eqs. 1-9).
 
-    ``pix`` is (3, fov*fov) int: [orientation gather, fold position, radius class].
-    ``filt`` is (4, m) float: ring-peak radii, their log heights, the distinct pixel
-    radii (rows 0-2, padded), and [max r_c, r_c step, n peaks, n radii] (row 3).
+    ``image`` is the camera's (flat); ``corner`` and the slots have the orientation
+    applied. ``filt`` is (4, m) float: ring-peak radii, their log heights, the distinct
+    pixel radii (rows 0-2, padded), and [max r_c, r_c step, n peaks, n radii] (row 3).
     ``w_table`` holds the sigmoid weight of each distinct radius, then as many ones (the
-    weights of no filter). ``fstate`` is (5, fov*fov): [p, pe_prev, v_prev, v, y].
+    weights of no filter), then :func:`window_table`'s factors. ``fstate`` is
+    (3, fov*fov): [a copy of ``image``, v, y], v and y written only if ``unfold`` (the
+    modal step reads ``folded``).
+    The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
-    frame (status != OK) nothing but ``p`` has been written.
+    frame (status != OK) nothing but the image copy has been written.
     """
     p = fstate[0]
-    scale, sigma = gather_normalise(image, pix[0], a2_sum, corner, p)
+    for k in range(p.size):
+        p[k] = image[k]  # for FastAndFurious.image
+    scale, sigma = flux_noise(image, a2_sum, corner)
     if scale <= 0.0:
         return NO_FLUX, scale, sigma, np.nan, np.nan
     # A frame whose total flux is within a few noise sigmas of zero would set the
@@ -252,10 +324,10 @@ def focal_stages(image, pix, a2_sum, corner, min_flux_snr, adaptive, noise_sigma
         w = w_table[n_radii:]  # a row of ones kept after the sigmoid table
     if have_div:
         diversity_transform(applied, applied_prev, pupil, fwd, dwork, quad)
-    unpaired = int(np.sqrt(p.size)) % 2 == 0
-    strehl = fields(p, w, pix[2], reflect, const, core, core_ref, core_norm, quad, have_div,
-                    fstate[1], fstate[2], pix[1], n_pairs, unpaired, fstate[3], fstate[4],
-                    folded)
+    strehl = fields(image, 1.0 / scale, w, slot_idx, slot_const, core, core_ref, core_norm,
+                    quad, have_div, pstate, swork, folded)
+    if unfold:
+        unfold_fields(folded, slot_idx, fstate[1:])
     return OK, scale, sigma, rc, strehl
 
 
@@ -295,20 +367,27 @@ def modal_correction(folded, n_v, proj_v, proj_y, lift, synth_e, synth_o, cols, 
                      coefficients, correction):
     """Modal projection and smoothed synthesis of the folded fields, by parity.
 
-    [c; t_e; t_o] = lift @ [P_v @ v, P_y @ y] (the folded vector split at ``n_v``; c the
-    mode coefficients), then the even and odd parts of the map over the pupil pixel pairs
-    ``cols`` (k and n*n-1-k): map_e = t_e @ W_e, map_o = t_o @ W_o. The large
-    matrices, P and W, are float32 as is their arithmetic (memory traffic and SIMD
-    width); the small lift is float64. ``fwork`` is float32 work space.
-    Writes ``coefficients`` and ``correction`` (n*n, zero off the support).
+    z = [P_v @ v, P_y @ y] (the folded vector split at ``n_v``), then the mode
+    coefficients and the synthesis weights [c; t_e; t_o] = lift @ z, or, when ``lift``
+    has only the rows of c, c = lift @ z and t = z (the engine folds the weights into P
+    when the even weights depend on v only and the odd ones on y only). Then the even
+    and odd parts of the map over the pupil pixel pairs ``cols`` (k and n*n-1-k):
+    map_e = t_e @ W_e, map_o = t_o @ W_o. The large matrices, P and W, are float32 as
+    is their arithmetic (memory traffic and SIMD width); the small lift is float64.
+    ``fwork`` is float32 work space. Writes ``coefficients`` and ``correction`` on the
+    pixel pairs of ``cols``: the rest of ``correction`` is left alone (zero off the
+    support; the engine never writes it).
     """
     n_f = folded.size
     r_v, r_y = proj_v.shape[0], proj_y.shape[0]
     r_e, r_o = synth_e.shape[0], synth_o.shape[0]
     r_p = r_v + r_y
+    n_c = coefficients.size
     n_cols = cols.size
     if fwork.size < n_f + r_p + r_e + r_o + 2 * n_cols:
         raise ValueError("modal_correction: work array too small")
+    if lift.shape[0] == n_c and r_p != r_e + r_o:
+        raise ValueError("modal_correction: projections must give the synthesis weights")
     x = fwork[:n_f]
     z = fwork[n_f: n_f + r_p]
     t = fwork[n_f + r_p: n_f + r_p + r_e + r_o]
@@ -323,13 +402,14 @@ def modal_correction(folded, n_v, proj_v, proj_y, lift, synth_e, synth_o, cols, 
         s = 0.0
         for i in range(r_p):
             s += row[i] * z[i]
-        if m < coefficients.size:
+        if m < n_c:
             coefficients[m] = s
         else:
-            t[m - coefficients.size] = s
+            t[m - n_c] = s
+    if lift.shape[0] == n_c:
+        t = z
     _rows_combine(t[:r_e], synth_e, me)
     _rows_combine(t[r_e:], synth_o, mo)
-    correction[:] = 0.0
     last = correction.size - 1
     for j in range(n_cols):
         k = cols[j]
@@ -351,17 +431,17 @@ def integrate(applied, correction, gain, leak, out, applied_prev):
 # argument). ``layout[slot]`` = (offset, d0, d1, d2) in that slot's buffer, unused
 # dimensions 1; the engine packs the buffers in this order (F64_SLOTS, then I64_SLOTS,
 # then F32_SLOTS, one layout row each).
-F64_SLOTS = ("filt", "w_table", "w_key", "applied_prev", "pupil", "const", "core_ref",
-             "fstate", "folded", "lift", "correction", "command", "scalars")
-I64_SLOTS = ("pix", "corner", "reflect", "core", "cols", "counts")
+F64_SLOTS = ("filt", "w_table", "w_key", "applied_prev", "pupil", "slot_const", "core_ref",
+             "fstate", "pstate", "swork", "folded", "lift", "correction", "command", "scalars")
+I64_SLOTS = ("corner", "slot_idx", "core", "cols")
 F32_SLOTS = ("fwd", "dwork", "quad", "proj_v", "proj_y", "synth_e", "synth_o", "fwork",
              "coefficients")
-(FILT, W_TABLE, W_KEY, APPLIED_PREV, PUPIL, CONST, CORE_REF, FSTATE, FOLDED, LIFT,
- CORRECTION, COMMAND, SCALARS) = range(len(F64_SLOTS))
-PIX, CORNER, REFLECT, CORE, COLS, COUNTS = range(len(F64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS))
+(FILT, W_TABLE, W_KEY, APPLIED_PREV, PUPIL, SLOT_CONST, CORE_REF, FSTATE, PSTATE, SWORK, FOLDED,
+ LIFT, CORRECTION, COMMAND, SCALARS) = range(len(F64_SLOTS))
+CORNER, SLOT_IDX, CORE, COLS = range(len(F64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS))
 FWD, DWORK, QUAD, PROJ_V, PROJ_Y, SYNTH_E, SYNTH_O, FWORK, COEFFICIENTS = range(
     len(F64_SLOTS) + len(I64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS) + len(F32_SLOTS))
-# SCALARS holds [a^2 sum, core norm, min flux S/N]; COUNTS [n pixel pairs].
+# SCALARS holds [a^2 sum, core norm, min flux S/N].
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -385,27 +465,27 @@ def step_modal(image, applied, f64, i64, f32, layout, adaptive, noise_sigma, snr
                width, have_div, gain, leak):
     """The whole F&F step with a modal basis: :func:`focal_stages`, then
     :func:`modal_correction` and :func:`integrate`, on the packed buffers (see F64_SLOTS).
-    Returns (status, corner noise sigma, r_c, Strehl term); a rejected frame leaves the
-    command and the loop state as they were."""
+    Returns (status, flux scale, corner noise sigma, r_c, Strehl term); a rejected frame
+    leaves the command and the loop state as they were."""
     scalars = _flat(f64, layout, SCALARS)
     folded = _flat(f64, layout, FOLDED)
-    n_pairs = i64[layout[COUNTS, 0]]
-    status, _, sigma, rc, strehl = focal_stages(
-        image, _mat(i64, layout, PIX), scalars[0], _mat(i64, layout, CORNER), scalars[2],
+    status, scale, sigma, rc, strehl = focal_stages(
+        image, scalars[0], _mat(i64, layout, CORNER), scalars[2],
         adaptive, noise_sigma, snr_threshold, width, _mat(f64, layout, FILT),
         _flat(f64, layout, W_TABLE), _flat(f64, layout, W_KEY), have_div, applied,
         _flat(f64, layout, APPLIED_PREV), _flat(f64, layout, PUPIL), _cube(f32, layout, FWD),
-        _flat(f32, layout, DWORK), _cube(f32, layout, QUAD), _flat(i64, layout, REFLECT),
-        _mat(f64, layout, CONST), _flat(i64, layout, CORE), _flat(f64, layout, CORE_REF),
-        scalars[1], _mat(f64, layout, FSTATE), n_pairs, folded)
+        _flat(f32, layout, DWORK), _cube(f32, layout, QUAD), _mat(i64, layout, SLOT_IDX),
+        _mat(f64, layout, SLOT_CONST), _mat(i64, layout, CORE),
+        _flat(f64, layout, CORE_REF), scalars[1], _mat(f64, layout, FSTATE),
+        _mat(f64, layout, PSTATE), _mat(f64, layout, SWORK), folded, False)
     if status != OK:
-        return status, sigma, rc, strehl
+        return status, scale, sigma, rc, strehl
     correction = _flat(f64, layout, CORRECTION)
-    modal_correction(folded, folded.size - n_pairs, _mat(f32, layout, PROJ_V),
+    modal_correction(folded, layout[SLOT_IDX, 2], _mat(f32, layout, PROJ_V),
                      _mat(f32, layout, PROJ_Y), _mat(f64, layout, LIFT),
                      _mat(f32, layout, SYNTH_E), _mat(f32, layout, SYNTH_O),
                      _flat(i64, layout, COLS), _flat(f32, layout, FWORK),
                      _flat(f32, layout, COEFFICIENTS), correction)
     integrate(applied, correction, gain, leak, _flat(f64, layout, COMMAND),
               _flat(f64, layout, APPLIED_PREV))
-    return status, sigma, rc, strehl
+    return status, scale, sigma, rc, strehl

@@ -6,7 +6,7 @@ import pytest
 from ffloop.ff import kernels
 from ffloop.ff.engine import MIN_FLUX_SNR, FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
-from ffloop.optics.fourier import focal_coordinates, mft_folded, mft_matrix
+from ffloop.optics.fourier import focal_coordinates, mft_folded, mft_matrix, point_reflect_index
 from ffloop.optics.pupils import clear_pupil, vlt_pupil
 
 
@@ -52,17 +52,94 @@ def test_odd_diversity_has_exactly_no_even_part():
     assert np.abs(quad[1]).max() > 1e-3
 
 
+@pytest.mark.parametrize("fov", [32, 33])
+def test_slots_hold_each_informative_pixel_once(fov):
+    """One slot per point-reflection pair, pairs first: on an even grid every pixel but
+    the unpaired first row and column, on an odd grid every pixel; one self-symmetric
+    slot (the axis pixel) either way."""
+    e = FastAndFurious(FFGeometry(pupil=clear_pupil(40), fov_px=fov, sampling_px_per_lod=3.5,
+                                  orientation=("transpose", "flip_x")))
+    ks, rs, cls, _, src_k, src_r = e._slot_idx
+    reflect = point_reflect_index((fov, fov))
+    np.testing.assert_array_equal(rs, reflect[ks])
+    paired = ks != rs
+    n_pairs = e._n_pairs
+    assert np.all(paired[:n_pairs]) and not np.any(paired[n_pairs:])
+    c = fov // 2
+    np.testing.assert_array_equal(ks[n_pairs:], [c * fov + c])
+    covered = np.concatenate([ks, rs[paired]])
+    iy, ix = np.divmod(np.arange(fov * fov), fov)
+    expected = np.flatnonzero((iy > 0) & (ix > 0)) if fov % 2 == 0 else np.arange(fov * fov)
+    np.testing.assert_array_equal(np.sort(covered), expected)  # each pixel exactly once
+    radius_class = e.filter.radius_class.ravel()
+    np.testing.assert_array_equal(cls, radius_class[ks])
+    np.testing.assert_array_equal(cls, radius_class[rs])
+    assert e._folded.size == ks.size + n_pairs
+    # Where the step reads each slot's pixels in the camera image.
+    np.testing.assert_array_equal(src_k, e._orient_idx[ks])
+    np.testing.assert_array_equal(src_r, e._orient_idx[rs])
+
+
+@pytest.mark.parametrize("n, fov", [(40, 32), (41, 33)])
+def test_slot_tables_read_the_diversity_transform_at_their_pixel(n, fov):
+    """Each slot's quad index and signs give FT[A dphi] = v_d - i y_d at its pixel k."""
+    q = 3.5
+    e = FastAndFurious(FFGeometry(pupil=clear_pupil(n), fov_px=fov, sampling_px_per_lod=q))
+    rng = np.random.default_rng(5)
+    applied, prev = rng.standard_normal((2, n, n))
+    fy = mft_matrix(n, fov, q)
+    expected = (fy @ (e.pupil * (applied - prev)) @ fy.T).ravel()
+    na = e._quad.shape[1]  # the distances |u| the slots have
+    fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))[:, :na])
+    nh = fwd.shape[2]
+    quad = np.zeros((4, na, na))
+    kernels.diversity_transform(applied.ravel(), prev.ravel(), e.pupil.ravel(), fwd,
+                                np.zeros(kernels.diversity_work_size(n, na, nh)), quad)
+    ks, _, _, qs = e._slot_idx[:4]
+    sysx, sx, sy = e._slot_const[3:]
+    qf, nb = quad.ravel(), na * na
+    vd = qf[qs] - sysx * qf[qs + 3 * nb]
+    yd = -(sx * qf[qs + nb] + sy * qf[qs + 2 * nb])
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(vd, expected[ks].real, atol=1e-12 * scale)
+    np.testing.assert_allclose(yd, -expected[ks].imag, atol=1e-12 * scale)
+
+
+@pytest.mark.parametrize("filter_name", ["adaptive", "none"])
+def test_image_is_the_oriented_normalised_filtered_frame(filter_name):
+    """The step reads the camera image at its slots; ``image`` shows what it used."""
+    ops = ("flip_y", "transpose")
+    e = FastAndFurious(FFGeometry(pupil=vlt_pupil(40), fov_px=32, sampling_px_per_lod=3.5,
+                                  orientation=ops), FFSettings(filter=filter_name))
+    rng = np.random.default_rng(7)
+    frame = e.a2 * 1e3 + rng.normal(0.0, 3.0, e.a2.shape)
+    frame[3, 5] += 200.0  # an asymmetric feature, to see the orientation
+    e.step(frame, np.zeros((40, 40)))
+    p = frame.ravel()[e._orient_idx].reshape(frame.shape)
+    p = p / (frame.sum() / e.a2_sum)
+    if filter_name == "adaptive":
+        w = e.filter.window(e.last_cutoff_px, 1.0)
+        p = e.a2 + w * (p - e.a2)
+    np.testing.assert_allclose(e.image, p, rtol=1e-12, atol=1e-15)
+    assert e.normalise(frame) > 0  # normalise() alone shows the unfiltered image
+    np.testing.assert_allclose(e.image, frame.ravel()[e._orient_idx].reshape(frame.shape)
+                               / (frame.sum() / e.a2_sum), rtol=1e-12)
+
+
 def test_window_table_is_the_sigmoid_of_each_radius():
     fov, q = 32, 3.5
     u = focal_coordinates(fov, q)
     radius = np.hypot(u[:, None], u[None, :]) * q
     f = AdaptiveFilter(np.ones((fov, fov)), radius)
-    for rc, width in [(3.27, 1.0), (0.0, 0.5), (7.01, 2.0), (3.27, 1.0)]:
+    # The last width is small enough for the factored exponential to overflow: the
+    # kernel then takes one exponential per radius.
+    for rc, width in [(3.27, 1.0), (0.0, 0.5), (7.01, 2.0), (3.27, 1.0), (5.3, 1.0), (3.27, 0.02)]:
         rounded = round(rc / RC_STEP_PX) * RC_STEP_PX
         expected = 1 / (1 + np.exp(np.clip((radius - rounded) / width, -60, 60)))
         np.testing.assert_allclose(f.window(rc, width), expected, rtol=1e-14, atol=1e-300)
-    # The table's second half stays ones: the weights of no filter.
-    assert np.all(f.table[f.radii_px.size:] == 1.0)
+    # The table's second third stays ones: the weights of no filter.
+    n = f.radii_px.size
+    assert np.all(f.table[n:2 * n] == 1.0)
 
 
 @pytest.mark.parametrize("basis", ["ptt+zernike", "zernike", "ptt"])
@@ -81,14 +158,22 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
     fy_inv = mft_matrix(40, 32, 3.5, inverse=True)
     gmat = np.einsum("yk,myx,xl->mkl", fy_inv, e.basis * e.pupil, fy_inv) * e.a0
     pv, py = gmat.real.reshape(len(gmat), -1), gmat.imag.reshape(len(gmat), -1)
-    lo, hi = e._pair_lo, e._pair_hi
-    proj = np.hstack([pv[:, e._self_idx], pv[:, lo] + pv[:, hi], py[:, lo] - py[:, hi]])
+    ks, rs = e._slot_idx[:2]
+    paired = ks != rs
+    proj = np.hstack([pv[:, ks] + np.where(paired, pv[:, rs], 0.0), (py[:, ks] - py[:, rs])[:, paired]])
     c = proj @ folded
+    n_modes = len(gmat)
     np.testing.assert_allclose(coefficients, c, atol=3e-6 * np.abs(c).max())
     expected = c @ e._synth.astype(float)
     np.testing.assert_allclose(correction, expected, atol=3e-6 * np.abs(expected).max())
+    # The general form of the lift, [c; t] rows, gives the same with t = I z.
+    if e._lift.shape[0] == n_modes:
+        general = np.vstack([e._lift, np.eye(e._lift.shape[1])])
+        again = np.zeros_like(correction)
+        kernels.modal_correction(folded, n_v, e._proj_v, e._proj_y, general, e._synth_e,
+                                 e._synth_o, e._synth_cols, e._fwork, coefficients, again)
+        np.testing.assert_allclose(again, correction, atol=1e-6 * np.abs(expected).max())
     # Each mode is even or odd: the factors stream about half the full matrices.
-    n_modes = len(gmat)
     assert e._proj_v.shape[0] + e._proj_y.shape[0] <= n_modes + 2
     assert e._synth_e.shape[0] + e._synth_o.shape[0] <= n_modes + 2
 
@@ -100,14 +185,14 @@ def test_rejected_frame_leaves_the_loop_state_alone():
     cmd = np.full((40, 40), 0.01)
     e.step(image, np.zeros((40, 40)))
     command = e.step(image, cmd).copy()
-    state = (e._fstate[1:].copy(), e._applied_prev.copy(), e.coefficients.copy(), e.iteration)
+    state = (e._pstate.copy(), e._applied_prev.copy(), e.coefficients.copy(), e.iteration)
     noise = np.random.default_rng(0).normal(0, 1, (32, 32))
     faint = noise - noise.mean() + 1e-3  # positive flux far below MIN_FLUX_SNR sigmas
     assert 0 < faint.sum() < MIN_FLUX_SNR * 32
     for bad, message in [(np.zeros((32, 32)), "no positive flux"), (faint, "too low")]:
         with pytest.raises(ValueError, match=message):
             e.step(bad, cmd)
-    np.testing.assert_array_equal(e._fstate[1:], state[0])
+    np.testing.assert_array_equal(e._pstate, state[0])
     np.testing.assert_array_equal(e._applied_prev, state[1])
     np.testing.assert_array_equal(e.coefficients, state[2])
     assert e.iteration == state[3]
