@@ -288,3 +288,32 @@ def test_leak_pulls_an_invisible_command_back_to_zero(vlt):
     for k in range(1, 4):
         applied = engine.step(bench.image(applied), applied).copy()
         assert np.abs(applied[vlt > 0.5] - 0.4 * 0.5**k).max() < 0.01
+
+
+def test_priming_runs_the_step_and_changes_nothing(vlt, monkeypatch):
+    """Two engines in lockstep, one primed before every step: the same commands, bit for bit,
+    and the primed one's state is untouched by each priming; the step did run."""
+    primed, plain = make_engine(vlt), make_engine(vlt)
+    bench = TinyBench(vlt, lwe_like(vlt, 2.0) + low_order(vlt, 0.3), snr=200)
+    other = bench.image(np.full((N_PX, N_PX), 0.1))  # a different image primes
+    calls = []
+    original = engine_module.kernels.step_modal
+    monkeypatch.setattr(
+        engine_module.kernels, "step_modal", lambda *a: calls.append(1) or original(*a)
+    )
+    cmd = np.zeros((N_PX, N_PX))
+    for i in range(4):
+        state = [primed._f64.copy(), primed._f32.copy(), primed.coefficients.copy()]
+        estimates = (primed.iteration, primed.last_strehl, primed.last_cutoff_px)
+        primed.prime(other, 0.5 * cmd)
+        assert len(calls) == 3 * i + 1  # each earlier iteration: a priming and two steps
+        np.testing.assert_array_equal(primed._f64, state[0])
+        np.testing.assert_array_equal(primed._f32, state[1])
+        np.testing.assert_array_equal(primed.coefficients, state[2])
+        assert (primed.iteration, primed.last_strehl, primed.last_cutoff_px) == pytest.approx(
+            estimates, nan_ok=True
+        )
+        img = bench.image(cmd)
+        command = primed.step(img, cmd).copy()
+        np.testing.assert_array_equal(command, plain.step(img, cmd))
+        cmd = command

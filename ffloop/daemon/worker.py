@@ -255,6 +255,9 @@ class Worker(Node):
         self.steps_rejected_by = ReasonCounts(STEP_REJECT_REASONS)
         self.commands_sent = 0
         self.last_sent_ns = 0  # monotonic time the last command was handed to ZeroMQ
+        self._primed_for: int | None = None  # the applied command the step was primed after
+        self._reference_image_of: Any = None
+        self._reference_psf = np.zeros(0)
         self.commands_confirmed = 0
         self.commands_refused = 0
         self.commands_refused_by = ReasonCounts(REFUSED_REASONS)
@@ -280,13 +283,22 @@ class Worker(Node):
         first real step then costs what every step costs (compiled kernels loaded, pages
         touched), instead of stalling the loop while frames pile up."""
         engine = self.engine
-        image = np.asarray(engine.a2, dtype=float) * 1e4
+        image = self._reference_image()
         try:
             engine.step(image, self._applied)
         except ValueError as exc:
             self.log.warning("engine warm-up step refused", error=str(exc))
         engine.reset()
         self._residual_rms(engine.settings)
+
+    def _reference_image(self) -> np.ndarray:
+        """The engine's own PSF at a high flux, for its warm-up and priming (of this engine:
+        a change of geometry makes a new one)."""
+        engine = self.engine
+        if self._reference_image_of is not engine:
+            self._reference_image_of = engine
+            self._reference_psf = np.asarray(engine.a2, dtype=float) * 1e4
+        return self._reference_psf
 
     def _setup(self) -> None:
         self._warm_up()
@@ -389,9 +401,14 @@ class Worker(Node):
                 wait_ms = min(wait_ms, (self._usable_from_ns - now) // 1_000_000 - BATCH_LEAD_MS)
         if wait_ms > 0:
             self._poll(self._poller, wait_ms)
-        else:
-            # the frame may complete a step: handle it at once, not after another pass
-            self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000), take_frames=True)
+            return
+        if usable and self._primed_for != self.applied_command_id:
+            # The next frames may drive the step, which last ran a command ago: run it on
+            # copies first, so that it finds its code and data in cache (160 -> 65 us).
+            self._primed_for = self.applied_command_id
+            self.engine.prime(self._reference_image(), self._applied)
+        # the frame may complete a step: handle it at once, not after another pass
+        self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000), take_frames=True)
 
     def _poll(self, poller: zmq.Poller, timeout_ms: int, take_frames: bool = False) -> None:
         """Wait on ``poller``; take what came (frames into the ring, and handled if asked)."""

@@ -319,6 +319,8 @@ class FastAndFurious:
                 layout.append((o, *a.shape, *(1,) * (3 - a.ndim)))
             buffers.append(buf)
         self._f64, self._i64, self._f32 = buffers
+        self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
+        self._prime_f32: np.ndarray | None = None
         self._layout = np.array(layout, dtype=np.int64)
 
     def _bind_views(self) -> None:
@@ -521,6 +523,32 @@ class FastAndFurious:
                               float(s.leak), self._command_flat, self._applied_prev_flat)
         self.iteration += 1
         return self._command
+
+    def prime(self, image: np.ndarray, applied_rad: np.ndarray) -> None:
+        """Run the compiled step on copies of its state and forget the result.
+
+        In the daemon a step runs once per command (the loop waits for each to settle), and
+        starts with its code and data out of the caches: 160 us against 30 us back to back
+        here. Primed just before the frame that will drive it, it takes 65 us. Nothing of the
+        engine changes: state, command, coefficients and estimates are as they were. The
+        no-basis path (numpy between its compiled stages) is not primed.
+        """
+        if self.basis is None:
+            return
+        if self._prime_f64 is None or self._prime_f64.shape != self._f64.shape:
+            self._prime_f64 = _aligned_zeros(self._f64.size, np.float64)
+            self._prime_f32 = _aligned_zeros(self._f32.size, np.float32)
+        assert self._prime_f32 is not None
+        np.copyto(self._prime_f64, self._f64)  # reads every array the step reads: warm
+        np.copyto(self._prime_f32, self._f32)
+        s = self.settings
+        noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
+        kernels.step_modal(
+            self._frame(image), np.ascontiguousarray(applied_rad, dtype=float).ravel(),
+            self._prime_f64, self._i64, self._prime_f32, self._layout,
+            s.filter == "adaptive", noise, float(s.snr_threshold), float(s.filter_width_px),
+            True, float(s.gain), float(s.leak),
+        )
 
     def _reconstruct(self) -> np.ndarray:
         """No modal basis: A Phi = Re FT^-1[v - i y] (Eq. 7) over the pupil, smoothed."""

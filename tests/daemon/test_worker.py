@@ -193,6 +193,31 @@ def test_each_step_uses_the_applied_command_reported_for_its_frames(loop):
     assert loop.worker.frames_skipped == 2
 
 
+def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_applied(loop):
+    order: list[tuple[str, np.ndarray]] = []
+    engine, spy = loop.engine._engine, loop.engine
+    prime, step = engine.prime, spy.step
+    engine.prime = lambda image, applied: order.append(("prime", np.array(applied))) or prime(
+        image, applied
+    )
+    spy.step = lambda image, applied: order.append(("step", np.array(applied))) or step(
+        image, applied
+    )
+    loop.call("start")
+    wait_until(lambda: order, 3.0, "the step primed for the command applied before the start")
+    loop.frame(command_id=0, host_ns=time.monotonic_ns())
+    command_id = loop.correction().header["command_id"]
+    reproduced = np.full_like(loop.zero, 1e-3)
+    loop.applied(command_id, reproduced, time.monotonic_ns())
+    wait_until(lambda: len(order) == 3, 3.0, "the step primed for the new command")
+    loop.frame(command_id=command_id, host_ns=time.monotonic_ns())
+    loop.correction()
+    assert [what for what, _ in order] == ["prime", "step", "prime", "step"]
+    for (_, primed_with), (_, stepped_with) in zip(order[::2], order[1::2]):
+        np.testing.assert_array_equal(primed_with, stepped_with)
+    np.testing.assert_array_equal(order[2][1], reproduced)
+
+
 def test_a_frame_under_a_command_not_yet_reported_is_never_used(loop):
     loop.call("start")
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
