@@ -91,6 +91,7 @@ class FrameReceiver:
         self.checker: FrameChecker | None = None  # made with the ring
         self.last_frame_ns = 0  # monotonic time of the last frame message, used or not
         self.frame_period_ns = 0  # between the last two consecutive frames (0: not known)
+        self.last_exposure_start_ns = 0  # of the last frame accepted, on the host's clock
         self._last_timestamp_ns = 0
         self._last_number: int | None = None
         self.malformed = 0
@@ -185,12 +186,15 @@ class FrameReceiver:
         # host_ns: the camera node's monotonic clock, comparable with applied times.
         host_ns = header.get("host_ns", timestamp_ns)
         exposure_s = header["exposure_s"]
-        if host_ns - exposure_s * 1e9 < unusable_before_ns:
+        self.last_exposure_start_ns = exposure_start_ns = host_ns - round(exposure_s * 1e9)
+        if exposure_start_ns < unusable_before_ns:
             self.skipped += 1  # it could never drive a step (the consumer said so): not queued
         else:
             with ring.write_slot() as slot:  # RingFull under "reject": the ring counts it
                 np.copyto(slot.data, frame, casting="no")
-                slot.set_meta(number, host_ns, exposure_s, header["saturated"], header["command_id"])
+                slot.set_meta(
+                    number, host_ns, exposure_s, header["saturated"], header["command_id"]
+                )
         self.received += 1
 
     def _sequence(self, number: int) -> None:

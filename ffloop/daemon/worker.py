@@ -402,8 +402,12 @@ class Worker(Node):
         if wait_ms > 0:
             self._poll(self._poller, wait_ms)
             return
-        if usable and self._primed_for != self.applied_command_id:
-            # The next frames may drive the step, which last ran a command ago: run it on
+        if (
+            usable
+            and self._primed_for != self.applied_command_id
+            and self.receiver.last_exposure_start_ns + period_ns >= self._usable_from_ns
+        ):
+            # The next frame may drive the step, which last ran a command ago: run it on
             # copies first, so that it finds its code and data in cache (160 -> 65 us).
             self._primed_for = self.applied_command_id
             self.engine.prime(self._reference_image(), self._applied)

@@ -82,7 +82,9 @@ class Loop:
         # skips every frame until the command it sent is applied.
         marker = self.frame(command_id=0, host_ns=time.monotonic_ns())
         wait_until(
-            lambda: marker in (self.worker.last_frame_number, self.worker.receiver.last_frame_number),
+            lambda: (
+                marker in (self.worker.last_frame_number, self.worker.receiver.last_frame_number)
+            ),
             5.0,
             "the probes consumed",
         )
@@ -197,11 +199,11 @@ def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_appl
     order: list[tuple[str, np.ndarray]] = []
     engine, spy = loop.engine._engine, loop.engine
     prime, step = engine.prime, spy.step
-    engine.prime = lambda image, applied: order.append(("prime", np.array(applied))) or prime(
-        image, applied
+    engine.prime = lambda image, applied: (
+        order.append(("prime", np.array(applied))) or prime(image, applied)
     )
-    spy.step = lambda image, applied: order.append(("step", np.array(applied))) or step(
-        image, applied
+    spy.step = lambda image, applied: (
+        order.append(("step", np.array(applied))) or step(image, applied)
     )
     loop.call("start")
     wait_until(lambda: order, 3.0, "the step primed for the command applied before the start")
@@ -216,6 +218,31 @@ def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_appl
     for (_, primed_with), (_, stepped_with) in zip(order[::2], order[1::2]):
         np.testing.assert_array_equal(primed_with, stepped_with)
     np.testing.assert_array_equal(order[2][1], reproduced)
+
+
+def test_the_step_is_primed_when_the_next_frame_may_be_the_first_usable_one(loop):
+    primes: list[int] = []
+    engine = loop.engine._engine
+    prime = engine.prime
+    engine.prime = lambda image, applied: primes.append(1) or prime(image, applied)
+    loop.call("start")
+    loop.frame(command_id=0, host_ns=time.monotonic_ns())
+    command_id = loop.correction().header["command_id"]
+    primed_before = len(primes)
+    applied_ns = time.monotonic_ns()
+    loop.applied(command_id, loop.zero, applied_ns, settle_time_s=0.05)
+    # Frames 1 ms apart, each exposed for the 1 ms before it: frame k's exposure starts at
+    # applied + (k - 1) ms, so frame 51 is the first usable one and frame 50 the one before.
+    for k in range(1, 50):
+        loop.frame(command_id=command_id, host_ns=applied_ns + k * 1_000_000)
+    wait_until(lambda: loop.worker.receiver.last_frame_number == loop.frame_number - 1, 3.0, "49")
+    time.sleep(0.1)
+    assert len(primes) == primed_before  # not yet: the next frame cannot be used
+    loop.frame(command_id=command_id, host_ns=applied_ns + 50 * 1_000_000)
+    wait_until(lambda: len(primes) == primed_before + 1, 3.0, "the priming before frame 51")
+    loop.frame(command_id=command_id, host_ns=applied_ns + 51 * 1_000_000)
+    assert loop.correction().header["command_id"] == command_id + 1
+    assert len(primes) == primed_before + 1
 
 
 def test_a_frame_under_a_command_not_yet_reported_is_never_used(loop):
@@ -288,9 +315,7 @@ def test_frames_older_than_a_pending_command_are_skipped_at_receipt_not_queued(t
         skipped0 = harness.worker.frames_skipped
         for _ in range(20):
             harness.frame(command_id=-1, host_ns=past_ns)
-        wait_until(
-            lambda: harness.worker.frames_skipped - skipped0 == 20, 3.0, "20 frames skipped"
-        )
+        wait_until(lambda: harness.worker.frames_skipped - skipped0 == 20, 3.0, "20 frames skipped")
         assert harness.worker.frames_dropped == harness.dropped0
         assert len(harness.worker.ring) == 0
         # the loop goes on with frames of the new command
@@ -586,8 +611,13 @@ def test_every_telemetry_message_carries_a_per_topic_seq(tmp_path):
     for message in seen:
         if message.topic.startswith("telemetry."):
             seqs.setdefault(message.topic, []).append(message.header["seq"])
-    for topic in (bus.TOPIC_TELEMETRY_FRAME, bus.TOPIC_TELEMETRY_CORRECTION,
-                  bus.TOPIC_TELEMETRY_APPLIED, bus.TOPIC_METRICS, bus.TOPIC_EVENT):
+    for topic in (
+        bus.TOPIC_TELEMETRY_FRAME,
+        bus.TOPIC_TELEMETRY_CORRECTION,
+        bus.TOPIC_TELEMETRY_APPLIED,
+        bus.TOPIC_METRICS,
+        bus.TOPIC_EVENT,
+    ):
         values = seqs[topic]
         assert len(values) >= 3 or topic == bus.TOPIC_EVENT, (topic, values)
         assert values == list(range(values[0], values[0] + len(values))), (topic, values)
