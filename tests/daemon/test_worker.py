@@ -210,9 +210,11 @@ def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_appl
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
     command_id = loop.correction().header["command_id"]
     reproduced = np.full_like(loop.zero, 1e-3)
-    loop.applied(command_id, reproduced, time.monotonic_ns())
+    applied_ns = time.monotonic_ns()
+    loop.applied(command_id, reproduced, applied_ns)
     wait_until(lambda: len(order) == 3, 3.0, "the step primed for the new command")
-    loop.frame(command_id=command_id, host_ns=time.monotonic_ns())
+    # exposed (for 1 ms) from 1 ms after the command was applied: usable
+    loop.frame(command_id=command_id, host_ns=applied_ns + 2_000_000)
     loop.correction()
     assert [what for what, _ in order] == ["prime", "step", "prime", "step"]
     for (_, primed_with), (_, stepped_with) in zip(order[::2], order[1::2]):
