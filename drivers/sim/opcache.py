@@ -66,16 +66,15 @@ def _load(path: Path) -> dict[str, np.ndarray] | None:
 
 def _store(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.mkdir(parents=True, exist_ok=True)
-        for name, array in arrays.items():
-            np.save(tmp / f"{name}.npy", array, allow_pickle=False)
-        # Readers never see a partial entry: it appears whole, by one rename. What was there
-        # could not be read (or another process just stored the same): replace it.
-        shutil.rmtree(path, ignore_errors=True)
-        os.replace(tmp, path)
-    except OSError:
-        pass
-    finally:
-        with contextlib.suppress(OSError):
-            shutil.rmtree(tmp)
+    # An unwritable cache (a full disk, a read-only home) only costs the next start the build.
+    with contextlib.suppress(OSError):
+        try:
+            tmp.mkdir(parents=True, exist_ok=True)
+            for name, array in arrays.items():
+                np.save(tmp / f"{name}.npy", array, allow_pickle=False)
+            # Readers never see a partial entry: it appears whole, by one rename. What was
+            # there could not be read (or another process just stored the same): replace it.
+            shutil.rmtree(path, ignore_errors=True)
+            os.replace(tmp, path)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
