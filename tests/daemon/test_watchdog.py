@@ -218,8 +218,11 @@ def test_real_fast_and_furious_divergence_on_the_bench_is_caught(tmp_path):
                 5.0,
                 "the bench back to a good Strehl",
             )
+            # telemetry.bench is sampled (at most one per bench interval): a divergence caught
+            # within the first may leave no sample to show the worst of it
+            lowest = min(true_strehl, default=float("nan"))
             print(
-                f"true Strehl: start {initial:.3f}, lowest {min(true_strehl):.3f}, "
+                f"true Strehl: start {initial:.3f}, lowest sampled {lowest:.3f}, "
                 f"after the restore {recovered:.3f}"
             )
             client.shutdown()
