@@ -24,10 +24,15 @@ VLT_SPIDER_WIDTH_D = 0.05 / 8.0
 VLT_SPIDER_OFFSET_D = 0.4 * VLT_OBSCURATION_RATIO / 2
 
 
+def pupil_axis(n_px: int, supersample: int = 1) -> np.ndarray:
+    """Pixel-centre coordinates along one axis, in pupil diameters, shape (n_px*s,)."""
+    n = n_px * supersample
+    return (np.arange(n) - (n - 1) / 2) / n
+
+
 def pupil_coordinates(n_px: int, supersample: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Return (y, x) coordinate arrays in pupil diameters, shape (n_px*s, n_px*s)."""
-    n = n_px * supersample
-    c = (np.arange(n) - (n - 1) / 2) / n
+    c = pupil_axis(n_px, supersample)
     return np.meshgrid(c, c, indexing="ij")
 
 
@@ -85,8 +90,7 @@ def _vlt_pupil(
 ) -> np.ndarray:
     # The bench asks for the same pupil twice at start-up (its aperture, the LWE support);
     # a column and a row of coordinates broadcast give the meshgrid's values, at half the cost.
-    n = n_px * supersample
-    c = (np.arange(n) - (n - 1) / 2) / n
+    c = pupil_axis(n_px, supersample)
     y, x = c[:, None], c[None, :]
     r = np.hypot(x, y)
     mask = (r <= 0.5) & (r >= obscuration_ratio / 2)
