@@ -241,19 +241,18 @@ class ShackHartmannModel:
         return self.reconstruct(self.slopes(phase_rad))
 
     def offsets_into(self, phase_rad: np.ndarray, policy: LimitPolicy, out: np.ndarray) -> bool:
-        """The slope offsets SAXO receives for an ``(N, N)`` float64 C-contiguous phase, into
+        """The slope offsets SAXO receives for an ``(N, N)`` phase map, into
         ``out`` ((2, n_valid), float32): :meth:`slopes`, then ``max_slope_px`` clipped
         (returns ``True``) or refused (``CommandRejected``, ``out`` unchanged), in one
         compiled pass (the per-command path: see :mod:`drivers._limits`)."""
-        if phase_rad.shape != (self.n_pupil, self.n_pupil):
-            raise ValueError(f"phase has shape {phase_rad.shape}, expected {(self.n_pupil,) * 2}")
+        phase = self._checked(phase_rad)
         g = self._gradient
         peak = limited_product(
             g.indptr,
             g.indices,
             g.data,
             self.px_per_rad_per_pixel,
-            phase_rad.reshape(-1),
+            phase.reshape(-1),
             self.max_slope_px,
             policy != "refuse",
             out.reshape(-1),
