@@ -440,12 +440,12 @@ _MAX_KNOWN_TOPICS = 1024
 
 
 def _decode_topic(buf: memoryview) -> str:
+    if buf.nbytes > MAX_TOPIC_BYTES:  # before any copy of it
+        raise MalformedMessage("topic", f"topic is {buf.nbytes} bytes, at most {MAX_TOPIC_BYTES}")
     raw = bytes(buf)
     known = _KNOWN_TOPICS.get(raw)
     if known is not None:
         return known
-    if buf.nbytes > MAX_TOPIC_BYTES:
-        raise MalformedMessage("topic", f"topic is {buf.nbytes} bytes, at most {MAX_TOPIC_BYTES}")
     try:
         topic = raw.decode("ascii")
     except UnicodeDecodeError as exc:
@@ -478,9 +478,9 @@ def _decode_header(buf: memoryview) -> dict[str, Any]:
         if key not in header:
             raise MalformedMessage("header", f"header is missing {key!r}")
     version = header["v"]
-    if version != PROTOCOL_VERSION or type(version) is not int:
-        if type(version) is not int:
-            raise MalformedMessage("version", f"header 'v' must be an integer, got {version!r}")
+    if type(version) is not int:
+        raise MalformedMessage("version", f"header 'v' must be an integer, got {version!r}")
+    if version != PROTOCOL_VERSION:
         raise MalformedMessage(
             "version", f"protocol version {version}, this node speaks {PROTOCOL_VERSION}"
         )
