@@ -295,7 +295,6 @@ def test_priming_runs_the_step_and_changes_nothing(vlt, monkeypatch):
     and the primed one's state is untouched by each priming; the step did run."""
     primed, plain = make_engine(vlt), make_engine(vlt)
     bench = TinyBench(vlt, lwe_like(vlt, 2.0) + low_order(vlt, 0.3), snr=200)
-    other = bench.image(np.full((N_PX, N_PX), 0.1))  # a different image primes
     calls = []
     original = engine_module.kernels.step_modal
     monkeypatch.setattr(
@@ -305,7 +304,7 @@ def test_priming_runs_the_step_and_changes_nothing(vlt, monkeypatch):
     for i in range(4):
         state = [primed._f64.copy(), primed._f32.copy(), primed.coefficients.copy()]
         estimates = (primed.iteration, primed.last_strehl, primed.last_cutoff_px)
-        primed.prime(other, 0.5 * cmd)
+        primed.prime(0.5 * cmd)
         assert len(calls) == 3 * i + 1  # each earlier iteration: a priming and two steps
         np.testing.assert_array_equal(primed._f64, state[0])
         np.testing.assert_array_equal(primed._f32, state[1])

@@ -256,8 +256,6 @@ class Worker(Node):
         self.commands_sent = 0
         self.last_sent_ns = 0  # monotonic time the last command was handed to ZeroMQ
         self._primed_for: int | None = None  # the applied command the step was primed after
-        self._reference_image_of: Any = None
-        self._reference_psf = np.zeros(0)
         self.commands_confirmed = 0
         self.commands_refused = 0
         self.commands_refused_by = ReasonCounts(REFUSED_REASONS)
@@ -283,22 +281,13 @@ class Worker(Node):
         first real step then costs what every step costs (compiled kernels loaded, pages
         touched), instead of stalling the loop while frames pile up."""
         engine = self.engine
-        image = self._reference_image()
+        image = np.asarray(engine.a2, dtype=float) * 1e4
         try:
             engine.step(image, self._applied)
         except ValueError as exc:
             self.log.warning("engine warm-up step refused", error=str(exc))
         engine.reset()
         self._residual_rms(engine.settings)
-
-    def _reference_image(self) -> np.ndarray:
-        """The engine's own PSF at a high flux, for its warm-up and priming (of this engine:
-        a change of geometry makes a new one)."""
-        engine = self.engine
-        if self._reference_image_of is not engine:
-            self._reference_image_of = engine
-            self._reference_psf = np.asarray(engine.a2, dtype=float) * 1e4
-        return self._reference_psf
 
     def _setup(self) -> None:
         self._warm_up()
@@ -410,7 +399,7 @@ class Worker(Node):
             # The next frame may drive the step, which last ran a command ago: run it on
             # copies first, so that it finds its code and data in cache (160 -> 65 us).
             self._primed_for = self.applied_command_id
-            self.engine.prime(self._reference_image(), self._applied)
+            self.engine.prime(self._applied)
         # the frame may complete a step: handle it at once, not after another pass
         self._poll(self._frames_poller, round(FRAME_WAIT_S * 1000), take_frames=True)
 

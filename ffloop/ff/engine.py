@@ -321,6 +321,7 @@ class FastAndFurious:
         self._f64, self._i64, self._f32 = buffers
         self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
         self._prime_f32: np.ndarray | None = None
+        self._prime_image = np.zeros(0)
         self._layout = np.array(layout, dtype=np.int64)
 
     def _bind_views(self) -> None:
@@ -496,10 +497,8 @@ class FastAndFurious:
         self._image_filtered = False
         if self.basis is not None:
             # One compiled call for the whole step: no Python between the stages.
-            status, scale, sigma, rc, strehl = kernels.step_modal(
-                frame, applied, self._f64, self._i64, self._f32, self._layout, adaptive,
-                noise, float(s.snr_threshold), float(s.filter_width_px), self.iteration > 0,
-                float(s.gain), float(s.leak),
+            status, scale, sigma, rc, strehl = self._step_modal(
+                frame, applied, self._f64, self._f32, self.iteration > 0
             )
         else:
             status, scale, sigma, rc, strehl = kernels.focal_stages(
@@ -524,8 +523,22 @@ class FastAndFurious:
         self.iteration += 1
         return self._command
 
-    def prime(self, image: np.ndarray, applied_rad: np.ndarray) -> None:
-        """Run the compiled step on copies of its state and forget the result.
+    def _step_modal(
+        self, frame: np.ndarray, applied: np.ndarray, f64: np.ndarray, f32: np.ndarray,
+        have_diversity: bool,
+    ) -> tuple[int, float, float, float, float]:
+        """kernels.step_modal on these float buffers (the engine's, or prime()'s copies)."""
+        s = self.settings
+        noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
+        return kernels.step_modal(
+            frame, applied, f64, self._i64, f32, self._layout, s.filter == "adaptive", noise,
+            float(s.snr_threshold), float(s.filter_width_px), have_diversity, float(s.gain),
+            float(s.leak),
+        )
+
+    def prime(self, applied_rad: np.ndarray) -> None:
+        """Run the compiled step on copies of its state, on the reference PSF, and forget
+        the result.
 
         In the daemon a step runs once per command (the loop waits for each to settle), and
         starts with its code and data out of the caches: 160 us against 30 us back to back
@@ -535,20 +548,15 @@ class FastAndFurious:
         """
         if self.basis is None:
             return
-        if self._prime_f64 is None or self._prime_f64.shape != self._f64.shape:
+        if self._prime_f64 is None:  # reset by _pack
             self._prime_f64 = _aligned_zeros(self._f64.size, np.float64)
             self._prime_f32 = _aligned_zeros(self._f32.size, np.float32)
+            self._prime_image = np.ascontiguousarray(self.a2, dtype=float).ravel() * 1e4
         assert self._prime_f32 is not None
         np.copyto(self._prime_f64, self._f64)  # reads every array the step reads: warm
         np.copyto(self._prime_f32, self._f32)
-        s = self.settings
-        noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
-        kernels.step_modal(
-            self._frame(image), np.ascontiguousarray(applied_rad, dtype=float).ravel(),
-            self._prime_f64, self._i64, self._prime_f32, self._layout,
-            s.filter == "adaptive", noise, float(s.snr_threshold), float(s.filter_width_px),
-            True, float(s.gain), float(s.leak),
-        )
+        applied = np.ascontiguousarray(applied_rad, dtype=float).ravel()
+        self._step_modal(self._prime_image, applied, self._prime_f64, self._prime_f32, True)
 
     def _reconstruct(self) -> np.ndarray:
         """No modal basis: A Phi = Re FT^-1[v - i y] (Eq. 7) over the pupil, smoothed."""

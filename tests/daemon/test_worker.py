@@ -199,9 +199,7 @@ def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_appl
     order: list[tuple[str, np.ndarray]] = []
     engine, spy = loop.engine._engine, loop.engine
     prime, step = engine.prime, spy.step
-    engine.prime = lambda image, applied: (
-        order.append(("prime", np.array(applied))) or prime(image, applied)
-    )
+    engine.prime = lambda applied: order.append(("prime", np.array(applied))) or prime(applied)
     spy.step = lambda image, applied: (
         order.append(("step", np.array(applied))) or step(image, applied)
     )
@@ -226,7 +224,7 @@ def test_the_step_is_primed_when_the_next_frame_may_be_the_first_usable_one(loop
     primes: list[int] = []
     engine = loop.engine._engine
     prime = engine.prime
-    engine.prime = lambda image, applied: primes.append(1) or prime(image, applied)
+    engine.prime = lambda applied: primes.append(1) or prime(applied)
     loop.call("start")
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
     command_id = loop.correction().header["command_id"]
