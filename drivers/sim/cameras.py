@@ -11,9 +11,10 @@ Timing
 exposed during the ``exposure_s`` before. :meth:`read_into` sleeps until the next frame's
 exposure has started (what it shows is fixed then), renders the bench, and returns at the
 frame's readout (``time.sleep``, no polling; the reading thread's timer slack is set to
-1 us, as Linux's default lets a sleeper wake up to 50 us late). A reader that comes back later than one
-frame period finds the latest frame, as on a camera with a one-frame buffer; the frames it
-missed are counted in :attr:`dropped_frames` and leave a gap in ``frame_number``.
+1 us, as Linux's default lets a sleeper wake up to 50 us late). A reader that comes back
+later than one frame period finds the latest frame, as on a camera with a one-frame buffer;
+the frames it missed are counted in :attr:`dropped_frames` and leave a gap in
+``frame_number``.
 
 Each frame is exposed with the actuator command that had settled when its exposure started
 (see :class:`~drivers.sim.shared.SimulatedBench`), and ``FrameMeta.command_id`` is that
