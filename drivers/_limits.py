@@ -5,6 +5,11 @@ the handful of numpy calls that checked and limited a 40x40 command took 200 us 
 here (22 us back to back), scipy's sparse product for the SAXO slopes 280 us (45 us). One
 compiled pass each touches far less code: 50 and 100 us cold. Arrays are flat, C-contiguous
 float64 (float32 for the SAXO offsets); the callers reshape and raise.
+
+The kernels keep the GIL. They take microseconds, and the actuator shares its process with
+the camera node (the simulated bench is theirs): a release hands the GIL to the camera
+thread for its frame's Python work. Released, the apply to acceptance took 320 us at 2 kHz
+against 200-215 us held (two pairs of 30 s runs).
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def copy_finite_peak(src, dst):
     """dst = src; returns (number of NaN/inf values, max |finite value|)."""
     n_bad = 0
@@ -29,7 +34,7 @@ def copy_finite_peak(src, dst):
     return n_bad, peak
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def clip_step(command, current, stroke, max_step, clip):
     """The largest |command - current|; above ``max_step`` with ``clip``, command becomes
     current + the clipped difference, kept inside +-stroke (current may sit a quantisation
@@ -47,7 +52,7 @@ def clip_step(command, current, stroke, max_step, clip):
     return step, True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True)
 def limited_product(indptr, indices, data, scale, x, limit, clip, out):
     """out = clip(scale * (A @ x), +-limit) for the CSR matrix A, rounded to ``out``'s type;
     returns max |scale * (A @ x)| before clipping. Above ``limit`` without ``clip``, ``out``

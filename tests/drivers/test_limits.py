@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 import textwrap
+import threading
+import time
 
 import numpy as np
 import scipy.sparse as sp
@@ -89,3 +91,45 @@ def test_after_open_no_command_compiles_anything() -> None:
         [sys.executable, "-c", script], check=False, capture_output=True, text=True, timeout=300
     )
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr
+
+
+def test_the_kernels_keep_the_gil() -> None:
+    # Released, the GIL would go to the camera thread of the actuator's process for up to a
+    # frame's Python work in the middle of a command. Another thread's counter must not move
+    # while a (long) kernel runs; with the GIL released it runs along.
+    n = 2_000_000
+    src, dst = np.full(n, 0.5), np.empty(n)
+    indptr = np.arange(n + 1, dtype=np.int32)
+    indices = np.zeros(n, dtype=np.int32)
+    data, x, out = np.ones(n), np.ones(1), np.empty(n, dtype=np.float32)
+    calls = {
+        "copy_finite_peak": lambda: copy_finite_peak(src, dst),
+        "clip_step": lambda: clip_step(dst, src, 1.0, 0.1, True),
+        "limited_product": lambda: limited_product(indptr, indices, data, 1.0, x, 2.0, True, out),
+    }
+    for call in calls.values():
+        call()  # compiled or loaded outside the measured window
+    count = [0]
+    stop = threading.Event()
+
+    def counter() -> None:
+        while not stop.is_set():
+            count[0] += 1
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1.0)  # no forced switch during a kernel of a few ms
+    thread = threading.Thread(target=counter, daemon=True)
+    try:
+        thread.start()
+        while count[0] == 0:
+            time.sleep(0.001)
+        moved = {}
+        for name, call in calls.items():
+            before = count[0]
+            call()
+            moved[name] = count[0] - before
+    finally:
+        stop.set()
+        sys.setswitchinterval(interval)
+        thread.join()
+    assert moved == dict.fromkeys(calls, 0)
