@@ -36,6 +36,7 @@ __all__ = [
     "KIND_EVENT",
     "KIND_FRAME",
     "KIND_METRICS",
+    "KIND_WARM",
     "LOOP_STATE_AFTER_EVENT",
     "MAX_ARRAYS",
     "MAX_HEADER_BYTES",
@@ -44,6 +45,7 @@ __all__ = [
     "TOPIC_APPLIED",
     "TOPIC_BENCH",
     "TOPIC_CORRECTION",
+    "TOPIC_CORRECTION_WARM",
     "TOPIC_EVENT",
     "TOPIC_METRICS",
     "TOPIC_TELEMETRY_APPLIED",
@@ -75,6 +77,8 @@ DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:7600"
 DEFAULT_TELEMETRY_ENDPOINT = "tcp://127.0.0.1:7601"
 
 TOPIC_CORRECTION = "correction"
+# Under the correction prefix, so that it takes the corrections' path: see KIND_WARM.
+TOPIC_CORRECTION_WARM = "correction.warm"
 TOPIC_APPLIED = "applied"
 TOPIC_METRICS = "telemetry.metrics"
 TOPIC_TELEMETRY_FRAME = "telemetry.frame"
@@ -89,6 +93,8 @@ KIND_APPLIED = "applied"
 KIND_METRICS = "metrics"
 KIND_EVENT = "event"
 KIND_BENCH = "bench"
+# "A correction is due": sent ahead of one so that its path runs warm; applies nothing.
+KIND_WARM = "warm"
 
 # The loop state each telemetry.event leaves behind (the worker sends these for faults too:
 # a divergence or an actuator error is a `stopped`, a camera stall a `paused`).
@@ -137,6 +143,7 @@ HEADER_FIELDS: Mapping[str, Mapping[str, str]] = {
         "frames_dropped": "int",
     },
     KIND_EVENT: {"event": "str"},
+    KIND_WARM: {"timestamp_ns": "int"},
     KIND_BENCH: {"command_id": "int", "timestamp_ns": "int", "true_strehl": "float"},
 }
 

@@ -114,6 +114,7 @@ class ActuatorNode(Node):
         self.commands_refused = 0
         self.commands_clipped = 0
         self.malformed = 0
+        self.warm_ups_received = 0
         self.errors = 0
         self.republished = 0
         self.last_error: str | None = None
@@ -286,6 +287,9 @@ class ActuatorNode(Node):
 
     def _apply(self, message: bus.Message, received_ns: int) -> None:
         header = message.header
+        if message.topic == bus.TOPIC_CORRECTION_WARM and header["kind"] == bus.KIND_WARM:
+            self.warm_ups_received += 1  # it only kept this path warm
+            return
         if message.topic != bus.TOPIC_CORRECTION or header["kind"] != bus.KIND_CORRECTION:
             self.malformed += 1
             return
@@ -397,6 +401,7 @@ class ActuatorNode(Node):
             "commands_refused": self.commands_refused,
             "commands_clipped": self.commands_clipped,
             "malformed": self.malformed,
+            "warm_ups_received": self.warm_ups_received,
             "errors": self.errors,
             "last_error": self.last_error,
             "command_id": current.command_id,

@@ -254,6 +254,7 @@ class Worker(Node):
         self.steps_rejected = 0  # engine refused the image: the command is held
         self.steps_rejected_by = ReasonCounts(STEP_REJECT_REASONS)
         self.commands_sent = 0
+        self.warm_ups_sent = 0
         self.last_sent_ns = 0  # monotonic time the last command was handed to ZeroMQ
         self._primed_for: int | None = None  # the applied command the step was primed after
         self.commands_confirmed = 0
@@ -391,6 +392,8 @@ class Worker(Node):
         if wait_ms > 0:
             self._poll(self._poller, wait_ms)
             return
+        if usable and period_ns > 0 and now < self._usable_from_ns + self.n_stack * period_ns:
+            self._send_warm_up(now)
         if (
             usable
             and self._primed_for != self.applied_command_id
@@ -686,6 +689,19 @@ class Worker(Node):
                 self._encode_telemetry_correction(telemetry, self._correction), copy=True
             )
         return command_id
+
+    def _send_warm_up(self, now: int) -> None:
+        """Tell the actuator node a correction is due, once per frame until it comes.
+
+        A path that last ran a command ago (25 ms with SAXO settling) runs cold: sending,
+        both ZeroMQ I/O threads, the actuator's wake-up and decoding. A message along it per
+        frame keeps it warm (worker -> actuator 50-70 us less at 2 kHz, frame -> applied
+        70-95 us, warmed and cold commands alternating in one run)."""
+        assert self._pub is not None
+        bus.send(
+            self._pub, bus.TOPIC_CORRECTION_WARM, {"kind": bus.KIND_WARM, "timestamp_ns": now}
+        )
+        self.warm_ups_sent += 1
 
     def _next_id(self) -> int:
         self._last_id = max(self._last_id, self.applied_command_id or 0) + 1
@@ -992,6 +1008,7 @@ class Worker(Node):
             "steps_rejected": self.steps_rejected,
             "steps_rejected_by_reason": dict(self.steps_rejected_by.by_reason),
             "commands_sent": self.commands_sent,
+            "warm_ups_sent": self.warm_ups_sent,
             "commands_confirmed": self.commands_confirmed,
             "commands_refused": self.commands_refused,
             "commands_refused_by_reason": dict(self.commands_refused_by.by_reason),

@@ -113,6 +113,22 @@ def test_stale_and_malformed_corrections_are_refused_and_the_state_republished(n
     assert node.node.errors == 1 and node.device.current.command_id == 5
 
 
+def test_a_warm_up_applies_and_answers_nothing(node):
+    sent_before, malformed_before = list(node.device.sent), node.node.malformed
+    for _ in range(2):
+        bus.send(node.worker, bus.TOPIC_CORRECTION_WARM, {"kind": "warm", "timestamp_ns": 1})
+    # a warm-up's kind on the correction topic, or a correction on the warm-up topic: malformed
+    bus.send(node.worker, bus.TOPIC_CORRECTION, {"kind": "warm", "timestamp_ns": 1})
+    header = {"kind": "correction", "command_id": 2, "timestamp_ns": 0, "iteration": 2}
+    bus.send(node.worker, bus.TOPIC_CORRECTION_WARM, header, np.zeros((N, N)))
+    node.send(3, np.full((N, N), 0.1))
+    applied = node.applied.recv_topic("applied", 3.0)  # the first answer is the correction's
+    assert applied.header["command_id"] == 3 and applied.header["reason"] == "correction"
+    assert node.device.sent == [*sent_before, 3]
+    assert node.node.warm_ups_received == 2 and node.node.malformed == malformed_before + 2
+    assert node.node.handlers()["status"](NoArgs())["warm_ups_received"] == 2
+
+
 def test_a_late_subscriber_gets_the_current_state_at_once(node):
     node.send(3, np.full((N, N), 0.25))
     node.next_applied(command_id=3)

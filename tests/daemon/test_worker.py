@@ -365,6 +365,8 @@ class _Waits:
         self.calls: list[tuple[str, int]] = []
         pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
         self.worker._poll = lambda poller, ms, **_: self.calls.append((pollers[id(poller)], ms))
+        self.warm_ups: list[int] = []
+        self.worker._send_warm_up = self.warm_ups.append
 
     def __enter__(self) -> Self:
         return self
@@ -397,6 +399,25 @@ def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
         assert waits.wait(period_us=500, closed=True, settled_in_ms=0.5)[0] == "frames"
         # frame rate not known yet: woken by each frame
         assert waits.wait(period_us=0, closed=False, settled_in_ms=-1)[0] == "frames"
+
+
+def test_a_warm_up_goes_ahead_of_each_frame_that_may_bring_a_command(tmp_path):
+    with _Waits(tmp_path) as waits:
+        # settling, more than the batch lead left: asleep, nothing sent
+        waits.wait(period_us=500, closed=True, settled_in_ms=5.5)
+        assert waits.warm_ups == []
+        # about to settle, or settled less than a stack's worth of frames ago: one per frame
+        for settled_in_ms in (1.5, 0.5, -0.2):
+            assert waits.wait(period_us=500, closed=True, settled_in_ms=settled_in_ms)[0] == (
+                "frames"
+            )
+        assert len(waits.warm_ups) == 3
+        # a stack's worth of frames after: no command is on its way (the loop waits on)
+        waits.wait(period_us=500, closed=True, settled_in_ms=-0.6)
+        # open, or the frame rate not known yet: nothing is due
+        waits.wait(period_us=500, closed=False, settled_in_ms=0.5)
+        waits.wait(period_us=0, closed=True, settled_in_ms=0.5)
+        assert len(waits.warm_ups) == 3
 
 
 def test_a_small_ring_bounds_the_batch(tmp_path):
