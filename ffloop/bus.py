@@ -143,7 +143,7 @@ HEADER_FIELDS: Mapping[str, Mapping[str, str]] = {
         "frames_dropped": "int",
     },
     KIND_EVENT: {"event": "str"},
-    KIND_WARM: {"timestamp_ns": "int"},
+    KIND_WARM: {},
     KIND_BENCH: {"command_id": "int", "timestamp_ns": "int", "true_strehl": "float"},
 }
 

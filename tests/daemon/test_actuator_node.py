@@ -116,9 +116,9 @@ def test_stale_and_malformed_corrections_are_refused_and_the_state_republished(n
 def test_a_warm_up_applies_and_answers_nothing(node):
     sent_before, malformed_before = list(node.device.sent), node.node.malformed
     for _ in range(2):
-        bus.send(node.worker, bus.TOPIC_CORRECTION_WARM, {"kind": "warm", "timestamp_ns": 1})
+        bus.send(node.worker, bus.TOPIC_CORRECTION_WARM, {"kind": "warm"})
     # a warm-up's kind on the correction topic, or a correction on the warm-up topic: malformed
-    bus.send(node.worker, bus.TOPIC_CORRECTION, {"kind": "warm", "timestamp_ns": 1})
+    bus.send(node.worker, bus.TOPIC_CORRECTION, {"kind": "warm"})
     header = {"kind": "correction", "command_id": 2, "timestamp_ns": 0, "iteration": 2}
     bus.send(node.worker, bus.TOPIC_CORRECTION_WARM, header, np.zeros((N, N)))
     node.send(3, np.full((N, N), 0.1))

@@ -366,7 +366,7 @@ class _Waits:
         pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
         self.worker._poll = lambda poller, ms, **_: self.calls.append((pollers[id(poller)], ms))
         self.warm_ups: list[int] = []
-        self.worker._send_warm_up = self.warm_ups.append
+        self.worker._send_warm_up = lambda: self.warm_ups.append(time.monotonic_ns())
 
     def __enter__(self) -> Self:
         return self
