@@ -736,8 +736,9 @@ def make_pub(
     *,
     bind: bool = True,
     linger_ms: int = DEFAULT_PUB_LINGER_MS,
+    subscriptions: bool = False,
 ) -> zmq.Socket:
-    """Create a PUB socket.
+    """Create a PUB socket, or an XPUB one that tells who subscribes.
 
     Parameters
     ----------
@@ -752,10 +753,14 @@ def make_pub(
         Bind (the usual case for a publisher) or connect.
     linger_ms : int
         How long ``close`` may wait to flush queued messages.
+    subscriptions : bool
+        An XPUB: the first subscription to each prefix and the last unsubscription from it
+        arrive as messages (``b"\\x01" + prefix``, ``b"\\x00" + prefix``), which the caller
+        must read.
     """
     if sndhwm < 1:
         raise ValueError(f"sndhwm must be >= 1, got {sndhwm}")
-    sock = _new_socket(ctx, zmq.PUB, linger_ms)
+    sock = _new_socket(ctx, zmq.XPUB if subscriptions else zmq.PUB, linger_ms)
     sock.setsockopt(zmq.SNDHWM, sndhwm)
     return _attach_or_close(sock, endpoint, bind)
 

@@ -234,6 +234,11 @@ class Worker(Node):
         self.applied_command_id: int | None = None  # None: nothing heard from the actuator yet
         self._usable_from_ns = 0
         self._applied_fresh = False
+        # Prefixes subscribed to on the publish socket. A correction sent before the actuator
+        # node's subscription has reached this socket is dropped by ZeroMQ, unseen: a node
+        # started after the actuator's is connected to up to its reconnect interval later.
+        self._subscribed: set[bytes] = set()
+        self.heard_by_actuator = False
         self._last_id = 0
         self._pending: _Pending | None = None
         self._stacked = 0
@@ -295,7 +300,7 @@ class Worker(Node):
     def _setup(self) -> None:
         self._warm_up()
         self._closed_ns = time.monotonic_ns()
-        self._pub = bus.make_pub(self.ctx, self._publish_endpoint, self._hwm)
+        self._pub = bus.make_pub(self.ctx, self._publish_endpoint, self._hwm, subscriptions=True)
         try:
             self._applied_sub = bus.make_sub(
                 self.ctx, self._applied_endpoint, bus.TOPIC_APPLIED, self._hwm
@@ -311,6 +316,7 @@ class Worker(Node):
             raise
         for poller in (self._poller, self._frames_poller):
             poller.register(self._applied_sub, zmq.POLLIN)
+            poller.register(self._pub, zmq.POLLIN)
             poller.register(self.mailbox.fileno(), zmq.POLLIN)
         self._frames_poller.register(frames, zmq.POLLIN)
         self.receiver.attach(frames)
@@ -383,7 +389,7 @@ class Worker(Node):
         now = time.monotonic_ns()
         ring = self.receiver.ring
         period_ns = self.receiver.frame_period_ns
-        usable = self.state is LoopState.CLOSED and self._applied_fresh
+        usable = self.state is LoopState.CLOSED and self._applied_fresh and self.heard_by_actuator
         if ring is None or period_ns <= 0:
             wait_ms = 0
         else:
@@ -415,6 +421,8 @@ class Worker(Node):
             self.mailbox.run_pending()
         if self._applied_sub in events:
             self._drain_applied()
+        if self._pub in events:
+            self._read_subscriptions()
         if self.receiver.socket in events:
             if take_frames and self._pending is None:
                 self._take_frames()
@@ -430,7 +438,11 @@ class Worker(Node):
         ):
             self._last_telemetry_frame_ns = now
             self._publish_frame(slot)
-        if self.state is not LoopState.CLOSED or not self._applied_fresh:
+        if (
+            self.state is not LoopState.CLOSED
+            or not self._applied_fresh
+            or not self.heard_by_actuator
+        ):
             self.frames_unused += 1
             return
         exposure_start_ns = slot.timestamp_ns - round(slot.exposure_s * 1e9)
@@ -691,6 +703,19 @@ class Worker(Node):
                 self._encode_telemetry_correction(telemetry, self._correction), copy=True
             )
         return command_id
+
+    def _read_subscriptions(self) -> None:
+        sock = self._pub
+        assert sock is not None
+        while readable(sock):
+            message = sock.recv()
+            prefix = message[1:]
+            if message[:1] == b"\x01":
+                self._subscribed.add(prefix)
+            elif message[:1] == b"\x00":
+                self._subscribed.discard(prefix)
+        correction = bus.TOPIC_CORRECTION.encode()
+        self.heard_by_actuator = any(correction.startswith(p) for p in self._subscribed)
 
     def _send_warm_up(self) -> None:
         """Tell the actuator node a correction is due, once per frame until it comes.
@@ -1041,7 +1066,7 @@ class Worker(Node):
             return None
         if self.ring is None:
             return "frames"
-        if not self._applied_fresh:
+        if not self._applied_fresh or not self.heard_by_actuator:
             return "actuator"
         if self._pending is not None:
             return "applied"

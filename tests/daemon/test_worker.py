@@ -59,6 +59,8 @@ class Loop:
         )
         self.worker.start()
         self.out = Subscriber(self.ctx, f"{name}/worker", ["correction", "telemetry."])
+        # until its subscription reaches the worker, a correction would go nowhere
+        wait_until(lambda: self.worker.heard_by_actuator, 3.0, "the worker to hear `out`")
         n = self.worker.command_shape[0]
         self.zero = np.zeros((n, n))
         self.image = np.ascontiguousarray(self.engine.a2 * 1e4)
@@ -193,6 +195,23 @@ def test_each_step_uses_the_applied_command_reported_for_its_frames(loop):
     np.testing.assert_array_equal(loop.engine.calls[1]["applied"], reproduced)
     assert not np.array_equal(loop.engine.calls[1]["applied"], requested)
     assert loop.worker.frames_skipped == 2
+
+
+def test_no_step_while_no_one_subscribes_to_the_corrections(loop):
+    # A correction sent before the actuator's subscription reaches the worker is lost without
+    # a trace (ZeroMQ drops it), as when the worker starts after the actuator node.
+    loop.call("start")
+    loop.out.close()
+    wait_until(lambda: not loop.worker.heard_by_actuator, 3.0, "the unsubscription")
+    unused = loop.worker.frames_unused
+    loop.frame(command_id=0, host_ns=time.monotonic_ns())
+    wait_until(lambda: loop.worker.frames_unused == unused + 1, 3.0, "the frame held back")
+    assert loop.worker.commands_sent == 0 and loop.engine.calls == []
+    assert loop.call("status")["waiting_for"] == "actuator"
+    loop.out = Subscriber(loop.ctx, loop.worker._publish_endpoint, ["correction", "telemetry."])
+    wait_until(lambda: loop.worker.heard_by_actuator, 3.0, "the new subscription")
+    loop.frame(command_id=0, host_ns=time.monotonic_ns())
+    assert loop.correction().header["command_id"] == 1
 
 
 def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_applied(loop):
@@ -379,6 +398,7 @@ class _Waits:
         w.receiver.frame_period_ns = period_us * 1000
         w.state = LoopState.CLOSED if closed else LoopState.OPEN
         w._applied_fresh = True
+        w.heard_by_actuator = True
         w._usable_from_ns = time.monotonic_ns() + round(settled_in_ms * 1e6)
         w._wait_for_frames()
         return self.calls.pop()
