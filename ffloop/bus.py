@@ -65,6 +65,7 @@ __all__ = [
     "make_req",
     "make_router",
     "make_sub",
+    "read_subscriptions",
     "recv",
     "recv_into",
     "recv_latest",
@@ -737,6 +738,7 @@ def make_pub(
     bind: bool = True,
     linger_ms: int = DEFAULT_PUB_LINGER_MS,
     subscriptions: bool = False,
+    every_subscription: bool = False,
 ) -> zmq.Socket:
     """Create a PUB socket, or an XPUB one that tells who subscribes.
 
@@ -755,14 +757,31 @@ def make_pub(
         How long ``close`` may wait to flush queued messages.
     subscriptions : bool
         An XPUB: the first subscription to each prefix and the last unsubscription from it
-        arrive as messages (``b"\\x01" + prefix``, ``b"\\x00" + prefix``), which the caller
-        must read.
+        arrive as messages, which the caller must read (:func:`read_subscriptions`).
+    every_subscription : bool
+        With ``subscriptions``: every subscriber's subscription arrives (``XPUB_VERBOSE``),
+        to greet each new one.
     """
     if sndhwm < 1:
         raise ValueError(f"sndhwm must be >= 1, got {sndhwm}")
     sock = _new_socket(ctx, zmq.XPUB if subscriptions else zmq.PUB, linger_ms)
     sock.setsockopt(zmq.SNDHWM, sndhwm)
+    if subscriptions and every_subscription:
+        sock.setsockopt(zmq.XPUB_VERBOSE, 1)
     return _attach_or_close(sock, endpoint, bind)
+
+
+def read_subscriptions(xpub: zmq.Socket) -> list[tuple[bool, bytes]]:
+    """The (un)subscriptions waiting on an XPUB socket, never waiting: ``(True, prefix)`` for a
+    subscription, ``(False, prefix)`` for an unsubscription."""
+    changes = []
+    while True:
+        try:
+            message = xpub.recv(zmq.NOBLOCK)
+        except zmq.Again:
+            return changes
+        if message[:1] in (b"\x00", b"\x01"):
+            changes.append((message[:1] == b"\x01", message[1:]))
 
 
 def make_sub(

@@ -555,3 +555,32 @@ def test_frame_encoder_checks_the_first_header_and_any_new_layout() -> None:
         encoder(_frame_header(3), np.zeros((4, 3), dtype=np.float32).T)
     with pytest.raises(ValueError, match="topic"):
         bus.FrameEncoder("bad topic", bus.KIND_FRAME, frame)
+
+
+def _changes_until(xpub: zmq.Socket, n: int, timeout_ms: int = 3000) -> list[tuple[bool, bytes]]:
+    changes: list[tuple[bool, bytes]] = []
+    while len(changes) < n and xpub.poll(timeout_ms):
+        changes += bus.read_subscriptions(xpub)
+    return changes
+
+
+@pytest.mark.parametrize("every", [False, True])
+def test_read_subscriptions_reports_who_subscribes_and_leaves(every: bool) -> None:
+    ctx = zmq.Context()
+    endpoint = f"inproc://xpub-{every}"
+    xpub = bus.make_pub(ctx, endpoint, 10, subscriptions=True, every_subscription=every)
+    try:
+        first = bus.make_sub(ctx, endpoint, ["correction", "telemetry."], 10)
+        assert sorted(_changes_until(xpub, 2)) == [(True, b"correction"), (True, b"telemetry.")]
+        second = bus.make_sub(ctx, endpoint, "correction", 10)
+        # a second subscriber to the same prefix is news only when every one is asked for
+        news = _changes_until(xpub, 1, 3000 if every else 200)
+        assert news == ([(True, b"correction")] if every else [])
+        first.unsubscribe(b"telemetry.")
+        assert _changes_until(xpub, 1) == [(False, b"telemetry.")]
+        assert bus.read_subscriptions(xpub) == []  # never waits
+        first.close(linger=0)
+        second.close(linger=0)
+    finally:
+        xpub.close(linger=0)
+        ctx.term()

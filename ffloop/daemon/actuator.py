@@ -39,7 +39,6 @@ from ffloop.daemon.state import ActuatorState, PeriodicWriter, read_state, set_a
 __all__ = ["ActuatorNode"]
 
 POLL_MS = 250
-_SUBSCRIBE = 1  # first byte of an XPUB subscription message
 
 
 class ActuatorNode(Node):
@@ -146,12 +145,10 @@ class ActuatorNode(Node):
     # -- loop -------------------------------------------------------------------------------
 
     def _setup(self) -> None:
-        xpub = self.ctx.socket(zmq.XPUB)
-        xpub.setsockopt(zmq.LINGER, bus.DEFAULT_PUB_LINGER_MS)
-        xpub.setsockopt(zmq.SNDHWM, self._hwm)
-        xpub.setsockopt(zmq.XPUB_VERBOSE, 1)
+        xpub = bus.make_pub(
+            self.ctx, self._publish_endpoint, self._hwm, subscriptions=True, every_subscription=True
+        )
         try:
-            bus.attach(xpub, self._publish_endpoint, bind=True)
             self._sub = bus.make_sub(
                 self.ctx, self._corrections_endpoint, bus.TOPIC_CORRECTION, self._hwm
             )
@@ -259,17 +256,11 @@ class ActuatorNode(Node):
 
     def _subscriptions(self) -> None:
         assert self._xpub is not None
-        welcome = False
-        while True:
-            try:
-                message = self._xpub.recv(zmq.NOBLOCK)
-            except zmq.Again:
-                break
-            if message[:1] == bytes([_SUBSCRIBE]) and bus.TOPIC_APPLIED.startswith(
-                message[1:].decode("ascii", "replace")
-            ):
-                welcome = True
-        if welcome:
+        applied = bus.TOPIC_APPLIED.encode()
+        if any(
+            subscribed and applied.startswith(prefix)
+            for subscribed, prefix in bus.read_subscriptions(self._xpub)
+        ):
             self._publish(self.current, "republish")
 
     def _corrections(self) -> None:
