@@ -65,6 +65,7 @@ FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands 
 # stall timeout; fewer than half the ring's capacity).
 FRAME_BATCH_MS = 10
 BATCH_LEAD_MS = 2  # a batch is taken this long before the first usable frame can come
+_CORRECTION = bus.TOPIC_CORRECTION.encode()  # the prefix the actuator node subscribes to
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
@@ -389,7 +390,7 @@ class Worker(Node):
         now = time.monotonic_ns()
         ring = self.receiver.ring
         period_ns = self.receiver.frame_period_ns
-        usable = self.state is LoopState.CLOSED and self._applied_fresh and self.heard_by_actuator
+        usable = self.state is LoopState.CLOSED and self._actuator_ready
         if ring is None or period_ns <= 0:
             wait_ms = 0
         else:
@@ -438,11 +439,7 @@ class Worker(Node):
         ):
             self._last_telemetry_frame_ns = now
             self._publish_frame(slot)
-        if (
-            self.state is not LoopState.CLOSED
-            or not self._applied_fresh
-            or not self.heard_by_actuator
-        ):
+        if self.state is not LoopState.CLOSED or not self._actuator_ready:
             self.frames_unused += 1
             return
         exposure_start_ns = slot.timestamp_ns - round(slot.exposure_s * 1e9)
@@ -705,17 +702,13 @@ class Worker(Node):
         return command_id
 
     def _read_subscriptions(self) -> None:
-        sock = self._pub
-        assert sock is not None
-        while readable(sock):
-            message = sock.recv()
-            prefix = message[1:]
-            if message[:1] == b"\x01":
+        assert self._pub is not None
+        for subscribed, prefix in bus.read_subscriptions(self._pub):
+            if subscribed:
                 self._subscribed.add(prefix)
-            elif message[:1] == b"\x00":
+            else:
                 self._subscribed.discard(prefix)
-        correction = bus.TOPIC_CORRECTION.encode()
-        self.heard_by_actuator = any(correction.startswith(p) for p in self._subscribed)
+        self.heard_by_actuator = any(_CORRECTION.startswith(p) for p in self._subscribed)
 
     def _send_warm_up(self) -> None:
         """Tell the actuator node a correction is due, once per frame until it comes.
@@ -925,6 +918,11 @@ class Worker(Node):
     # -- counters -----------------------------------------------------------------------------
 
     @property
+    def _actuator_ready(self) -> bool:
+        """What the actuator holds is known, and a correction sent now reaches it."""
+        return self._applied_fresh and self.heard_by_actuator
+
+    @property
     def ring(self) -> RingBuffer | None:
         """The frame ring (``None`` until the first frame sized it)."""
         return self.receiver.ring
@@ -1066,7 +1064,7 @@ class Worker(Node):
             return None
         if self.ring is None:
             return "frames"
-        if not self._applied_fresh or not self.heard_by_actuator:
+        if not self._actuator_ready:
             return "actuator"
         if self._pending is not None:
             return "applied"
