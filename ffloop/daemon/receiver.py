@@ -123,9 +123,18 @@ class FrameReceiver:
         if self.ring is not None:
             self.ring.close()
 
-    def drain(self, limit: int | None = None, unusable_before_ns: int = 0) -> int:
+    def drain(
+        self,
+        limit: int | None = None,
+        unusable_before_ns: int = 0,
+        until_queued: int | None = None,
+    ) -> int:
         """Take the frames waiting on the socket into the ring, at most ``limit`` messages
         (``None``: all), never waiting; returns how many frames were accepted.
+
+        With ``until_queued``, stop once that many frames have gone into the ring: a consumer
+        that steps on a frame wants it now, not after the frames that came while it was taken
+        (each one costs more than the frame period's share when the code runs cold).
 
         Frames whose exposure started before ``unusable_before_ns`` (monotonic) cannot drive a
         step (the consumer knows: a command is being applied or settling): they are checked
@@ -135,12 +144,16 @@ class FrameReceiver:
         if sock is None:
             return 0
         before = self.received
-        taken = 0
+        taken = queued = 0
         # EVENTS rather than a NOBLOCK receive that fails: no exception per drain
-        while (limit is None or taken < limit) and readable(sock):
+        while (
+            (limit is None or taken < limit)
+            and (until_queued is None or queued < until_queued)
+            and readable(sock)
+        ):
             taken += 1
             try:
-                self._receive_one(sock, unusable_before_ns)
+                queued += self._receive_one(sock, unusable_before_ns)
             except zmq.Again:
                 break
             except bus.MalformedMessage as exc:
@@ -151,11 +164,12 @@ class FrameReceiver:
                 pass  # another camera's frame, or the ring's refusal (counted by the ring)
         return self.received - before
 
-    def _receive_one(self, sock: zmq.Socket, unusable_before_ns: int) -> None:
+    def _receive_one(self, sock: zmq.Socket, unusable_before_ns: int) -> bool:
+        """Take one message; whether its frame went into the ring."""
         ring = self.ring
         if ring is None:
             self._make_ring(sock)
-            return  # the first frame only sized the ring
+            return False  # the first frame only sized the ring
         message = bus.recv(sock, zmq.NOBLOCK)
         header = message.header
         if message.topic != self.topic:
@@ -187,7 +201,8 @@ class FrameReceiver:
         host_ns = header.get("host_ns", timestamp_ns)
         exposure_s = header["exposure_s"]
         self.last_exposure_start_ns = exposure_start_ns = host_ns - round(exposure_s * 1e9)
-        if exposure_start_ns < unusable_before_ns:
+        queued = exposure_start_ns >= unusable_before_ns
+        if not queued:
             self.skipped += 1  # it could never drive a step (the consumer said so): not queued
         else:
             with ring.write_slot() as slot:  # RingFull under "reject": the ring counts it
@@ -196,6 +211,7 @@ class FrameReceiver:
                     number, host_ns, exposure_s, header["saturated"], header["command_id"]
                 )
         self.received += 1
+        return queued
 
     def _sequence(self, number: int) -> None:
         """Count gaps; refuse a number that does not increase unless the camera restarted."""

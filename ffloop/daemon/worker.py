@@ -358,15 +358,15 @@ class Worker(Node):
             self._wait_for_frames()
 
     def _take_frames(self) -> None:
-        """Drain the frame socket into the ring and handle the frames, a ring's worth at a
-        time, until none is left or a step sent a command. A backlog the loop is working
+        """Drain the frame socket into the ring and handle the frames, each as soon as it is
+        in the ring, until none is left or a step sent a command. A backlog the loop is working
         through is not dropped; the ring's overflow policy applies to frames that come while
         the loop waits for an applied report."""
         receiver = self.receiver
         while not self._stopping.is_set():
             ring = receiver.ring
             room = None if ring is None else ring.capacity - len(ring)
-            receiver.drain(room, self._unusable_before_ns())
+            receiver.drain(room, self._unusable_before_ns(), until_queued=1)
             ring = receiver.ring
             if ring is None or not len(ring):
                 return
