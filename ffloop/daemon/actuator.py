@@ -1,6 +1,7 @@
 """The actuator node: applies corrections through an actuator driver, publishes the truth.
 
-It subscribes to ``correction`` from the worker and publishes on ``applied`` what the driver
+It subscribes to ``correction`` from the worker (or, when the worker's endpoint is
+``ipc://``, takes it from the worker's lane, :mod:`ffloop.lane`: one kernel hop) and publishes on ``applied`` what the driver
 reports (``Applied.command_rad``: after clipping, wrapping, quantisation), with the command id,
 the applied timestamp and the settle time. That array, not the requested one, is the worker's
 next phase diversity.
@@ -35,6 +36,7 @@ from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs
 from ffloop.daemon.node import Node
 from ffloop.daemon.state import ActuatorState, PeriodicWriter, read_state, set_aside
+from ffloop.lane import RECONNECT_S, LaneReceiver, lane_path, polled
 
 __all__ = ["ActuatorNode"]
 
@@ -102,7 +104,7 @@ class ActuatorNode(Node):
         self._next_heartbeat_ns = 0
         self.on_exit = on_exit
         self._xpub: zmq.Socket | None = None
-        self._sub: zmq.Socket | None = None
+        self._sub: zmq.Socket | LaneReceiver | None = None
         self._poller = zmq.Poller()
         # what each applied command's report is built from never changes: checked once
         self._encode_applied = bus.FrameEncoder(
@@ -149,9 +151,13 @@ class ActuatorNode(Node):
             self.ctx, self._publish_endpoint, self._hwm, subscriptions=True, every_subscription=True
         )
         try:
-            self._sub = bus.make_sub(
-                self.ctx, self._corrections_endpoint, bus.TOPIC_CORRECTION, self._hwm
-            )
+            lane = lane_path(self._corrections_endpoint)
+            if lane is not None:
+                self._sub = LaneReceiver(lane)  # the worker's lane: one hop, not three
+            else:
+                self._sub = bus.make_sub(
+                    self.ctx, self._corrections_endpoint, bus.TOPIC_CORRECTION, self._hwm
+                )
         except BaseException:
             xpub.close(linger=0)
             raise
@@ -245,12 +251,15 @@ class ActuatorNode(Node):
             self._publish(self.current, "republish")
             self._next_heartbeat_ns = now + self._heartbeat_ns
         wait_ms = max(0, min(POLL_MS, (self._next_heartbeat_ns - now) // 1_000_000))
+        sub = self._sub
+        if isinstance(sub, LaneReceiver) and not sub.reconnect(now):
+            wait_ms = min(wait_ms, round(RECONNECT_S * 1000))
         events = dict(self._poller.poll(wait_ms))
         if self.mailbox.fileno() in events:
             self.mailbox.run_pending()
         if self._xpub in events:
             self._subscriptions()
-        if self._sub in events:
+        if polled(events, sub):
             self._corrections()
         self._summarise()
 
@@ -402,6 +411,7 @@ class ActuatorNode(Node):
             "settle_time_s": self.actuator.settle_time_s,
             "on_exit": self.on_exit,
             "state": self._state_status(),
+            "lane": self._sub.status() if isinstance(self._sub, LaneReceiver) else None,
         }
 
     def _state_status(self) -> dict[str, Any] | None:

@@ -8,6 +8,10 @@ buffer, the frame is read into a spare buffer and handed to ZeroMQ to copy, and 
 ``frames_copied``. Frames below ``zmq.COPY_THRESHOLD`` (64 KiB) are copied by pyzmq anyway,
 which is cheaper than tracking them.
 
+When the endpoint is ``ipc://PATH`` the frames also go down a lane (:mod:`ffloop.lane`,
+``PATH.lane``) to the worker, in one kernel hop instead of ZeroMQ's three thread wake-ups; the
+worker then takes them from there, and other subscribers from ZeroMQ.
+
 Besides the driver's ``timestamp_ns``, the header carries ``host_ns``: the host's monotonic
 clock when the frame came out of the driver. The worker compares it with the actuator's
 applied timestamps (same host, same clock) to skip frames exposed while a command settles.
@@ -37,6 +41,7 @@ from drivers.errors import CameraError, EndOfData, FrameTimeout
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs, SetArgs
 from ffloop.daemon.node import Node
+from ffloop.lane import LaneSender, lane_path
 
 __all__ = ["CameraNode"]
 
@@ -46,6 +51,7 @@ TRUTH_REFRESH_S = 0.5  # the truth is recomputed at least this often
 # status waits this long at most for a truth newer than its request (one computation is a
 # few ms), then serves the latest: a slow computation must not hold up the command thread
 TRUTH_STATUS_WAIT_S = 0.05
+LANE_TEND_S = 0.05  # how often the frame loop takes new lane receivers and drops gone ones
 
 
 class CameraNode(Node):
@@ -107,6 +113,8 @@ class CameraNode(Node):
         self._encode = bus.FrameEncoder(self.topic, bus.KIND_FRAME, self._spare)
         self._next_buffer = 0
         self._pub: zmq.Socket | None = None
+        self._lane: LaneSender | None = None
+        self._lane_tended_ns = 0
         self._send_part = zmq.backend.Socket.send  # below the per-call checks of pyzmq's sugar
         self._bench_command_id: int | None = None  # of the last telemetry.bench sent
         self._frames_command_id: int | None = None  # on the last frame
@@ -133,6 +141,9 @@ class CameraNode(Node):
     def _setup(self) -> None:
         self._pub = bus.make_pub(self.ctx, self._publish_endpoint, self._hwm)
         try:
+            lane = lane_path(self._publish_endpoint)
+            if lane is not None:
+                self._lane = LaneSender(lane)
             if self.bench is not None:
                 # The simulated camera warms the bench up itself when it starts (_start_hw).
                 truth = self._truth = self.bench.truth()
@@ -143,6 +154,8 @@ class CameraNode(Node):
                 )
             self.camera.start(self.frame_rate_hz)
         except BaseException:
+            if self._lane is not None:
+                self._lane.close()
             self._pub.close(linger=0)
             raise
         if self.bench is not None:
@@ -156,6 +169,8 @@ class CameraNode(Node):
             self._stop_truth()
             self.camera.stop()
         finally:
+            if self._lane is not None:
+                self._lane.close()
             if self._pub is not None:
                 self._event("camera_stopped")
                 self._pub.close()
@@ -163,6 +178,7 @@ class CameraNode(Node):
     def _pass(self) -> None:
         self.mailbox.run_pending()
         self._summarise()
+        self._tend_lane()
         if self._ended or time.monotonic_ns() < self._retry_at_ns:
             self._stopping.wait(READ_TIMEOUT_S)
             return
@@ -196,6 +212,8 @@ class CameraNode(Node):
             "host_ns": host_ns,
         }
         frames = self._encode(header, buf)  # checked once, then packed per frame
+        if self._lane is not None:
+            self._lane.send_multipart(frames)  # first: it is the loop's path
         pub = self._pub
         assert pub is not None
         if self._small:
@@ -219,6 +237,16 @@ class CameraNode(Node):
         self.last_frame_number = meta.frame_number
         if self.bench is not None:
             self._bench_telemetry(meta.command_id)
+
+    def _tend_lane(self) -> None:
+        lane = self._lane
+        if lane is None:
+            return
+        now = time.monotonic_ns()
+        if now - self._lane_tended_ns >= LANE_TEND_S * 1e9:
+            self._lane_tended_ns = now
+            lane.accept()
+            lane.prune()
 
     def _free_buffer(self) -> tuple[int, np.ndarray]:
         if self._small:
@@ -374,6 +402,7 @@ class CameraNode(Node):
             "streaming": self.camera.is_running and not self._ended,
             "shape": list(self.camera.shape),
             "dtype": self.camera.dtype.str,
+            "lane": None if self._lane is None else self._lane.status(),
         }
         truth = self._fresh_truth() if self.bench is not None else None
         if truth is not None:

@@ -2,7 +2,8 @@
 
 One thread, the loop:
 
-* it drains ``frames.<camera>`` off its SUB socket whenever the socket is readable, each
+* it drains ``frames.<camera>`` off its SUB socket (or the camera node's lane,
+  :mod:`ffloop.lane`, when the endpoint is ipc://) whenever it is readable, each
   frame straight into a slot of a preallocated :class:`~ffloop.ringbuffer.RingBuffer`
   (:mod:`ffloop.daemon.receiver`; ``worker.overflow`` policy; every frame lost is counted);
   frames that arrive during a step wait in ZeroMQ's queue. No second thread: in CPython it
@@ -56,6 +57,7 @@ from ffloop.daemon.watchdog import Divergence, DivergenceWatchdog, WatchdogSetti
 from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.residual import reconstructed_rms
+from ffloop.lane import LaneReceiver, LaneSender, lane_path, polled
 from ffloop.ringbuffer import RingBuffer
 
 __all__ = ["LoopState", "Worker"]
@@ -66,6 +68,7 @@ FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands 
 FRAME_BATCH_MS = 10
 BATCH_LEAD_MS = 2  # a batch is taken this long before the first usable frame can come
 _CORRECTION = bus.TOPIC_CORRECTION.encode()  # the prefix the actuator node subscribes to
+LANE_TEND_S = 0.1  # how often a gone lane peer is looked for (a send finds it sooner)
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
@@ -218,6 +221,9 @@ class Worker(Node):
         ring_shape = binner.native_shape if binner is not None else self.frame_shape
         self.receiver = FrameReceiver(self.topic, ring_shape, ring_capacity, overflow, self.log)
         self._pub: zmq.Socket | None = None
+        # corrections and warm-ups also go down this lane to the actuator node (ipc:// only)
+        self._lane: LaneSender | None = None
+        self._lane_tended_ns = 0
         self._applied_sub: zmq.Socket | None = None
         self._poller = zmq.Poller()  # applied reports and commands
         self._frames_poller = zmq.Poller()  # the same and frames
@@ -303,22 +309,35 @@ class Worker(Node):
         self._closed_ns = time.monotonic_ns()
         self._pub = bus.make_pub(self.ctx, self._publish_endpoint, self._hwm, subscriptions=True)
         try:
+            lane = lane_path(self._publish_endpoint)
+            self._lane = None if lane is None else LaneSender(lane)
             self._applied_sub = bus.make_sub(
                 self.ctx, self._applied_endpoint, bus.TOPIC_APPLIED, self._hwm
             )
         except BaseException:
+            if self._lane is not None:
+                self._lane.close()
             self._pub.close(linger=0)
             raise
         try:
-            frames = bus.make_sub(self.ctx, self._frames_endpoint, self.topic, self._hwm)
+            frames_lane = lane_path(self._frames_endpoint)
+            frames: zmq.Socket | LaneReceiver
+            if frames_lane is not None:
+                frames = LaneReceiver(frames_lane)
+            else:
+                frames = bus.make_sub(self.ctx, self._frames_endpoint, self.topic, self._hwm)
         except BaseException:
             self._applied_sub.close(linger=0)
+            if self._lane is not None:
+                self._lane.close()
             self._pub.close(linger=0)
             raise
         for poller in (self._poller, self._frames_poller):
             poller.register(self._applied_sub, zmq.POLLIN)
             poller.register(self._pub, zmq.POLLIN)
             poller.register(self.mailbox.fileno(), zmq.POLLIN)
+            if self._lane is not None:
+                poller.register(self._lane, zmq.POLLIN)  # a receiver connecting
         self._frames_poller.register(frames, zmq.POLLIN)
         self.receiver.attach(frames)
 
@@ -331,6 +350,8 @@ class Worker(Node):
         self.receiver.close()
         if self._applied_sub is not None:
             self._applied_sub.close(linger=0)
+        if self._lane is not None:
+            self._lane.close()
         if self._pub is not None:
             self._event("worker_stopped", iteration=self.iteration)
             self._pub.close()
@@ -348,6 +369,7 @@ class Worker(Node):
             self._next_state_ns = now + self._heartbeat_ns
         self._summarise()
         self._report_faults()
+        self._tend_lanes(now)
         self._watch_frames(now)
         self._drain_applied()
         if self._pending is not None:
@@ -424,7 +446,9 @@ class Worker(Node):
             self._drain_applied()
         if self._pub in events:
             self._read_subscriptions()
-        if self.receiver.socket in events:
+        if polled(events, self._lane):
+            self._lane_accept()
+        if polled(events, self.receiver.socket):
             if take_frames and self._pending is None:
                 self._take_frames()
             else:
@@ -678,10 +702,9 @@ class Worker(Node):
         }
         assert self._pub is not None
         parts = self._encode_correction(header, self._correction)
-        # sent: handed to ZeroMQ, whose I/O thread may deliver it before this thread runs again
+        # sent: handed over, to be delivered perhaps before this thread runs again
         self.last_sent_ns = time.monotonic_ns()
-        # Copied by ZeroMQ: the buffer is rewritten by the next step.
-        self._pub.send_multipart(parts, copy=True)
+        self._send_down_corrections_path(parts)
         self.commands_sent += 1
         if (
             self._correction_interval_ns == 0
@@ -701,6 +724,34 @@ class Worker(Node):
             )
         return command_id
 
+    def _send_down_corrections_path(self, parts: list[Any]) -> None:
+        """To the actuator node's lane first, then to ZeroMQ's subscribers (with the lane
+        taken, ZeroMQ drops it in this thread unless some other node subscribed)."""
+        assert self._pub is not None
+        lane = self._lane
+        if lane is not None:
+            peers = lane.peers
+            lane.send_multipart(parts)
+            if lane.peers != peers:
+                self._update_heard()
+        # Copied by ZeroMQ: the correction's buffer is rewritten by the next step.
+        self._pub.send_multipart(parts, copy=True)
+
+    def _tend_lanes(self, now: int) -> None:
+        frames = self.receiver.socket
+        if isinstance(frames, LaneReceiver) and not frames.connected:
+            frames.reconnect(now)
+        lane = self._lane
+        if lane is not None and now - self._lane_tended_ns >= LANE_TEND_S * 1e9:
+            self._lane_tended_ns = now
+            if lane.prune():
+                self._update_heard()
+
+    def _lane_accept(self) -> None:
+        assert self._lane is not None
+        if self._lane.accept():
+            self._update_heard()
+
     def _read_subscriptions(self) -> None:
         assert self._pub is not None
         for subscribed, prefix in bus.read_subscriptions(self._pub):
@@ -708,7 +759,13 @@ class Worker(Node):
                 self._subscribed.add(prefix)
             else:
                 self._subscribed.discard(prefix)
-        self.heard_by_actuator = any(_CORRECTION.startswith(p) for p in self._subscribed)
+        self._update_heard()
+
+    def _update_heard(self) -> None:
+        lane = self._lane
+        self.heard_by_actuator = (lane is not None and lane.peers > 0) or any(
+            _CORRECTION.startswith(p) for p in self._subscribed
+        )
 
     def _send_warm_up(self) -> None:
         """Tell the actuator node a correction is due, once per frame until it comes.
@@ -717,8 +774,7 @@ class Worker(Node):
         both ZeroMQ I/O threads, the actuator's wake-up and decoding. A message along it per
         frame keeps it warm (worker -> actuator 55-75 us less at 2 kHz, frame -> applied
         65-80 us, warmed and cold commands alternating in five runs)."""
-        assert self._pub is not None
-        self._pub.send_multipart(self._warm_up_message, copy=True)
+        self._send_down_corrections_path(self._warm_up_message)
         self.warm_ups_sent += 1
 
     def _next_id(self) -> int:
@@ -1043,6 +1099,7 @@ class Worker(Node):
             "watchdog": asdict(self.watchdog.settings),
             "applied_command_id": self.applied_command_id,
             "waiting_for": self._waiting_for(),
+            "lanes": self._lanes_status(),
             "ring": None
             if ring is None
             else {**ring.counters, "capacity": ring.capacity, "policy": ring.policy.value},
@@ -1053,6 +1110,13 @@ class Worker(Node):
             },
             "settings": self._settings(),
             "last_error": self.last_error or self.receiver.last_error,
+        }
+
+    def _lanes_status(self) -> dict[str, Any]:
+        frames = self.receiver.socket
+        return {
+            "frames": frames.status() if isinstance(frames, LaneReceiver) else None,
+            "corrections": None if self._lane is None else self._lane.status(),
         }
 
     def _last_frame_age_s(self) -> float | None:

@@ -142,6 +142,16 @@ def test_no_frames_are_dropped_at_100_hz(daemon, client):
     assert worker["ring"]["dropped"] == 0 and worker["frames_malformed"] == 0
 
 
+def test_frames_and_corrections_take_the_lanes_between_the_processes(daemon, client):
+    # over ipc:// the per-frame streams go through the lanes, not ZeroMQ (ffloop.lane)
+    nodes = client.status()["nodes"]
+    camera, worker, actuator = nodes["camera"], nodes["worker"], nodes["actuator"]
+    assert camera["lane"]["peers"] == 1 and camera["lane"]["dropped"] == 0
+    assert worker["lanes"]["frames"]["connected"] and worker["lanes"]["corrections"]["peers"] == 1
+    assert actuator["lane"]["connected"]
+    assert worker["commands_sent"] > 0 and worker["lanes"]["corrections"]["sent"] > 0
+
+
 def test_set_gain_mid_run_takes_effect_at_a_frame_boundary(daemon, client):
     with subscribe(daemon, ["telemetry.metrics"]) as sub:
         seen = {}
