@@ -415,6 +415,8 @@ def run_rate(
         # and anything lost on the bus) and the ring's overflow
         "frames_lost_upstream": worker_delta(status0, status, "frames_lost_upstream"),
         "frames_dropped_ring": worker_delta(status0, status, "ring", "dropped"),
+        # the camera's lane to the worker (ipc:// only; None otherwise): a full receiver
+        "frames_dropped_lane": node_delta(status0, status, "camera", "lane", "dropped"),
         "commands_applied": delta("commands_applied"),
         "commands_refused": delta("commands_refused"),
         "applied_timeouts": worker_delta(status0, status, "applied_timeouts"),
@@ -429,9 +431,14 @@ def run_rate(
 
 def worker_delta(before: dict[str, Any], after: dict[str, Any], *path: str) -> int | None:
     """Change of a counter of the worker's own status (``nodes.worker...``)."""
+    return node_delta(before, after, "worker", *path)
+
+
+def node_delta(before: dict[str, Any], after: dict[str, Any], node: str, *path: str) -> int | None:
+    """Change of a counter of one node's own status (``nodes.<node>...``)."""
 
     def get(status: dict[str, Any]) -> Any:
-        value: Any = (status.get("nodes") or {}).get("worker") or {}
+        value: Any = (status.get("nodes") or {}).get(node) or {}
         for key in path:
             value = value.get(key) if isinstance(value, dict) else None
         return value
@@ -600,7 +607,13 @@ def print_result(r: dict[str, Any]) -> None:
         f"{r['frames_dropped']}  skipped (settling, by design) {r['frames_skipped']}  unused "
         f"{r['frames_unused']}  missed by camera {r['frames_missed_camera']}"
         f"  (dropped: gaps seen by the worker {r['frames_lost_upstream']}, ring overflow"
-        f" {r['frames_dropped_ring']})"
+        f" {r['frames_dropped_ring']}"
+        + (
+            ""
+            if r.get("frames_dropped_lane") is None
+            else f"; lost on the camera's lane {r['frames_dropped_lane']}"
+        )
+        + ")"
     )
     print(
         f"  commands              applied {r['commands_applied']}  refused "
