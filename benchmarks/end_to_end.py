@@ -452,17 +452,23 @@ def ipc_floor(
 ) -> dict[str, Any]:
     """The bare transport's share of frame->applied here, measured right after the run: one
     frame-sized message every frame period and one command-sized message every iteration,
-    between two processes over ipc:// with no work at either end (benchmarks/_ipc_hop.py)."""
+    between two processes with no work at either end (benchmarks/_ipc_hop.py), over ZeroMQ's
+    ipc:// and over the lanes the daemon's frames and corrections take there."""
     cfg = load_config(config, extra)
     frame_bytes = cfg.camera.fov_px**2 * 8
     command_bytes = cfg.ff.pupil_px**2 * 8
     command_gap = 1.0 / iterations_per_s if iterations_per_s > 0 else 0.025
     frames = one_way_us(frame_bytes, 1.0 / rate_hz, n=400)
     commands = one_way_us(command_bytes, min(command_gap, 0.1), n=100)
+    lane_frames = one_way_us(frame_bytes, 1.0 / rate_hz, n=400, transport="lane")
+    lane_commands = one_way_us(command_bytes, min(command_gap, 0.1), n=100, transport="lane")
     return {
         "frame_hop": frames,
         "command_hop": commands,
         "two_hops_median": frames["median"] + commands["median"],
+        "lane_frame_hop": lane_frames,
+        "lane_command_hop": lane_commands,
+        "lane_two_hops_median": lane_frames["median"] + lane_commands["median"],
     }
 
 
@@ -595,12 +601,18 @@ def print_result(r: dict[str, Any]) -> None:
     print(f"  stage medians us      {stages}")
     floor = r.get("ipc_floor_us")
     if floor:
-        ratio = lat["median"] / floor["two_hops_median"] if lat["median"] else None
         print(
             f"  bare ipc hop us       frame {_f(floor['frame_hop']['median'])}"
             f" + command {_f(floor['command_hop']['median'])}"
-            f" = {_f(floor['two_hops_median'])} (pyzmq, two processes, no work: the"
-            f" transport's floor here; frame->applied is {_f(ratio, '{:.2f}')}x it)"
+            f" = {_f(floor['two_hops_median'])} (pyzmq, two processes, no work)"
+        )
+        ratio = lat["median"] / floor["lane_two_hops_median"] if lat["median"] else None
+        print(
+            f"  bare lane hop us      frame {_f(floor['lane_frame_hop']['median'])}"
+            f" + command {_f(floor['lane_command_hop']['median'])}"
+            f" = {_f(floor['lane_two_hops_median'])} (what the daemon's frames and"
+            f" corrections take: the transport's floor here; frame->applied is"
+            f" {_f(ratio, '{:.2f}')}x it)"
         )
     print(
         f"  frames                received {r['frames_received']}  dropped "

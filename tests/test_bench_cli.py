@@ -28,6 +28,7 @@ def test_the_bare_ipc_hop_measures_every_message() -> None:
         from _ipc_hop import one_way_us
     finally:
         sys.path.pop(0)
-    hop = one_way_us(1024, 0.001, n=20)
-    assert hop["n"] == 20
-    assert 0 < hop["median"] <= hop["p90"] < 1e6  # microseconds, on one host's clock
+    for transport in ("zmq", "lane"):
+        hop = one_way_us(1024, 0.001, n=20, transport=transport)
+        assert hop["n"] == 20
+        assert 0 < hop["median"] <= hop["p90"] < 1e6  # microseconds, on one host's clock
