@@ -1,10 +1,10 @@
 """The actuator node: applies corrections through an actuator driver, publishes the truth.
 
 It subscribes to ``correction`` from the worker (or, when the worker's endpoint is
-``ipc://``, takes it from the worker's lane, :mod:`ffloop.lane`: one kernel hop) and publishes on ``applied`` what the driver
-reports (``Applied.command_rad``: after clipping, wrapping, quantisation), with the command id,
-the applied timestamp and the settle time. That array, not the requested one, is the worker's
-next phase diversity.
+``ipc://``, takes it from the worker's lane, :mod:`ffloop.lane`: one kernel hop) and
+publishes on ``applied`` what the driver reports (``Applied.command_rad``: after clipping,
+wrapping, quantisation), with the command id, the applied timestamp and the settle time. That
+array, not the requested one, is the worker's next phase diversity.
 
 Late joiners and reconnects: the publishing socket is an XPUB, which sees every subscription
 (``XPUB_VERBOSE``); each new subscriber to ``applied`` gets the current state at once, and

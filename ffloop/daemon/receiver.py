@@ -1,14 +1,14 @@
-"""The worker's frame receiver: ``frames.<camera>`` off a SUB socket, into the frame ring.
+"""The worker's frame receiver: ``frames.<camera>`` off a SUB socket or a lane, into the ring.
 
 The worker's loop thread drains the socket (:meth:`FrameReceiver.drain`) whenever it is
 readable, taking each message straight into a slot of a preallocated
 :class:`~ffloop.ringbuffer.RingBuffer` (the only copy of a frame between the camera driver and
 the F&F step). There is no thread of its own: in CPython a second thread only contends for the
 interpreter with the loop (the step ran up to three times slower beside it at 2 kHz), and
-ZeroMQ queues the frames that arrive during a step. The ring's pixel type is the camera's,
+the socket queues the frames that arrive during a step. The ring's pixel type is the camera's,
 learnt from the first frame; its shape must be the F&F frame. Every frame lost is counted:
-gaps in ``frame_number`` (lost before the worker: in the camera, or by ZeroMQ at a high-water
-mark) and frames the ring's overflow policy dropped or refused.
+gaps in ``frame_number`` (lost before the worker: in the camera, by ZeroMQ at a high-water
+mark, or on a full lane) and frames the ring's overflow policy dropped or refused.
 
 A frame that must not drive a step never enters the ring: it is counted in ``rejected`` by
 reason (:mod:`ffloop.daemon.frame_checks`: shape, dtype, NaN/inf, saturated, no flux) and so are

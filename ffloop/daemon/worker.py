@@ -6,7 +6,7 @@ One thread, the loop:
   :mod:`ffloop.lane`, when the endpoint is ipc://) whenever it is readable, each
   frame straight into a slot of a preallocated :class:`~ffloop.ringbuffer.RingBuffer`
   (:mod:`ffloop.daemon.receiver`; ``worker.overflow`` policy; every frame lost is counted);
-  frames that arrive during a step wait in ZeroMQ's queue. No second thread: in CPython it
+  frames that arrive during a step wait in the socket's queue. No second thread: in CPython it
   would only contend with the step for the interpreter;
 * it takes frames from the ring, passes each through the settling gate
   (:mod:`ffloop.daemon.gate`), sums ``n_stack`` usable ones, runs the F&F step with the last
@@ -406,9 +406,9 @@ class Worker(Node):
 
         Frames that cannot drive a step (the loop is not closed, or the last command is still
         settling, so that every frame exposed until then is skipped by design) are left to
-        queue in ZeroMQ and taken together, at most ``FRAME_BATCH_MS`` later, when the command
-        has settled, or before half the ring's worth has come, instead of waking the loop for
-        each one."""
+        queue in the socket and are taken together, at most ``FRAME_BATCH_MS`` later, when the
+        command has settled, or before half the ring's worth has come, instead of waking the
+        loop for each one."""
         now = time.monotonic_ns()
         ring = self.receiver.ring
         period_ns = self.receiver.frame_period_ns
