@@ -770,10 +770,11 @@ class Worker(Node):
     def _send_warm_up(self) -> None:
         """Tell the actuator node a correction is due, once per frame until it comes.
 
-        A path that last ran a command ago (25 ms with SAXO settling) runs cold: sending,
-        both ZeroMQ I/O threads, the actuator's wake-up and decoding. A message along it per
-        frame keeps it warm (worker -> actuator 55-75 us less at 2 kHz, frame -> applied
-        65-80 us, warmed and cold commands alternating in five runs)."""
+        A path that last ran a command ago (25 ms with SAXO settling) runs cold: sending, the
+        transport (ZeroMQ's I/O threads, or the lane), the actuator's wake-up and decoding. A
+        message along it per frame keeps it warm (over ZeroMQ: worker -> actuator 55-75 us
+        less at 2 kHz, frame -> applied 65-80 us, warmed and cold commands alternating in five
+        runs)."""
         self._send_down_corrections_path(self._warm_up_message)
         self.warm_ups_sent += 1
 
