@@ -173,8 +173,11 @@ def tune_threads(daemon: Daemon, realtime: int | None, pin: bool) -> dict[str, A
     for name, proc in daemon.procs.items():
         for tid, comm in busy_threads(proc.pid).items():
             if realtime is not None:
-                # the camera one above the rest: its FIFO must be read out whatever else runs
-                prio = min(realtime + 1, 99) if comm == "camera" else realtime
+                # The camera one above the rest: its FIFO must be read out whatever else runs.
+                # The actuator too: woken by a correction at the worker's own priority, it
+                # waited on the worker's vCPU for the worker's bookkeeping after the send
+                # (worker_to_actuator 320-380 -> 180-250 us).
+                prio = min(realtime + 1, 99) if comm in ("camera", "actuator") else realtime
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
             if pin and len(cpus) > 1:
                 worker_side = comm.startswith("worker") or proc is daemon.procs.get("worker")
@@ -675,7 +678,7 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         metavar="PRIO",
-        help="SCHED_FIFO priority for the actuator, worker and ZeroMQ I/O threads; the camera's one higher",
+        help="SCHED_FIFO priority for the worker and ZeroMQ I/O threads; the camera's and the actuator's one higher",
     )
     p.add_argument(
         "--pin",
