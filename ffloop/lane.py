@@ -65,6 +65,8 @@ SEND_BUFFER_BYTES = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core
 _PRELUDE = struct.Struct("<cBBB")  # b"L", version, flags, part count (FIRST only)
 _LENGTHS = [struct.Struct(f"<{n}I") for n in range(MAX_PARTS + 1)]
 _MAGIC = b"L"
+# the prelude of a one-packet message (every frame and correction), by part count
+_WHOLE = [_PRELUDE.pack(_MAGIC, VERSION, FIRST | LAST, n) for n in range(MAX_PARTS + 1)]
 _PEER_GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN)
 
 
@@ -220,7 +222,7 @@ class LaneSender:
             raise ValueError(f"a lane message is at most {MAX_MESSAGE_BYTES} bytes, not {total}")
         head = _LENGTHS[len(views)].pack(*lengths)
         if total <= CHUNK_BYTES:
-            packets = [[_PRELUDE.pack(_MAGIC, VERSION, FIRST | LAST, len(views)), head, *views]]
+            packets = [[_WHOLE[len(views)], head, *views]]
         else:
             packets = self._split(views, head, total)
         delivered = False
