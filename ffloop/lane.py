@@ -60,6 +60,7 @@ MAX_PARTS = MAX_ARRAYS + 2  # topic, header, arrays
 CHUNK_BYTES = 64 * 1024  # the parts' bytes per packet: well under any socket's send buffer
 MAX_MESSAGE_BYTES = 256 * 1024 * 1024
 RECONNECT_S = 0.1  # ZeroMQ's default reconnect interval
+TEND_S = 0.05  # how often a sender's tend() takes new receivers and drops gone ones
 SEND_BUFFER_BYTES = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.wmem_max * 2
 
 _PRELUDE = struct.Struct("<cBBB")  # b"L", version, flags, part count (FIRST only)
@@ -67,7 +68,6 @@ _LENGTHS = [struct.Struct(f"<{n}I") for n in range(MAX_PARTS + 1)]
 _MAGIC = b"L"
 # the prelude of a one-packet message (every frame and correction), by part count
 _WHOLE = [_PRELUDE.pack(_MAGIC, VERSION, FIRST | LAST, n) for n in range(MAX_PARTS + 1)]
-_PEER_GONE = (errno.EPIPE, errno.ECONNRESET, errno.ENOTCONN)
 
 
 class LaneError(OSError):
@@ -107,8 +107,9 @@ def _address_check(path: str) -> None:
 class LaneSender:
     """Listen at ``path`` and send each message to every connected receiver, never blocking.
 
-    Call :meth:`accept` when :meth:`fileno` is readable (or now and then: it never blocks);
-    :meth:`prune` closes connections whose receiver went away before a send finds out.
+    Call :meth:`tend` often (it does its work at most every ``TEND_S``): it accepts new
+    receivers and closes the connections of those that went away before a send found out.
+    :meth:`accept` alone takes new receivers at once, when :meth:`fileno` is readable.
     """
 
     def __init__(self, path: str) -> None:
@@ -118,6 +119,7 @@ class LaneSender:
         self.sent = 0  # messages handed to at least one receiver
         self.dropped = 0  # (message, receiver) pairs lost to a full queue
         self.peers_lost = 0
+        self._tended_ns = 0
         self._remove_stale(path)
         listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -182,6 +184,13 @@ class LaneSender:
             self._peers.append(peer)
             taken += 1
         return taken
+
+    def tend(self, now_ns: int) -> bool:
+        """Accept and prune, if the last time is ``TEND_S`` old; whether ``peers`` changed."""
+        if now_ns - self._tended_ns < TEND_S * 1e9:
+            return False
+        self._tended_ns = now_ns
+        return bool(self.accept() + self.prune())
 
     def prune(self) -> int:
         """Close the connections whose receiver has gone; returns how many.
@@ -249,9 +258,9 @@ class LaneSender:
             except (BlockingIOError, InterruptedError):
                 self.dropped += 1  # the rest is not sent: the receiver drops what came
                 return False
-            except OSError as exc:
-                if exc.errno not in _PEER_GONE:
-                    raise
+            except OSError:
+                # gone (EPIPE, ECONNRESET) or broken: that receiver goes, never the sender's
+                # loop; it connects again if it is still there
                 self._peers.remove(peer)
                 peer.close()
                 self.peers_lost += 1
@@ -286,6 +295,7 @@ class LaneReceiver:
         self._sock: socket.socket | None = None
         self._buf = bytearray(2 * CHUNK_BYTES + 64)
         self._view = memoryview(self._buf)
+        self._peeked = bytearray(1)
         self._next_try_ns = 0
         self.connects = 0
         self.disconnects = 0
@@ -348,7 +358,7 @@ class LaneReceiver:
         if sock is None:
             return 0
         try:
-            sock.recv(1, socket.MSG_PEEK | socket.MSG_DONTWAIT)
+            sock.recv_into(self._peeked, 1, socket.MSG_PEEK)
         except (BlockingIOError, InterruptedError):
             return 0
         except OSError:
@@ -358,8 +368,9 @@ class LaneReceiver:
     def recv_multipart(
         self, flags: int = 0, copy: bool = False, track: bool = False
     ) -> list[memoryview]:
-        """The next whole message's parts; ``zmq.Again`` when none is waiting (``NOBLOCK``),
-        or while disconnected. Blocks for the next packet when ``flags`` is 0."""
+        """The next whole message's parts; ``zmq.Again`` when none is waiting or while
+        disconnected. It never waits, whatever ``flags`` says (poll :meth:`fileno` first):
+        the nodes only receive what their poller found."""
         while True:
             sock = self._sock
             if sock is None:
@@ -367,9 +378,7 @@ class LaneReceiver:
             if len(self._buf) - self._pos < CHUNK_BYTES + 64:
                 self._grow(self._pos + CHUNK_BYTES + 64)
             try:
-                n, _, msg_flags, _ = sock.recvmsg_into(
-                    [self._view[self._pos :]], 0, 0 if flags == 0 else socket.MSG_DONTWAIT
-                )
+                n, _, msg_flags, _ = sock.recvmsg_into([self._view[self._pos :]])
             except (BlockingIOError, InterruptedError):
                 raise zmq.Again("nothing on the lane") from None
             except OSError:

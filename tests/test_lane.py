@@ -290,3 +290,18 @@ def test_a_sender_refuses_what_is_no_lane_message(pair):
         sender.send_multipart([])
     with pytest.raises(ValueError, match="1 to 10 parts"):
         sender.send_multipart([b"a"] * 11)
+
+
+def test_tend_takes_new_receivers_and_drops_gone_ones_at_most_every_tend_s(path):
+    sender = LaneSender(path)
+    try:
+        receiver = LaneReceiver(path)
+        now = time.monotonic_ns()
+        assert sender.tend(now) and sender.peers == 1
+        receiver.close()
+        assert not sender.tend(now + 1)  # too soon: nothing looked at
+        assert sender.peers == 1
+        assert sender.tend(now + round(lane.TEND_S * 1e9)) and sender.peers == 0
+        assert not sender.tend(now + round(2 * lane.TEND_S * 1e9))  # nothing changed
+    finally:
+        sender.close()

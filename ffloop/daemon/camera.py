@@ -51,7 +51,6 @@ TRUTH_REFRESH_S = 0.5  # the truth is recomputed at least this often
 # status waits this long at most for a truth newer than its request (one computation is a
 # few ms), then serves the latest: a slow computation must not hold up the command thread
 TRUTH_STATUS_WAIT_S = 0.05
-LANE_TEND_S = 0.05  # how often the frame loop takes new lane receivers and drops gone ones
 
 
 class CameraNode(Node):
@@ -114,7 +113,6 @@ class CameraNode(Node):
         self._next_buffer = 0
         self._pub: zmq.Socket | None = None
         self._lane: LaneSender | None = None
-        self._lane_tended_ns = 0
         self._send_part = zmq.backend.Socket.send  # below the per-call checks of pyzmq's sugar
         self._bench_command_id: int | None = None  # of the last telemetry.bench sent
         self._frames_command_id: int | None = None  # on the last frame
@@ -178,7 +176,8 @@ class CameraNode(Node):
     def _pass(self) -> None:
         self.mailbox.run_pending()
         self._summarise()
-        self._tend_lane()
+        if self._lane is not None:
+            self._lane.tend(time.monotonic_ns())  # new receivers in, gone ones out
         if self._ended or time.monotonic_ns() < self._retry_at_ns:
             self._stopping.wait(READ_TIMEOUT_S)
             return
@@ -237,16 +236,6 @@ class CameraNode(Node):
         self.last_frame_number = meta.frame_number
         if self.bench is not None:
             self._bench_telemetry(meta.command_id)
-
-    def _tend_lane(self) -> None:
-        lane = self._lane
-        if lane is None:
-            return
-        now = time.monotonic_ns()
-        if now - self._lane_tended_ns >= LANE_TEND_S * 1e9:
-            self._lane_tended_ns = now
-            lane.accept()
-            lane.prune()
 
     def _free_buffer(self) -> tuple[int, np.ndarray]:
         if self._small:

@@ -68,7 +68,6 @@ FRAME_WAIT_S = 0.1  # longest wait for a frame: bounds how late a command lands 
 FRAME_BATCH_MS = 10
 BATCH_LEAD_MS = 2  # a batch is taken this long before the first usable frame can come
 _CORRECTION = bus.TOPIC_CORRECTION.encode()  # the prefix the actuator node subscribes to
-LANE_TEND_S = 0.1  # how often a gone lane peer is looked for (a send finds it sooner)
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 _ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter")
@@ -223,7 +222,6 @@ class Worker(Node):
         self._pub: zmq.Socket | None = None
         # corrections and warm-ups also go down this lane to the actuator node (ipc:// only)
         self._lane: LaneSender | None = None
-        self._lane_tended_ns = 0
         self._applied_sub: zmq.Socket | None = None
         self._poller = zmq.Poller()  # applied reports and commands
         self._frames_poller = zmq.Poller()  # the same and frames
@@ -741,11 +739,8 @@ class Worker(Node):
         frames = self.receiver.socket
         if isinstance(frames, LaneReceiver) and not frames.connected:
             frames.reconnect(now)
-        lane = self._lane
-        if lane is not None and now - self._lane_tended_ns >= LANE_TEND_S * 1e9:
-            self._lane_tended_ns = now
-            if lane.prune():
-                self._update_heard()
+        if self._lane is not None and self._lane.tend(now):
+            self._update_heard()
 
     def _lane_accept(self) -> None:
         assert self._lane is not None

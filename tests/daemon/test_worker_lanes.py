@@ -13,10 +13,9 @@ import zmq
 from daemon_helpers import Subscriber
 from polling import wait_until
 
-from ffloop import bus
+from ffloop import bus, lane
 from ffloop.commands import NoArgs
 from ffloop.config import load_config
-from ffloop.daemon import worker as worker_module
 from ffloop.daemon.worker import Worker
 from ffloop.ff.engine import FastAndFurious
 from ffloop.lane import LaneReceiver, LaneSender
@@ -167,7 +166,7 @@ def test_no_step_until_the_actuator_lane_connects_and_none_after_it_left(lanes):
     lanes.actuator.close()
     wait_until(
         lambda: not lanes.worker.heard_by_actuator,
-        3 * worker_module.LANE_TEND_S + 2.0,
+        3 * lane.TEND_S + 2.0,
         "the worker to see the lane's receiver gone",
     )
     assert lanes.status()["waiting_for"] == "actuator"
