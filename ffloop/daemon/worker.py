@@ -244,6 +244,7 @@ class Worker(Node):
         # started after the actuator's is connected to up to its reconnect interval later.
         self._subscribed: set[bytes] = set()
         self.heard_by_actuator = False
+        self._zmq_hears_corrections = False  # some ZeroMQ subscriber covers ``correction``
         self._last_id = 0
         self._pending: _Pending | None = None
         self._stacked = 0
@@ -723,8 +724,9 @@ class Worker(Node):
         return command_id
 
     def _send_down_corrections_path(self, parts: list[Any]) -> None:
-        """To the actuator node's lane first, then to ZeroMQ's subscribers (with the lane
-        taken, ZeroMQ drops it in this thread unless some other node subscribed)."""
+        """To the actuator node's lane first, then to ZeroMQ's subscribers if there are any:
+        with the actuator on the lane there are usually none, and pyzmq would copy the 13 kB
+        correction only for ZeroMQ to drop it."""
         assert self._pub is not None
         lane = self._lane
         if lane is not None:
@@ -732,8 +734,9 @@ class Worker(Node):
             lane.send_multipart(parts)
             if lane.peers != peers:
                 self._update_heard()
-        # Copied by ZeroMQ: the correction's buffer is rewritten by the next step.
-        self._pub.send_multipart(parts, copy=True)
+        if self._zmq_hears_corrections:
+            # Copied by ZeroMQ: the correction's buffer is rewritten by the next step.
+            self._pub.send_multipart(parts, copy=True)
 
     def _tend_lanes(self, now: int) -> None:
         frames = self.receiver.socket
@@ -758,8 +761,9 @@ class Worker(Node):
 
     def _update_heard(self) -> None:
         lane = self._lane
-        self.heard_by_actuator = (lane is not None and lane.peers > 0) or any(
-            _CORRECTION.startswith(p) for p in self._subscribed
+        self._zmq_hears_corrections = any(_CORRECTION.startswith(p) for p in self._subscribed)
+        self.heard_by_actuator = (lane is not None and lane.peers > 0) or (
+            self._zmq_hears_corrections
         )
 
     def _send_warm_up(self) -> None:
