@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers.sim.bench import OpticalBench
 from ffloop.config import load_config
+from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.simulate import ClosedLoop
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"

@@ -35,8 +35,8 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import numpy as np
 
-from drivers.factory import build_actuator, build_camera, simulated_bench
 from ffloop.config import load_config
+from ffloop.drivers.factory import build_actuator, build_camera, simulated_bench
 
 ROOT = Path(__file__).resolve().parents[1]
 # A subscriber process that receives and drops every frame (a worker stand-in).

@@ -27,7 +27,7 @@ from ffloop.endpoints import is_loopback_endpoint, is_loopback_host
 from ffloop.ff.engines import ALGORITHMS
 
 if TYPE_CHECKING:
-    from drivers.sim.shared import BenchSetup
+    from ffloop.drivers.sim.shared import BenchSetup
 
 
 # A camera's read-out window: (x, y, width, height) in unbinned sensor pixels.
@@ -50,7 +50,7 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 class BenchConfig(Strict):
     """The simulated optical bench (used by the ``sim-*`` drivers and ``ffloop simulate``).
 
-    Each key and its unit is in ``docs/bench.md``; ``drivers.sim.bench.BenchSpec`` is what
+    Each key and its unit is in ``docs/bench.md``; ``ffloop.drivers.sim.bench.BenchSpec`` is what
     they become.
     """
 
@@ -75,7 +75,7 @@ class BenchConfig(Strict):
     actuator_magnification: float = Field(1.0, ge=0.5, le=2.0)
     slm_lut_gain: float = Field(1.0, gt=0, le=2.0)  # SLM only
     tip_tilt_loop: bool = False
-    # None: the simulator's defaults (drivers.sim.bench.BenchSpec); they need the loop
+    # None: the simulator's defaults (ffloop.drivers.sim.bench.BenchSpec); they need the loop
     tip_tilt_loop_gain: float | None = Field(None, gt=0, le=1)
     tip_tilt_zero_point_px: tuple[Finite, Finite] | None = None  # (y, x), F&F frame pixels
     tip_tilt_jitter_lod: float = Field(0.0, ge=0, le=10)  # per axis, per frame
@@ -94,7 +94,7 @@ class BenchConfig(Strict):
 
 # ---------------------------------------------------------------------- drivers
 # Each driver section is a model with exactly the options its driver's constructor takes (the
-# factory ``drivers.factory`` passes them through), plus ``kind``. Options the driver gets from
+# factory ``ffloop.drivers.factory`` passes them through), plus ``kind``. Options the driver gets from
 # elsewhere are not repeated: the F&F resolution (``n_pupil``) is ``ff.pupil_px``, and the
 # simulated drivers get the shared bench. The ``sim-*`` camera fields listed in ``BENCH_FIELDS``
 # shape the simulated bench's detector rather than the driver.
@@ -118,7 +118,7 @@ class DriverConfig(Strict):
 
 
 class SimCameraFaults(DriverConfig):
-    """Fault knobs of the simulated cameras (``drivers.sim.cameras``)."""
+    """Fault knobs of the simulated cameras (``ffloop.drivers.sim.cameras``)."""
 
     stall_after_frames: int | None = Field(None, ge=0)
     stall_s: float | None = Field(None, gt=0)  # None: the stall lasts until changed at run time
@@ -144,7 +144,7 @@ class SimHawaiiCameraConfig(SimCameraFaults):
     kind: Literal["sim-hawaii"] = "sim-hawaii"
     fov_px: int = Field(32, ge=8, le=512)
     sampling_px_per_lod: float = Field(3.5, gt=1.0, le=20.0)
-    # up to 4 kHz, beyond the real DTTS (1 kHz, drivers/dtts.py), to measure the loop's margin
+    # up to 4 kHz, beyond the real DTTS (1 kHz, ffloop/drivers/dtts.py), to measure the loop's margin
     frame_rate_hz: float = Field(100.0, ge=1.0, le=4000.0)  # nominal: bench clock, exposure
     read_noise_e: float | None = Field(None, ge=0)
     exposure_s: float | None = Field(None, ge=2.5e-4, le=1.0)  # None: 1 / frame_rate_hz
@@ -273,7 +273,7 @@ CameraConfig = Annotated[
 
 
 class ActuatorLimits(DriverConfig):
-    """Limits every actuator takes (``drivers.actuator.Actuator``)."""
+    """Limits every actuator takes (``ffloop.drivers.actuator.Actuator``)."""
 
     stroke_rad: float = Field(gt=0)
     max_step_rad: float = Field(INF, gt=0)
@@ -282,7 +282,7 @@ class ActuatorLimits(DriverConfig):
 
 
 class SimActuatorFaults(ActuatorLimits):
-    """Slow settling and failures of the simulated actuators (``drivers.sim.actuators``)."""
+    """Slow settling and failures of the simulated actuators (``ffloop.drivers.sim.actuators``)."""
 
     block_until_settled: bool = False
     fail_every_n: int | None = Field(None, ge=1)
@@ -335,7 +335,7 @@ class SimSlmActuatorConfig(SlmRegistration, SimActuatorFaults):
 
 
 class ShackHartmannOptions(Strict):
-    """The SAXO Shack-Hartmann geometry (``drivers.saxo.ShackHartmannModel``)."""
+    """The SAXO Shack-Hartmann geometry (``ffloop.drivers.saxo.ShackHartmannModel``)."""
 
     n_subap: int = Field(40, ge=1)
     telescope_diameter_m: float = Field(8.0, gt=0)
@@ -803,7 +803,7 @@ class Config(Strict):
         """The plain values the simulated drivers' shared bench is built from.
 
         The bench, camera and actuator sections mapped onto
-        :class:`~drivers.sim.shared.BenchSetup`: ``ff_spec`` delivers what F&F works on
+        :class:`~ffloop.drivers.sim.shared.BenchSetup`: ``ff_spec`` delivers what F&F works on
         (``camera.fov_px`` at ``camera.sampling_px_per_lod``, what ``ffloop simulate`` needs);
         ``camera_spec`` what the simulated camera driver reads out: for ``sim-coolsnap`` with
         ``numerical_binning = "worker"`` the native 9.6 px per lambda/D window the worker will
@@ -814,9 +814,9 @@ class Config(Strict):
         ValueError
             The camera or the actuator is not simulated.
         """
-        from drivers.sim.bench import BenchSpec
-        from drivers.sim.detectors import CoolSnapDetector, coolsnap_native_fov
-        from drivers.sim.shared import BenchSetup
+        from ffloop.drivers.sim.bench import BenchSpec
+        from ffloop.drivers.sim.detectors import CoolSnapDetector, coolsnap_native_fov
+        from ffloop.drivers.sim.shared import BenchSetup
 
         b, cam, act = self.bench, self.camera, self.actuator
         if not isinstance(cam, SimHawaiiCameraConfig | SimCoolsnapCameraConfig) or not isinstance(

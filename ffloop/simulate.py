@@ -8,8 +8,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.sim.bench import OpticalBench
 from ffloop.config import SIMULATED_ACTUATORS, SIMULATED_CAMERAS, Config, ConfigError
+from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.ff.configure import ff_engine
 from ffloop.ff.engines import build_engine
 from ffloop.optics.modes import in_basis

@@ -449,7 +449,7 @@ def unsafe_calls(source: str, filename: str = "<source>") -> list[str]:
 
 
 def test_no_module_unpickles_or_evaluates_anything():
-    files = sorted((ROOT / "ffloop").rglob("*.py")) + sorted((ROOT / "drivers").rglob("*.py"))
+    files = sorted((ROOT / "ffloop").rglob("*.py"))
     assert len(files) > 30
     problems = []
     for path in files:

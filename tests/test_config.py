@@ -8,7 +8,6 @@ from typing import Any
 
 import pytest
 
-from drivers.registry import ACTUATORS, CAMERAS
 from ffloop.cli import main
 from ffloop.config import (
     LOOP_BOUNDS,
@@ -19,6 +18,7 @@ from ffloop.config import (
     config_from_data,
     load_config,
 )
+from ffloop.drivers.registry import ACTUATORS, CAMERAS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 

@@ -1,4 +1,4 @@
-"""The import graph of ffloop and drivers: no cycle, and the core never imports the simulator.
+"""The import graph of ffloop and ffloop.drivers: no cycle, and the core never imports the simulator.
 
 The graph is read from the source (``ast``), so an import inside a function counts as much
 as one at the top of a module: both are a dependency, the lazy one only later. Imports under
@@ -12,9 +12,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("ffloop", "drivers")
+PACKAGES = ("ffloop",)
 CORE = ("ffloop.ff", "ffloop.optics", "ffloop.daemon")
-SIMULATOR = ("drivers.sim", "ffloop.simulate")
+SIMULATOR = ("ffloop.drivers.sim", "ffloop.simulate")
 
 
 def _within(module: str, packages: tuple[str, ...]) -> bool:
@@ -113,7 +113,7 @@ def test_the_graph_sees_lazy_imports_and_leaves_out_type_checking_ones() -> None
     graph = import_graph()
     assert "ffloop.ff.configure" in graph["ffloop.daemon.runner"]  # inside a method
     assert "ffloop.config" in graph["ffloop.daemon.runner"]  # at the top
-    assert "ffloop.config" not in graph["drivers.factory"]  # under TYPE_CHECKING only
+    assert "ffloop.config" not in graph["ffloop.drivers.factory"]  # under TYPE_CHECKING only
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
 
 
@@ -135,6 +135,8 @@ def test_drivers_never_import_the_configuration() -> None:
     # The configuration builds the drivers' arguments (driver_options, simulated_bench_setup).
     graph = import_graph()
     found = [
-        m for m, targets in graph.items() if _within(m, ("drivers",)) and "ffloop.config" in targets
+        m
+        for m, targets in graph.items()
+        if _within(m, ("ffloop.drivers",)) and "ffloop.config" in targets
     ]
     assert found == []

@@ -7,11 +7,11 @@ import sys
 STARTUP_MODULES = (
     "ffloop.daemon.runner",
     "ffloop.ff.engine",
-    "drivers.sim.shared",
-    "drivers.sim.cameras",
-    "drivers.sim.actuators",
-    "drivers.sim.correctors",
-    "drivers.slm",
+    "ffloop.drivers.sim.shared",
+    "ffloop.drivers.sim.cameras",
+    "ffloop.drivers.sim.actuators",
+    "ffloop.drivers.sim.correctors",
+    "ffloop.drivers.slm",
 )
 
 

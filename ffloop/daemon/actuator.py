@@ -30,12 +30,12 @@ from typing import Any, Literal
 import numpy as np
 import zmq
 
-from drivers.actuator import Actuator, Applied
-from drivers.errors import ActuatorError, CommandRejected
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs
 from ffloop.daemon.node import Node
 from ffloop.daemon.state import ActuatorState, PeriodicWriter, read_state, set_aside
+from ffloop.drivers.actuator import Actuator, Applied
+from ffloop.drivers.errors import ActuatorError, CommandRejected
 from ffloop.lane import RECONNECT_S, LaneReceiver, lane_path, polled
 
 __all__ = ["ActuatorNode"]
@@ -50,7 +50,7 @@ class ActuatorNode(Node):
     ----------
     ctx : zmq.Context
         Context of the node's sockets.
-    actuator : drivers.actuator.Actuator
+    actuator : ffloop.drivers.actuator.Actuator
         An opened actuator (its ``current`` state is known).
     publish : str
         Endpoint the node's XPUB socket binds (``applied`` and actuator events).

@@ -42,11 +42,11 @@ from typing import Any
 import numpy as np
 import zmq
 
-from drivers.camera import Camera
-from drivers.errors import CameraError, EndOfData, FrameTimeout
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs, SetArgs
 from ffloop.daemon.node import Node
+from ffloop.drivers.camera import Camera
+from ffloop.drivers.errors import CameraError, EndOfData, FrameTimeout
 from ffloop.lane import LaneSender, lane_path
 
 __all__ = ["CameraNode"]
@@ -66,7 +66,7 @@ class CameraNode(Node):
     ----------
     ctx : zmq.Context
         Context of the node's sockets.
-    camera : drivers.camera.Camera
+    camera : ffloop.drivers.camera.Camera
         An opened camera; the node starts and stops it.
     publish : str
         Endpoint the node's PUB socket binds (frames and camera telemetry).
@@ -78,7 +78,7 @@ class CameraNode(Node):
         Send high-water mark of the PUB socket.
     send_buffers : int
         Size of the zero-copy buffer pool.
-    bench : drivers.sim.shared.SimulatedBench, optional
+    bench : ffloop.drivers.sim.shared.SimulatedBench, optional
         The simulated bench the camera images, for the true Strehl ratio.
     bench_interval_s : float
         Least time between two ``telemetry.bench`` messages.
@@ -122,7 +122,9 @@ class CameraNode(Node):
         self._send_part = zmq.backend.Socket.send  # below the per-call checks of pyzmq's sugar
         self._bench_command_id: int | None = None  # of the last telemetry.bench sent
         self._frames_command_id: int | None = None  # on the last frame
-        self._truth: Any = None  # drivers.sim.shared.BenchTruth, replaced whole by _truth_loop
+        self._truth: Any = (
+            None  # ffloop.drivers.sim.shared.BenchTruth, replaced whole by _truth_loop
+        )
         self._truth_wanted = threading.Event()
         self._truth_updated = threading.Condition()
         self._truth_asked = threading.Event()  # by status: skip the bench_interval_s pause

@@ -1,7 +1,7 @@
 """The drivers a daemon process needs, built and opened from the configuration.
 
 The simulated camera and actuator act on one simulated bench, a Python object that cannot be
-shared between processes (``drivers.sim.shared``). A process that runs the camera node or the
+shared between processes (``ffloop.drivers.sim.shared``). A process that runs the camera node or the
 actuator node of a simulated configuration therefore runs both (``check_layout`` says so
 before anything starts); the rest of the loop (worker, control) can still be anywhere.
 """
@@ -13,9 +13,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera
 from ffloop.config import Config
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera
 
 __all__ = ["Hardware", "camera_rate_hz", "check_layout", "is_simulated", "open_hardware"]
 
@@ -56,7 +56,7 @@ class Hardware:
 
     camera: Camera | None
     actuator: Actuator | None
-    bench: Any = None  # drivers.sim.shared.SimulatedBench on a simulated configuration
+    bench: Any = None  # ffloop.drivers.sim.shared.SimulatedBench on a simulated configuration
 
     def close(self) -> None:
         """Close the drivers (the actuator keeps its last shape)."""
@@ -71,7 +71,7 @@ class Hardware:
 @contextlib.contextmanager
 def open_hardware(cfg: Config, *, camera: bool, actuator: bool) -> Iterator[Hardware]:
     """Build and open the drivers this process needs; close them on exit."""
-    from drivers.factory import build_actuator, build_camera, simulated_bench
+    from ffloop.drivers.factory import build_actuator, build_camera, simulated_bench
 
     # Held here for the true Strehl ratio, and so both drivers get this very bench.
     bench = simulated_bench(cfg) if is_simulated(cfg) and (camera or actuator) else None

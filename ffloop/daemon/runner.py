@@ -27,7 +27,6 @@ from typing import Any, Self
 
 import zmq
 
-from drivers.errors import DriverError
 from ffloop import auth, logs
 from ffloop.bus import BusError
 from ffloop.config import Config, ConfigError, NodeEndpoints
@@ -39,6 +38,7 @@ from ffloop.daemon.node import Node
 from ffloop.daemon.state import FRESH_SUFFIX, set_aside, state_paths
 from ffloop.daemon.watchdog import WatchdogSettings
 from ffloop.daemon.worker import Worker
+from ffloop.drivers.errors import DriverError
 from ffloop.ff.binning import FrameBinner
 from ffloop.sdnotify import Notifier
 

@@ -189,7 +189,7 @@ class ActuatorState:
 
     @classmethod
     def from_applied(cls, applied: Any, actuator_kind: str) -> ActuatorState:
-        """From a ``drivers.actuator.Applied`` (its monotonic timestamp turned into UTC)."""
+        """From a ``ffloop.drivers.actuator.Applied`` (its monotonic timestamp turned into UTC)."""
         age_s = (time.monotonic_ns() - applied.timestamp_ns) / 1e9
         applied_at = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=max(age_s, 0.0))
         return cls(

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 import zmq
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera, FrameMeta
-from drivers.errors import ActuatorError, FrameTimeout
 from ffloop import bus
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera, FrameMeta
+from ffloop.drivers.errors import ActuatorError, FrameTimeout
 
 
 class PacedCamera(Camera):

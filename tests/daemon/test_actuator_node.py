@@ -12,12 +12,12 @@ import zmq
 from daemon_helpers import ClippingActuator, Subscriber
 from polling import wait_until
 
-from drivers.actuator import Actuator
 from ffloop import bus
 from ffloop.atomicfile import write_atomic
 from ffloop.commands import NoArgs
 from ffloop.daemon.actuator import ActuatorNode
 from ffloop.daemon.state import ActuatorState
+from ffloop.drivers.actuator import Actuator
 
 _names = itertools.count()
 N = 16

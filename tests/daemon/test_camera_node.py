@@ -128,9 +128,9 @@ def test_set_frame_rate_restarts_the_camera_between_frames():
 
 
 def start_on_a_simulated_bench(rate_hz: float = 200.0, bench_interval_s: float = 0.0):
-    from drivers.sim.bench import BenchSpec, OpticalBench
-    from drivers.sim.cameras import SimHawaiiCamera
-    from drivers.sim.shared import SimulatedBench
+    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.cameras import SimHawaiiCamera
+    from ffloop.drivers.sim.shared import SimulatedBench
 
     sim = SimulatedBench.of(OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=3)))
     camera = SimHawaiiCamera(bench=sim, exposure_s=1.0 / rate_hz)

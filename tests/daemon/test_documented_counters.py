@@ -13,11 +13,11 @@ from typing import Any
 
 import pytest
 
-from drivers.dtts import REJECT_REASONS
 from ffloop import Client, bus
 from ffloop.config import load_config
 from ffloop.daemon import Daemon
 from ffloop.daemon.frame_checks import FRAME_REJECT_REASONS
+from ffloop.drivers.dtts import REJECT_REASONS
 from ffloop.sdnotify import Notifier
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -51,9 +51,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.actuator import Actuator, Applied
-from drivers.camera import Camera, FrameMeta, Roi
-from drivers.errors import (
+from ffloop.drivers.actuator import Actuator, Applied
+from ffloop.drivers.camera import Camera, FrameMeta, Roi
+from ffloop.drivers.errors import (
     ActuatorError,
     CameraError,
     CommandRejected,

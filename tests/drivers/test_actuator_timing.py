@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.actuator import Actuator, Conversion
-from drivers.errors import ActuatorError
+from ffloop.drivers.actuator import Actuator, Conversion
+from ffloop.drivers.errors import ActuatorError
 
 N = 8
 REPRODUCE_S = 0.05

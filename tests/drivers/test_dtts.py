@@ -12,10 +12,10 @@ import zmq
 from dtts_publisher import DROP, TOPIC, DttsTestPublisher
 from polling import wait_until
 
-from drivers.dtts import REJECT_REASONS, DttsStreamCamera
-from drivers.errors import FrameTimeout, NotSupported
 from ffloop.commands import NoArgs
 from ffloop.daemon.camera import CameraNode
+from ffloop.drivers.dtts import REJECT_REASONS, DttsStreamCamera
+from ffloop.drivers.errors import FrameTimeout, NotSupported
 
 SHAPE = (32, 32)
 TIMEOUT_S = 2.0

@@ -9,13 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera
-from drivers.factory import build_actuator, build_camera
-from drivers.registry import ACTUATORS, CAMERAS
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.shared import SimulatedBench
 from ffloop.config import Config, load_config
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera
+from ffloop.drivers.factory import build_actuator, build_camera
+from ffloop.drivers.registry import ACTUATORS, CAMERAS
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.shared import SimulatedBench
 from ffloop.ff.configure import ff_geometry, ff_settings
 from ffloop.ff.engine import FastAndFurious
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from drivers.errors import CameraError, EndOfData, FrameTimeout, NotSupported
-from drivers.fits_replay import FitsReplayCamera
+from ffloop.drivers.errors import CameraError, EndOfData, FrameTimeout, NotSupported
+from ffloop.drivers.fits_replay import FitsReplayCamera
 
 
 def write(path: Path, data: np.ndarray, **header: object) -> Path:

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from drivers._limits import clip_step, copy_finite_peak, limited_product
+from ffloop.drivers._limits import clip_step, copy_finite_peak, limited_product
 
 
 def test_copy_finite_peak_counts_every_nan_and_inf_and_peaks_on_the_rest() -> None:
@@ -66,8 +66,8 @@ def test_after_open_no_command_compiles_anything() -> None:
     script = textwrap.dedent(
         """
         import numpy as np
-        from drivers import _limits
-        from drivers.actuator import Actuator, Conversion
+        from ffloop.drivers import _limits
+        from ffloop.drivers.actuator import Actuator, Conversion
 
         class Plain(Actuator):
             def _open_hw(self): pass

@@ -24,16 +24,16 @@ import pytest
 from contract import ActuatorContract, CameraContract
 from polling import wait_until
 
-from drivers.errors import ActuatorError, CameraError, FrameTimeout
-from drivers.milk import MilkActuator, MilkCamera
-from drivers.milk_stream import (
+from ffloop.config import load_config
+from ffloop.drivers.errors import ActuatorError, CameraError, FrameTimeout
+from ffloop.drivers.milk import MilkActuator, MilkCamera
+from ffloop.drivers.milk_stream import (
     METADATA,
     MilkStream,
     create_stream,
     semaphores_available,
     shm_directory,
 )
-from ffloop.config import load_config
 
 SHAPE = (64, 64)  # 8 KiB of uint16: large enough for the contract's allocation test
 PATTERNS = 4
@@ -407,7 +407,7 @@ def test_a_channel_must_be_a_2d_float_stream(tmp_path: Path) -> None:
 
 
 def test_the_shipped_configuration_builds_milk_drivers() -> None:
-    from drivers.factory import build_actuator, build_camera
+    from ffloop.drivers.factory import build_actuator, build_camera
 
     cfg = load_config(Path(__file__).resolve().parents[2] / "configs" / "milk.toml")
     assert isinstance(build_camera(cfg), MilkCamera)
@@ -419,7 +419,7 @@ INTEROP = """
 import sys
 import numpy as np
 import ImageStreamIOWrap as ISIO
-from drivers.milk_stream import MilkStream, create_stream
+from ffloop.drivers.milk_stream import MilkStream, create_stream
 
 directory = sys.argv[1]
 cam = ISIO.Image()
@@ -466,7 +466,7 @@ def test_a_reader_in_another_process_is_woken_by_a_write(
     tmp_path: Path, channel: MilkStream
 ) -> None:
     code = (
-        "import sys\nfrom drivers.milk_stream import MilkStream\n"
+        "import sys\nfrom ffloop.drivers.milk_stream import MilkStream\n"
         "s = MilkStream(sys.argv[1])\ni = s.claim_semaphore(2)\ns.flush(i)\n"
         "print('ready', flush=True)\nok = s.wait(i, 30.0)\nprint(ok, s.cnt0)\n"
     )

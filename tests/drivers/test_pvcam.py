@@ -10,9 +10,9 @@ import fake_pyvcam
 import numpy as np
 import pytest
 
-from drivers.camera import Roi
-from drivers.errors import CameraError, FrameTimeout, MissingExtra
-from drivers.pvcam import PVCAM_EXTRA_MESSAGE, PvcamCamera
+from ffloop.drivers.camera import Roi
+from ffloop.drivers.errors import CameraError, FrameTimeout, MissingExtra
+from ffloop.drivers.pvcam import PVCAM_EXTRA_MESSAGE, PvcamCamera
 
 
 def test_without_pyvcam_open_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -29,7 +29,7 @@ def test_without_pyvcam_open_names_the_extra(monkeypatch: pytest.MonkeyPatch) ->
 def test_importing_the_driver_does_not_import_pyvcam() -> None:
     code = (
         "import sys; sys.modules['pyvcam'] = None\n"
-        "import drivers.pvcam\n"
+        "import ffloop.drivers.pvcam\n"
         "assert 'pyvcam.camera' not in sys.modules\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)

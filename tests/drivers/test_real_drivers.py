@@ -22,14 +22,14 @@ from contract import ActuatorContract, CameraContract
 from dtts_publisher import DttsTestPublisher
 from saxo_gateway import PIXEL_SCALE, SaxoGateway
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera, FrameMeta
-from drivers.dtts import DttsStreamCamera
-from drivers.errors import CameraError, MissingExtra
-from drivers.fits_replay import FitsReplayCamera
-from drivers.pvcam import PvcamCamera
-from drivers.saxo import SaxoActuator
-from drivers.slm import SlmActuator
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera, FrameMeta
+from ffloop.drivers.dtts import DttsStreamCamera
+from ffloop.drivers.errors import CameraError, MissingExtra
+from ffloop.drivers.fits_replay import FitsReplayCamera
+from ffloop.drivers.pvcam import PvcamCamera
+from ffloop.drivers.saxo import SaxoActuator
+from ffloop.drivers.slm import SlmActuator
 
 
 # ---------------------------------------------------------------------- cameras

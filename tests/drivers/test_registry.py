@@ -10,37 +10,37 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from drivers import errors
-from drivers.actuator import Actuator
-from drivers.camera import Camera
-from drivers.dtts import DttsStreamCamera
-from drivers.fits_replay import FitsReplayCamera
-from drivers.registry import ACTUATORS, CAMERAS, Registry
-from drivers.saxo import SaxoActuator
-from drivers.slm import SlmActuator
+from ffloop.drivers import errors
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera
+from ffloop.drivers.dtts import DttsStreamCamera
+from ffloop.drivers.fits_replay import FitsReplayCamera
+from ffloop.drivers.registry import ACTUATORS, CAMERAS, Registry
+from ffloop.drivers.saxo import SaxoActuator
+from ffloop.drivers.slm import SlmActuator
 
 
 def test_every_kind_is_registered() -> None:
     assert CAMERAS.kinds() == ("dtts", "fits-replay", "milk", "pvcam", "sim-coolsnap", "sim-hawaii")
     assert ACTUATORS.kinds() == ("milk", "saxo", "sim-saxo", "sim-slm", "slm")
-    assert CAMERAS.target("sim-hawaii") == "drivers.sim.cameras:SimHawaiiCamera"
-    assert CAMERAS.target("sim-coolsnap") == "drivers.sim.cameras:SimCoolsnapCamera"
-    assert ACTUATORS.target("sim-slm") == "drivers.sim.actuators:SimSlmActuator"
-    assert ACTUATORS.target("sim-saxo") == "drivers.sim.actuators:SimSaxoActuator"
+    assert CAMERAS.target("sim-hawaii") == "ffloop.drivers.sim.cameras:SimHawaiiCamera"
+    assert CAMERAS.target("sim-coolsnap") == "ffloop.drivers.sim.cameras:SimCoolsnapCamera"
+    assert ACTUATORS.target("sim-slm") == "ffloop.drivers.sim.actuators:SimSlmActuator"
+    assert ACTUATORS.target("sim-saxo") == "ffloop.drivers.sim.actuators:SimSaxoActuator"
     assert "dtts" in CAMERAS and "slm" not in CAMERAS
 
 
 def test_the_registry_imports_nothing_until_asked() -> None:
     code = (
         "import sys\n"
-        "import drivers.registry as r\n"
-        "lazy = ['drivers.sim.cameras', 'drivers.sim.actuators', 'drivers.dtts',\n"
-        "        'drivers.fits_replay', 'drivers.pvcam', 'drivers.slm', 'drivers.saxo',\n"
+        "import ffloop.drivers.registry as r\n"
+        "lazy = ['ffloop.drivers.sim.cameras', 'ffloop.drivers.sim.actuators', 'ffloop.drivers.dtts',\n"
+        "        'ffloop.drivers.fits_replay', 'ffloop.drivers.pvcam', 'ffloop.drivers.slm', 'ffloop.drivers.saxo',\n"
         "        'pyvcam', 'pygame']\n"
         "loaded = [m for m in lazy if m in sys.modules]\n"
         "assert not loaded, loaded\n"
         "r.CAMERAS.get('dtts')\n"
-        "assert 'drivers.dtts' in sys.modules and 'drivers.pvcam' not in sys.modules\n"
+        "assert 'ffloop.drivers.dtts' in sys.modules and 'ffloop.drivers.pvcam' not in sys.modules\n"
         "r.CAMERAS.get('pvcam')\n"
         "assert 'pyvcam' not in sys.modules\n"
     )
@@ -76,9 +76,9 @@ def test_broken_entries_fail_clearly() -> None:
         "camera",
         Camera,
         {
-            "missing-module": "drivers.no_such_module:Camera",
-            "missing-class": "drivers.dtts:NoSuchCamera",
-            "not-a-camera": "drivers.slm:SlmActuator",
+            "missing-module": "ffloop.drivers.no_such_module:Camera",
+            "missing-class": "ffloop.drivers.dtts:NoSuchCamera",
+            "not-a-camera": "ffloop.drivers.slm:SlmActuator",
         },
     )
     with pytest.raises(errors.DriverError, match="no_such_module"):
@@ -87,16 +87,16 @@ def test_broken_entries_fail_clearly() -> None:
         registry.get("missing-class")
     with pytest.raises(errors.DriverError, match="is not a subclass of Camera"):
         registry.get("not-a-camera")
-    for bad in ("drivers.dtts", "drivers.dtts:", ":Camera", "drivers dtts:X"):
+    for bad in ("ffloop.drivers.dtts", "ffloop.drivers.dtts:", ":Camera", "drivers dtts:X"):
         with pytest.raises(ValueError):
             registry.register("x", bad)
-    registry.register("dtts", "drivers.dtts:DttsStreamCamera")
+    registry.register("dtts", "ffloop.drivers.dtts:DttsStreamCamera")
     assert registry.get("dtts") is DttsStreamCamera
 
 
 def test_actuator_registry_checks_the_base_class() -> None:
     registry: Registry[Actuator] = Registry(
-        "actuator", Actuator, {"dtts": "drivers.dtts:DttsStreamCamera"}
+        "actuator", Actuator, {"dtts": "ffloop.drivers.dtts:DttsStreamCamera"}
     )
     with pytest.raises(errors.DriverError, match="is not a subclass of Actuator"):
         registry.get("dtts")

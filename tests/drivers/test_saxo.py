@@ -13,8 +13,8 @@ import zmq
 from astropy.io import fits
 from saxo_gateway import PIXEL_SCALE, SaxoGateway
 
-from drivers.errors import ActuatorError, CommandRejected
-from drivers.saxo import ARCSEC_PER_RAD, SaxoActuator, ShackHartmannModel, mask_digest
+from ffloop.drivers.errors import ActuatorError, CommandRejected
+from ffloop.drivers.saxo import ARCSEC_PER_RAD, SaxoActuator, ShackHartmannModel, mask_digest
 
 N = 48
 WAVELENGTH_NM = 1536.0

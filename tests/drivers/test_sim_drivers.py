@@ -22,22 +22,22 @@ import numpy as np
 import pytest
 from contract import ActuatorContract, CameraContract, smooth_pattern
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera, FrameMeta
-from drivers.errors import ActuatorError, CameraError, CommandRejected, FrameTimeout
-from drivers.factory import build_camera
-from drivers.sim.actuators import SimSaxoActuator, SimSlmActuator
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.cameras import (
+from ffloop.config import load_config
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera, FrameMeta
+from ffloop.drivers.errors import ActuatorError, CameraError, CommandRejected, FrameTimeout
+from ffloop.drivers.factory import build_camera
+from ffloop.drivers.sim.actuators import SimSaxoActuator, SimSlmActuator
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.cameras import (
     COOLSNAP_FULL_FRAME_RATE_HZ,
     READOUT_TIMER_SLACK_NS,
     SimCoolsnapCamera,
     SimHawaiiCamera,
     coolsnap_readout_s,
 )
-from drivers.sim.correctors import grid_coordinates
-from drivers.sim.shared import SimulatedBench
-from ffloop.config import load_config
+from ffloop.drivers.sim.correctors import grid_coordinates
+from ffloop.drivers.sim.shared import SimulatedBench
 
 MITHIC = Path(__file__).resolve().parents[2] / "configs" / "mithic-sim.toml"
 
@@ -821,8 +821,8 @@ def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
 
 
 def test_the_shared_bench_truth_is_that_of_the_command_it_holds():
-    from drivers.sim.bench import BenchSpec, OpticalBench
-    from drivers.sim.shared import SimulatedBench
+    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.shared import SimulatedBench
 
     sim = SimulatedBench.of(OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=2)))
     n = sim.bench.corrector.ff_px

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.sim.actuators import SimSaxoActuator, _SettledShape
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.shared import SimulatedBench
+from ffloop.drivers.sim.actuators import SimSaxoActuator, _SettledShape
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.shared import SimulatedBench
 
 N = 48
 

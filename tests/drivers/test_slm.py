@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
-from drivers._files import read_png
-from drivers.errors import MissingExtra
-from drivers.slm import SLM_DISPLAY_EXTRA_MESSAGE, SlmActuator, SlmMapping
+from ffloop.drivers._files import read_png
+from ffloop.drivers.errors import MissingExtra
+from ffloop.drivers.slm import SLM_DISPLAY_EXTRA_MESSAGE, SlmActuator, SlmMapping
 
 N = 48
 TWO_PI = 2 * math.pi

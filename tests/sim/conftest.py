@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.correctors import DmCorrector
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.correctors import DmCorrector
 
 
 @pytest.fixture(scope="session")

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from drivers.sim.aberrations import (
+from ffloop.drivers.sim.aberrations import (
     PAPER_LWE_PV_NM,
     PAPER_LWE_RMS_NM,
     DriftingLwe,

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from drivers.sim.apodisers import (
+from ffloop.drivers.sim.apodisers import (
     APODISER_NAMES,
     OFF_AXIS_MOUNT_DIAMETER_D,
     OFF_AXIS_SHIFT_D,

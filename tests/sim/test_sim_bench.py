@@ -3,10 +3,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.correctors import SlmCorrector
-from drivers.sim.detectors import CoolSnapDetector
 from ffloop import metrics
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.correctors import SlmCorrector
+from ffloop.drivers.sim.detectors import CoolSnapDetector
 from ffloop.optics.modes import zernike
 from ffloop.optics.pupils import clear_pupil, pupil_coordinates
 

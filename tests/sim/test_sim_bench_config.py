@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from drivers.sim.actuators import SimSlmActuator
-from drivers.sim.cameras import SimCoolsnapCamera
-from drivers.sim.shared import SimulatedBench
 from ffloop.config import BenchConfig, ConfigError, config_from_data, load_config
+from ffloop.drivers.sim.actuators import SimSlmActuator
+from ffloop.drivers.sim.cameras import SimCoolsnapCamera
+from ffloop.drivers.sim.shared import SimulatedBench
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 SPHERE, MITHIC = CONFIGS / "sphere-dtts-sim.toml", CONFIGS / "mithic-sim.toml"

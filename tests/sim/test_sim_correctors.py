@@ -2,9 +2,14 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from drivers.sim.bench import OpticalBench
-from drivers.sim.correctors import DmCorrector, SlmCorrector, grid_coordinates, interpolation_matrix
-from drivers.sim.detectors import CoolSnapDetector
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.correctors import (
+    DmCorrector,
+    SlmCorrector,
+    grid_coordinates,
+    interpolation_matrix,
+)
+from ffloop.drivers.sim.detectors import CoolSnapDetector
 from ffloop.optics.modes import segment_ptt_modes, zernike
 from ffloop.optics.pupils import clear_pupil, pupil_coordinates
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from drivers.sim import detectors
-from drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector, coolsnap_native_fov
+from ffloop.drivers.sim import detectors
+from ffloop.drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector, coolsnap_native_fov
 
 
 def test_read_noise_std_matches_the_noise_floor():

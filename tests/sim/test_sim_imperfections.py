@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.correctors import DmCorrector, SlmCorrector
-from drivers.sim.registration import Registration
-from drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil
 from ffloop import metrics
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.correctors import DmCorrector, SlmCorrector
+from ffloop.drivers.sim.registration import Registration
+from ffloop.drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil
 from ffloop.optics.modes import zernike
 from ffloop.optics.pupils import make_pupil, pupil_coordinates
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from drivers.sim import opcache
+from ffloop.drivers.sim import opcache
 
 
 @pytest.fixture
@@ -59,9 +59,9 @@ def test_a_corrupt_file_is_rebuilt_and_an_unusable_cache_only_costs_the_build(
 
 
 def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
-    from drivers.sim.actuators import SimSaxoActuator, _ao_loop
-    from drivers.sim.bench import BenchSpec, OpticalBench
-    from drivers.sim.correctors import _fit_inverse
+    from ffloop.drivers.sim.actuators import SimSaxoActuator, _ao_loop
+    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.correctors import _fit_inverse
 
     def saxo() -> SimSaxoActuator:
         spec = BenchSpec.dtts(lwe_pv_nm=0.0, ff_pupil_px=24, pupil_px=96)

@@ -1,7 +1,7 @@
 """Photometrics CoolSnap HQ2 (and other PVCAM cameras) through PyPI ``pyvcam``.
 
 ``pyvcam`` is imported inside :meth:`PvcamCamera.open` only; without it ``open()`` raises
-:class:`~drivers.errors.MissingExtra`. The driver uses pyvcam's documented API:
+:class:`~ffloop.drivers.errors.MissingExtra`. The driver uses pyvcam's documented API:
 ``pvc.init_pvcam()``, ``Camera.detect_camera()`` / ``Camera.select_camera(name)``,
 ``cam.open()``, ``cam.exp_res``, ``cam.exp_time``, ``cam.binning``, ``cam.reset_rois()`` /
 ``cam.set_roi(s1, p1, w, h)``, ``cam.start_live()``, ``cam.poll_frame()`` and ``cam.finish()``.
@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from drivers._validate import as_int, positive
-from drivers.camera import Camera, FrameMeta, Roi, saturation_flag
-from drivers.errors import CameraError, FrameTimeout, MissingExtra
+from ffloop.drivers._validate import as_int, positive
+from ffloop.drivers.camera import Camera, FrameMeta, Roi, saturation_flag
+from ffloop.drivers.errors import CameraError, FrameTimeout, MissingExtra
 
 __all__ = ["PVCAM_EXTRA_MESSAGE", "PvcamCamera"]
 

@@ -2,7 +2,7 @@
 
 The simulated camera and the simulated actuator are separate drivers, built separately (the
 core builds the camera, then the actuator, from one configuration), yet they must act on the
-same :class:`~drivers.sim.bench.OpticalBench`: what the actuator applies is what the camera sees
+same :class:`~ffloop.drivers.sim.bench.OpticalBench`: what the actuator applies is what the camera sees
 next. :class:`SimulatedBench` is that shared object. It holds
 
 * the bench itself (``.bench``),
@@ -35,8 +35,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import ClassVar, Literal
 
-from drivers.sim.bench import BenchSpec, OpticalBench
-from drivers.sim.correctors import SlmCorrector
+from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.correctors import SlmCorrector
 
 __all__ = ["BenchSetup", "BenchTruth", "OnSharedBench", "SimulatedBench"]
 

@@ -7,7 +7,7 @@ across the same diameter), and return what was actually applied, seen at F&F res
 the command after quantisation, wrapping, fitting error, gain errors or stroke clipping.
 That is the ``applied_rad`` the F&F step needs. Matrices are built once in ``__init__``.
 
-Both can be misregistered against the pupil (:class:`~drivers.sim.registration.Registration`):
+Both can be misregistered against the pupil (:class:`~ffloop.drivers.sim.registration.Registration`):
 the surface the pupil sees is then the corrector's own surface seen through that transform,
 and what was applied is what the pupil sees. For the fitting limit each also gives the linear
 map from its free parameters to the surface (:meth:`reachable`, with its adjoint) and the
@@ -21,8 +21,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from drivers.sim.opcache import load_or_build
-from drivers.sim.registration import Registration, nearest_pixel_index, registered_influence
+from ffloop.drivers.sim.opcache import load_or_build
+from ffloop.drivers.sim.registration import Registration, nearest_pixel_index, registered_influence
 from ffloop.optics.fourier import rebin_matrix
 from ffloop.optics.pupils import clear_pupil, pupil_coordinates
 
@@ -350,7 +350,7 @@ def _fit_inverse(
     Laplacian penalty on the actuator grid and small by a weak Tikhonov term, both
     relative to the mean diagonal of N. Cached because benches are rebuilt often (tests,
     repeated simulations) and the inverse is the only expensive part; kept on disk too
-    (:mod:`drivers.sim.opcache`).
+    (:mod:`ffloop.drivers.sim.opcache`).
     """
     args = (ff_px, weight, k, coupling, smoothness, regularisation)
     key = repr((ff_px, k, coupling, smoothness, regularisation)).encode() + weight

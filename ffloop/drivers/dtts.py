@@ -32,10 +32,10 @@ import msgpack
 import numpy as np
 import zmq
 
-from drivers._validate import as_int, positive
-from drivers.camera import Camera, FrameMeta, saturation_flag
-from drivers.errors import CameraError, FrameTimeout
 from ffloop.bus import unique_map
+from ffloop.drivers._validate import as_int, positive
+from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
+from ffloop.drivers.errors import CameraError, FrameTimeout
 
 __all__ = ["DTTS_TOPIC", "REJECT_REASONS", "WIRE_VERSION", "DttsStreamCamera"]
 

@@ -39,8 +39,8 @@ from typing import Self
 import numpy as np
 import structlog
 
-from drivers._validate import as_int, as_real, positive
-from drivers.errors import CameraError, NotSupported
+from ffloop.drivers._validate import as_int, as_real, positive
+from ffloop.drivers.errors import CameraError, NotSupported
 
 __all__ = ["Camera", "FrameMeta", "Roi"]
 

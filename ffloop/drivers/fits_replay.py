@@ -18,7 +18,7 @@ SATURATE  saturation level in ADU (else the config)
 
 ``FrameMeta.frame_number`` counts delivered frames across loops and restarts;
 ``timestamp_ns`` is the frame's due time on ``time.monotonic_ns()``. At the end of a cube that
-is not looping :class:`~drivers.errors.EndOfData` is raised at once.
+is not looping :class:`~ffloop.drivers.errors.EndOfData` is raised at once.
 """
 
 from __future__ import annotations
@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from astropy.io import fits
 
-from drivers._validate import as_bool, positive
-from drivers.camera import Camera, FrameMeta, saturation_flag
-from drivers.errors import CameraError, EndOfData, FrameTimeout
+from ffloop.drivers._validate import as_bool, positive
+from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
+from ffloop.drivers.errors import CameraError, EndOfData, FrameTimeout
 
 __all__ = ["FitsReplayCamera"]
 

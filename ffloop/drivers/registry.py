@@ -5,7 +5,7 @@ The configuration names a driver by its kind (``kind = "dtts"``); the registry m
 without a vendor SDK, or without the simulator modules, can therefore still use every other
 driver. Modules must not import their SDK at import time either (they do it in ``open()``).
 
->>> from drivers.registry import CAMERAS
+>>> from ffloop.drivers.registry import CAMERAS
 >>> CAMERAS.kinds()[:3]
 ('dtts', 'fits-replay', 'pvcam')
 >>> camera = CAMERAS.create("fits-replay", path="cube.fits")  # doctest: +SKIP
@@ -19,9 +19,9 @@ import threading
 from collections.abc import Mapping
 from typing import Any, Generic, TypeVar, cast
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera
-from drivers.errors import DriverError, UnknownDriver
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera
+from ffloop.drivers.errors import DriverError, UnknownDriver
 
 __all__ = ["ACTUATORS", "CAMERAS", "Registry"]
 
@@ -115,12 +115,12 @@ CAMERAS: Registry[Camera] = Registry(
     "camera",
     Camera,
     {
-        "sim-hawaii": "drivers.sim.cameras:SimHawaiiCamera",
-        "sim-coolsnap": "drivers.sim.cameras:SimCoolsnapCamera",
-        "dtts": "drivers.dtts:DttsStreamCamera",
-        "fits-replay": "drivers.fits_replay:FitsReplayCamera",
-        "pvcam": "drivers.pvcam:PvcamCamera",
-        "milk": "drivers.milk:MilkCamera",
+        "sim-hawaii": "ffloop.drivers.sim.cameras:SimHawaiiCamera",
+        "sim-coolsnap": "ffloop.drivers.sim.cameras:SimCoolsnapCamera",
+        "dtts": "ffloop.drivers.dtts:DttsStreamCamera",
+        "fits-replay": "ffloop.drivers.fits_replay:FitsReplayCamera",
+        "pvcam": "ffloop.drivers.pvcam:PvcamCamera",
+        "milk": "ffloop.drivers.milk:MilkCamera",
     },
 )
 
@@ -128,10 +128,10 @@ ACTUATORS: Registry[Actuator] = Registry(
     "actuator",
     Actuator,
     {
-        "slm": "drivers.slm:SlmActuator",
-        "sim-slm": "drivers.sim.actuators:SimSlmActuator",
-        "saxo": "drivers.saxo:SaxoActuator",
-        "sim-saxo": "drivers.sim.actuators:SimSaxoActuator",
-        "milk": "drivers.milk:MilkActuator",
+        "slm": "ffloop.drivers.slm:SlmActuator",
+        "sim-slm": "ffloop.drivers.sim.actuators:SimSlmActuator",
+        "saxo": "ffloop.drivers.saxo:SaxoActuator",
+        "sim-saxo": "ffloop.drivers.sim.actuators:SimSaxoActuator",
+        "milk": "ffloop.drivers.milk:MilkActuator",
     },
 )

@@ -48,10 +48,10 @@ import numpy as np
 import scipy.sparse as sp
 import zmq
 
-from drivers._limits import limited_product
-from drivers._validate import as_bool, as_int, as_real, positive
-from drivers.actuator import Actuator, Conversion, LimitPolicy
-from drivers.errors import ActuatorError, CommandRejected
+from ffloop.drivers._limits import limited_product
+from ffloop.drivers._validate import as_bool, as_int, as_real, positive
+from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
+from ffloop.drivers.errors import ActuatorError, CommandRejected
 
 __all__ = [
     "ARCSEC_PER_RAD",
@@ -246,7 +246,7 @@ class ShackHartmannModel:
         """The slope offsets SAXO receives for an ``(N, N)`` phase map, into
         ``out`` ((2, n_valid), float32): :meth:`slopes`, then ``max_slope_px`` clipped
         (returns ``True``) or refused (``CommandRejected``, ``out`` unchanged), in one
-        compiled pass (the per-command path: see :mod:`drivers._limits`)."""
+        compiled pass (the per-command path: see :mod:`ffloop.drivers._limits`)."""
         phase = self._checked(phase_rad)
         g = self._gradient
         peak = limited_product(
@@ -395,7 +395,7 @@ class SaxoActuator(Actuator):
     Parameters
     ----------
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
-        See :class:`~drivers.actuator.Actuator`; ``limit_policy`` also governs ``max_slope_px``.
+        See :class:`~ffloop.drivers.actuator.Actuator`; ``limit_policy`` also governs ``max_slope_px``.
     sink : {"req", "push", "file"}
         ``"req"``: ZeroMQ REQ to the gateway, which replies to every command (recommended:
         ``apply`` returns only once SAXO accepted the offsets). ``"push"``: ZeroMQ PUSH, no
@@ -453,7 +453,7 @@ class SaxoActuator(Actuator):
         )
         valid_mask = None
         if valid_mask_path is not None:
-            from drivers._files import load_array  # astropy only when a file is read
+            from ffloop.drivers._files import load_array  # astropy only when a file is read
 
             valid_mask = load_array(valid_mask_path) != 0
         self.model = ShackHartmannModel(
@@ -624,7 +624,9 @@ class SaxoActuator(Actuator):
             "BUNIT": "pix",
             "MASKSHA": self.model.mask_sha256[:64],
         }
-        from drivers._files import write_array  # astropy (slow to import) only for the file sink
+        from ffloop.drivers._files import (
+            write_array,  # astropy (slow to import) only for the file sink
+        )
 
         data = slopes.astype(">f4")
         extra = {"VALIDMSK": self._mask_u8}

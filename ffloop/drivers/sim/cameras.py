@@ -1,8 +1,8 @@
 """Simulated cameras on the shared bench: the SPHERE DTTS Hawaii-I and the MITHIC CoolSnap HQ2.
 
-Both are :class:`~drivers.camera.Camera` drivers whose "device" is the simulated optical bench
-of :mod:`drivers.sim.bench`, shared with the simulated actuator through
-:class:`~drivers.sim.shared.SimulatedBench`: what the actuator applies is in the next frame.
+Both are :class:`~ffloop.drivers.camera.Camera` drivers whose "device" is the simulated optical bench
+of :mod:`ffloop.drivers.sim.bench`, shared with the simulated actuator through
+:class:`~ffloop.drivers.sim.shared.SimulatedBench`: what the actuator applies is in the next frame.
 
 Timing
 ------
@@ -17,7 +17,7 @@ the frames it missed are counted in :attr:`dropped_frames` and leave a gap in
 ``frame_number``.
 
 Each frame is exposed with the actuator command that had settled when its exposure started
-(see :class:`~drivers.sim.shared.SimulatedBench`), and ``FrameMeta.command_id`` is that
+(see :class:`~ffloop.drivers.sim.shared.SimulatedBench`), and ``FrameMeta.command_id`` is that
 command's id: a frame whose exposure began before a command settled shows the previous
 command and carries the previous id. ``timestamp_ns`` is the readout time.
 
@@ -28,13 +28,13 @@ Fault knobs (constructor options, and attributes that can be changed at run time
 ``stall_after_frames`` / ``stall_s``
     Once ``stall_after_frames`` frames have been delivered since ``open()``, no frame comes for
     ``stall_s`` seconds (``None``: until the knob is changed); reads time out with
-    :class:`~drivers.errors.FrameTimeout`. Frames due during the stall are lost (counted in
+    :class:`~ffloop.drivers.errors.FrameTimeout`. Frames due during the stall are lost (counted in
     :attr:`stalled_frames`). Setting either knob re-arms it.
 ``nan_pixels`` / ``saturated_pixels``
     Frame pixels ``(y, x)`` that read NaN, or the saturation level (which sets
     ``FrameMeta.saturated``).
 ``error_every_n_frames``
-    Every n-th frame fails with :class:`~drivers.errors.CameraError` (the frame is lost, the
+    Every n-th frame fails with :class:`~ffloop.drivers.errors.CameraError` (the frame is lost, the
     camera stays usable).
 """
 
@@ -50,12 +50,12 @@ from typing import Literal
 
 import numpy as np
 
-from drivers._validate import as_int, positive
-from drivers.camera import Camera, FrameMeta, Roi
-from drivers.errors import CameraError, FrameTimeout, NotSupported
-from drivers.sim.bench import OpticalBench
-from drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector
-from drivers.sim.shared import OnSharedBench, SimulatedBench
+from ffloop.drivers._validate import as_int, positive
+from ffloop.drivers.camera import Camera, FrameMeta, Roi
+from ffloop.drivers.errors import CameraError, FrameTimeout, NotSupported
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector
+from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
 
 __all__ = [
     "COOLSNAP_FULL_FRAME_RATE_HZ",
@@ -432,7 +432,7 @@ class SimHawaiiCamera(_SimCamera):
     """The SPHERE DTTS camera (Hawaii-I, 32x32 window, 3.5 px per lambda/D at 1536 nm), simulated.
 
     Geometry, noise (12 e- read noise: low S/N) and bandwidth come from the bench's
-    :class:`~drivers.sim.detectors.Hawaii1Detector`; the window is fixed (no ROI, no binning).
+    :class:`~ffloop.drivers.sim.detectors.Hawaii1Detector`; the window is fixed (no ROI, no binning).
     Frame rates 1 Hz to 4 kHz (the real DTTS stops at 1 kHz; the simulation goes beyond to
     measure the loop's margin); the exposure (``None``: one frame period at the bench's nominal
     rate) is at most a frame period, so ``max_rate_hz = min(4000, 1 / exposure_s)``.
@@ -504,7 +504,7 @@ class SimCoolsnapCamera(_SimCamera):
 
     ``"camera"``
         Frames arrive binned to the F&F sampling (the bench's
-        :class:`~drivers.sim.detectors.CoolSnapDetector`: flux-conserving fractional binning,
+        :class:`~ffloop.drivers.sim.detectors.CoolSnapDetector`: flux-conserving fractional binning,
         e.g. to 3.3 px per lambda/D) and cropped to its ``fov_px`` square, centred on the
         optical axis. What F&F takes directly. ROI and binning are not supported (the
         sensor window read out is the native patch; its readout time sets ``max_rate_hz``).

@@ -21,14 +21,14 @@ reproduction of the command is a model computation rather than a device reading 
 shape reconstructed from the slope offsets sent) returns ``Conversion.applied_rad=None`` and
 implements ``_reproduce``, which runs after the send: the command does not wait for the
 bookkeeping. Should that computation fail, the device holds a command whose reproduction is
-unknown: ``apply`` raises :class:`~drivers.errors.ActuatorError` saying so.
+unknown: ``apply`` raises :class:`~ffloop.drivers.errors.ActuatorError` saying so.
 
 Limits
 ------
 ``stroke_rad`` bounds ``max |command|`` and ``max_step_rad`` bounds ``max |command - current|``
 (``current`` being the last applied truth). With ``limit_policy="clip"`` values beyond a limit
 are clipped and ``Applied.clipped`` is set; with ``"refuse"`` the command raises
-:class:`~drivers.errors.CommandRejected` and nothing is sent. :meth:`Actuator.flat` is the safe
+:class:`~ffloop.drivers.errors.CommandRejected` and nothing is sent. :meth:`Actuator.flat` is the safe
 state and is reachable from anywhere: it ignores the step limit.
 
 ``open()`` applies the flat (command id ``-1``) so that ``current`` is always known.
@@ -47,10 +47,10 @@ from typing import Any, Literal, NamedTuple, Self
 import numpy as np
 import structlog
 
-from drivers._limits import clip_step, copy_finite_peak
-from drivers._limits import warm_up as warm_up_limits
-from drivers._validate import as_int, non_negative, positive
-from drivers.errors import ActuatorError, CommandRejected
+from ffloop.drivers._limits import clip_step, copy_finite_peak
+from ffloop.drivers._limits import warm_up as warm_up_limits
+from ffloop.drivers._validate import as_int, non_negative, positive
+from ffloop.drivers.errors import ActuatorError, CommandRejected
 
 __all__ = ["Actuator", "Applied", "Conversion", "LimitPolicy"]
 

@@ -1,7 +1,7 @@
 """Simulated actuators on the shared bench: the MITHIC LCOS-SLM and SAXO's reference slopes.
 
 Both convert a command exactly as their real driver does and then act on the simulated bench
-(:class:`~drivers.sim.shared.SimulatedBench`, shared with the simulated camera) instead of a
+(:class:`~ffloop.drivers.sim.shared.SimulatedBench`, shared with the simulated camera) instead of a
 device. ``Applied.command_rad`` is what the bench really holds at the F&F resolution.
 
 Settling
@@ -15,7 +15,7 @@ Fault knobs (constructor options, and attributes that can be changed at run time
 -------------------------------------------------------------------------------
 ``fail_every_n`` / ``fail_after_n``
     The n-th, 2n-th... command (``apply`` or ``flat``, the flat of ``open()`` not counted), or
-    every command after the first n, fails with :class:`~drivers.errors.ActuatorError`;
+    every command after the first n, fails with :class:`~ffloop.drivers.errors.ActuatorError`;
     nothing reaches the bench and ``current`` is unchanged.
 ``settle_time_s`` / ``block_until_settled``
     A slow device (see above).
@@ -39,21 +39,21 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 
-from drivers._validate import as_bool, as_int, as_real, non_negative, positive
-from drivers.actuator import Actuator, Conversion, LimitPolicy
-from drivers.errors import ActuatorError
-from drivers.saxo import ShackHartmannModel
-from drivers.sim.bench import OpticalBench
-from drivers.sim.correctors import (
+from ffloop.drivers._validate import as_bool, as_int, as_real, non_negative, positive
+from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
+from ffloop.drivers.errors import ActuatorError
+from ffloop.drivers.saxo import ShackHartmannModel
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.correctors import (
     DmCorrector,
     SlmCorrector,
     flush_subnormals,
     grid_coordinates,
     interpolation_matrix,
 )
-from drivers.sim.opcache import load_or_build
-from drivers.sim.shared import OnSharedBench, SimulatedBench
-from drivers.slm import SlmMapping
+from ffloop.drivers.sim.opcache import load_or_build
+from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
+from ffloop.drivers.slm import SlmMapping
 
 __all__ = ["SimSaxoActuator", "SimSlmActuator"]
 
@@ -153,10 +153,10 @@ class _SimActuator(OnSharedBench, Actuator):
 class SimSlmActuator(_SimActuator):
     """The MITHIC Hamamatsu LCOS-SLM, simulated.
 
-    The phase map becomes a grey image through :class:`drivers.slm.SlmMapping`, exactly as in
-    :class:`drivers.slm.SlmActuator` (registration, flat, wrapping modulo 2 pi, 8-bit levels),
+    The phase map becomes a grey image through :class:`ffloop.drivers.slm.SlmMapping`, exactly as in
+    :class:`ffloop.drivers.slm.SlmActuator` (registration, flat, wrapping modulo 2 pi, 8-bit levels),
     and the part of the panel the beam sees is shown on the bench's
-    :class:`~drivers.sim.correctors.SlmCorrector` with ``set_grey``. ``Applied.command_rad``
+    :class:`~ffloop.drivers.sim.correctors.SlmCorrector` with ``set_grey``. ``Applied.command_rad``
     is the mapping's reproduced command (quantisation included, not wrapped).
 
     The beam covers a ``bench.n_px``-pixel square of the panel, pixel-aligned at its centre;
@@ -171,12 +171,12 @@ class SimSlmActuator(_SimActuator):
     bench : OpticalBench or SimulatedBench
         A bench with an ``SlmCorrector``, shared with the simulated camera.
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
-        See :class:`~drivers.actuator.Actuator` (``settle_time_s``: LCOS response time).
+        See :class:`~ffloop.drivers.actuator.Actuator` (``settle_time_s``: LCOS response time).
     block_until_settled : bool
         ``apply`` returns only once the command is on the bench.
     panel_shape, pupil_diameter_px, pupil_center_xy_px, rotation_deg, flip_x, flip_y,
     interpolation_order, grey_2pi
-        See :class:`~drivers.slm.SlmMapping`; ``pupil_diameter_px`` and
+        See :class:`~ffloop.drivers.slm.SlmMapping`; ``pupil_diameter_px`` and
         ``pupil_center_xy_px`` default to where the bench's beam really is.
     flat_path, flat_units
         Panel-sized flat/calibration map and its units (``"rad"`` or ``"grey"``).
@@ -240,7 +240,7 @@ class SimSlmActuator(_SimActuator):
         true_centre = ((cols - n) // 2 + (n - 1) / 2.0, (rows - n) // 2 + (n - 1) / 2.0)
         flat = None
         if flat_path is not None:
-            from drivers._files import load_array  # astropy only when a file is read
+            from ffloop.drivers._files import load_array  # astropy only when a file is read
 
             flat = np.asarray(load_array(flat_path), dtype=np.float64)
             if flat_units == "grey":
@@ -436,9 +436,9 @@ class SimSaxoActuator(_SimActuator):
     """SAXO reference-slope offsets, simulated: a simulated AO loop closes around them.
 
     The phase map becomes Shack-Hartmann slope offsets through
-    :class:`drivers.saxo.ShackHartmannModel`, as in :class:`drivers.saxo.SaxoActuator` (valid
+    :class:`ffloop.drivers.saxo.ShackHartmannModel`, as in :class:`ffloop.drivers.saxo.SaxoActuator` (valid
     subapertures, subaperture-averaged gradients, SH pixels, ``max_slope_px``, float32 on the
-    wire). SAXO's loop then drives the bench's 41x41 :class:`~drivers.sim.correctors.DmCorrector`
+    wire). SAXO's loop then drives the bench's 41x41 :class:`~ffloop.drivers.sim.correctors.DmCorrector`
     until the slopes it measures equal the offsets; the simulation goes straight to that
     equilibrium (:class:`_AoLoop`: interaction matrix, regularised reconstructor) and puts it on
     the DM once settled. The SH sees only the DM here (the bench aberrations are
@@ -456,13 +456,13 @@ class SimSaxoActuator(_SimActuator):
     bench : OpticalBench or SimulatedBench
         A bench with a ``DmCorrector``, shared with the simulated camera.
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
-        See :class:`~drivers.actuator.Actuator` (``settle_time_s``: SAXO's convergence on new
+        See :class:`~ffloop.drivers.actuator.Actuator` (``settle_time_s``: SAXO's convergence on new
         offsets).
     block_until_settled : bool
         ``apply`` returns only once the DM holds the new shape.
     n_subap, pixel_scale_arcsec_per_px, telescope_diameter_m, obscuration,
     illumination_threshold, rotation_deg, flip_x, flip_y, max_slope_px
-        See :class:`~drivers.saxo.ShackHartmannModel`. The pixel scale only scales the slopes
+        See :class:`~ffloop.drivers.saxo.ShackHartmannModel`. The pixel scale only scales the slopes
         (and ``max_slope_px``): the simulated loop does not depend on it.
     wavelength_nm : float, optional
         Wavelength of the phase maps; default the bench's.
@@ -523,7 +523,7 @@ class SimSaxoActuator(_SimActuator):
         self._dm = dm
         valid_mask = None
         if valid_mask_path is not None:
-            from drivers._files import load_array  # astropy only when a file is read
+            from ffloop.drivers._files import load_array  # astropy only when a file is read
 
             valid_mask = load_array(valid_mask_path) != 0
         self.model = ShackHartmannModel(

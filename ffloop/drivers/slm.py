@@ -39,9 +39,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from drivers._validate import as_bool, as_int, as_real, positive
-from drivers.actuator import Actuator, Conversion, LimitPolicy
-from drivers.errors import ActuatorError, MissingExtra
+from ffloop.drivers._validate import as_bool, as_int, as_real, positive
+from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
+from ffloop.drivers.errors import ActuatorError, MissingExtra
 
 __all__ = ["SLM_DISPLAY_EXTRA_MESSAGE", "SlmActuator", "SlmMapping", "SlmPattern"]
 
@@ -351,7 +351,7 @@ class SlmActuator(Actuator):
     Parameters
     ----------
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
-        See :class:`~drivers.actuator.Actuator`. The LCOS response time sets ``settle_time_s``.
+        See :class:`~ffloop.drivers.actuator.Actuator`. The LCOS response time sets ``settle_time_s``.
     panel_shape, pupil_diameter_px, pupil_center_xy_px, rotation_deg, flip_x, flip_y,
     interpolation_order, grey_2pi
         See :class:`SlmMapping`.
@@ -410,7 +410,7 @@ class SlmActuator(Actuator):
             settle_time_s=settle_time_s,
         )
         # astropy (slow to import) loads only when a file is read or written
-        from drivers._files import FILE_FORMATS, load_array, write_array
+        from ffloop.drivers._files import FILE_FORMATS, load_array, write_array
 
         self._write_array = write_array
         lut = None if lut_path is None else load_array(lut_path)

@@ -1,6 +1,6 @@
 """CACAO / milk shared-memory streams: a camera that reads one, an actuator that writes one.
 
-The streams are ImageStreamIO 2.x files (:mod:`drivers.milk_stream` reads and writes their
+The streams are ImageStreamIO 2.x files (:mod:`ffloop.drivers.milk_stream` reads and writes their
 layout). :class:`MilkCamera` delivers each new ``cnt0`` of a stream as a frame (frame number
 ``cnt0``; frames overwritten before they were read are counted in ``dropped``). With
 ``wake = "semaphore"`` it sleeps on its own stream semaphore through libc's
@@ -26,11 +26,11 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as sp
 
-from drivers._validate import as_bool, as_int, as_real, positive
-from drivers.actuator import Actuator, Conversion, LimitPolicy
-from drivers.camera import Camera, FrameMeta, saturation_flag
-from drivers.errors import ActuatorError, CameraError, DriverError, FrameTimeout
-from drivers.milk_stream import MilkStream, semaphores_available, stream_path
+from ffloop.drivers._validate import as_bool, as_int, as_real, positive
+from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
+from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
+from ffloop.drivers.errors import ActuatorError, CameraError, DriverError, FrameTimeout
+from ffloop.drivers.milk_stream import MilkStream, semaphores_available, stream_path
 
 __all__ = ["MilkActuator", "MilkCamera"]
 
@@ -280,7 +280,7 @@ class MilkActuator(Actuator):
     flip_x, flip_y : bool
         Registration of the F&F grid on the DM (see above).
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
-        As :class:`~drivers.actuator.Actuator`.
+        As :class:`~ffloop.drivers.actuator.Actuator`.
     """
 
     def __init__(

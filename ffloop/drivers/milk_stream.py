@@ -25,7 +25,7 @@ reader claims one semaphore (its PID in the reader PID slot) and waits on it, th
 ``sem_clockwait`` (``ctypes``: ``ctypes`` releases the GIL while it waits).
 
 :func:`create_stream` makes a new stream in the same layout (tests, simulators, a bench
-without milk). The drivers that use streams are in :mod:`drivers.milk`.
+without milk). The drivers that use streams are in :mod:`ffloop.drivers.milk`.
 """
 
 from __future__ import annotations
@@ -46,8 +46,8 @@ from typing import Any, cast
 
 import numpy as np
 
-from drivers._validate import as_int
-from drivers.errors import DriverError
+from ffloop.drivers._validate import as_int
+from ffloop.drivers.errors import DriverError
 
 __all__ = [
     "DATATYPES",

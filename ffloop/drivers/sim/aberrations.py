@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from drivers.sim.rotation import turned_pupil
+from ffloop.drivers.sim.rotation import turned_pupil
 from ffloop.metrics import residual_rms
 from ffloop.optics.modes import segment_ptt_modes, zernike_modes
 from ffloop.optics.pupils import clear_pupil

@@ -2,7 +2,7 @@
 
 ::
 
-    from drivers.factory import build_actuator, build_camera
+    from ffloop.drivers.factory import build_actuator, build_camera
 
     camera = build_camera(cfg)        # not opened
     actuator = build_actuator(cfg)    # not opened
@@ -10,7 +10,7 @@
 Each driver gets its section's options (``cfg.camera.driver_options()``) and, for actuators,
 ``n_pupil = cfg.ff.pupil_px``. Simulated drivers also get the simulated bench: the one passed
 in, or the bench of this configuration that has no driver of that role yet
-(:meth:`drivers.sim.shared.SimulatedBench.for_setup`), so a camera and an actuator built one
+(:meth:`ffloop.drivers.sim.shared.SimulatedBench.for_setup`), so a camera and an actuator built one
 after the other see the same bench, and a later pair gets a fresh one. Nothing is imported until a kind is built (vendor SDKs
 load when the driver is opened).
 """
@@ -19,14 +19,14 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Literal
 
-from drivers.actuator import Actuator
-from drivers.camera import Camera
-from drivers.registry import ACTUATORS, CAMERAS
+from ffloop.drivers.actuator import Actuator
+from ffloop.drivers.camera import Camera
+from ffloop.drivers.registry import ACTUATORS, CAMERAS
 
 if TYPE_CHECKING:
-    from drivers.sim.bench import OpticalBench
-    from drivers.sim.shared import SimulatedBench
     from ffloop.config import Config
+    from ffloop.drivers.sim.bench import OpticalBench
+    from ffloop.drivers.sim.shared import SimulatedBench
 
 __all__ = ["build_actuator", "build_camera", "simulated_bench"]
 
@@ -41,7 +41,7 @@ def simulated_bench(
 ) -> SimulatedBench:
     """The simulated bench of ``cfg`` for a driver of ``role`` (``None``: a bench free for
     both, to hand to both builders), or the holder of ``bench`` when given."""
-    from drivers.sim.shared import SimulatedBench
+    from ffloop.drivers.sim.shared import SimulatedBench
 
     if bench is not None:
         return SimulatedBench.of(bench)
@@ -64,7 +64,7 @@ def build_camera(cfg: Config, bench: OpticalBench | SimulatedBench | None = None
 
     Raises
     ------
-    drivers.errors.DriverError
+    ffloop.drivers.errors.DriverError
         The driver module cannot be loaded.
     ValueError, TypeError
         The driver refused an option (the configuration had already checked its type).

@@ -2,7 +2,7 @@
 
 One :class:`OpticalBench` holds the pupil (with an apodiser F&F is not told about), the
 aberrations (static, drifting LWE, per-frame XAO halo), one corrector, an optional tip-tilt
-mirror with its own centroid loop (:mod:`drivers.sim.tiptilt`) and one detector. Whatever the
+mirror with its own centroid loop (:mod:`ffloop.drivers.sim.tiptilt`) and one detector. Whatever the
 corrector applies is in the phase of the next exposure: the phase is aberration + corrector
 + tip-tilt mirror. The pupil (spiders and LWE) can turn at run time (field tracking).
 
@@ -25,8 +25,9 @@ from typing import TypedDict
 
 import numpy as np
 
-from drivers.sim import coronagraph, fitting
-from drivers.sim.aberrations import (
+from ffloop import metrics
+from ffloop.drivers.sim import coronagraph, fitting
+from ffloop.drivers.sim.aberrations import (
     LWE_PATTERNS,
     DriftingLwe,
     LweScreen,
@@ -35,13 +36,12 @@ from drivers.sim.aberrations import (
     lwe_screen,
     ncpe,
 )
-from drivers.sim.apodisers import APODISER_NAMES, apodiser
-from drivers.sim.correctors import DmCorrector, SlmCorrector, interpolation_matrix
-from drivers.sim.detectors import CoolSnapDetector, Detector, Hawaii1Detector
-from drivers.sim.registration import Registration
-from drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil
-from drivers.sim.tiptilt import TipTilt
-from ffloop import metrics
+from ffloop.drivers.sim.apodisers import APODISER_NAMES, apodiser
+from ffloop.drivers.sim.correctors import DmCorrector, SlmCorrector, interpolation_matrix
+from ffloop.drivers.sim.detectors import CoolSnapDetector, Detector, Hawaii1Detector
+from ffloop.drivers.sim.registration import Registration
+from ffloop.drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil
+from ffloop.drivers.sim.tiptilt import TipTilt
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.pupils import make_pupil
 
@@ -61,7 +61,7 @@ class BenchSpec:
     wavelength_nm : bench (and corrector) wavelength; the detector sampling is given at it
     pupil, pupil_px, pupil_rotation_deg : bench aperture ``clear`` or ``vlt``, grid size
         (273 = the MITHIC SLM; ~240 for the VLT/DTTS case), rotation of pupil and segments
-    apodiser : one of ``drivers.sim.apodisers.APODISER_NAMES``
+    apodiser : one of ``ffloop.drivers.sim.apodisers.APODISER_NAMES``
     lwe_pv_nm, lwe_pattern : LWE amplitude (0: none) and pattern (random/paper/extreme)
     low_order_rms_nm : random Noll 4..22 aberration (0: none)
     ncpe_rms_nm : 1/f^2 quasi-static screen (0: none)
@@ -79,12 +79,12 @@ class BenchSpec:
     read_noise_e, frame_rate_hz : detector overrides (None: the detector's default)
     tip_tilt_loop, tip_tilt_loop_gain, tip_tilt_zero_point_px : the DTTS centroid loop on
         its own tip-tilt mirror, its gain, and where it puts the centroid ((y, x) pixels of
-        the detector frame from pixel ``fov_px // 2``); see :mod:`drivers.sim.tiptilt`
+        the detector frame from pixel ``fov_px // 2``); see :mod:`ffloop.drivers.sim.tiptilt`
     tip_tilt_jitter_lod : fresh global tilt of every frame, standard deviation per axis in
         lambda/D (0: none)
     actuator_shift_px, actuator_rotation_deg, actuator_magnification : registration of the
         corrector's command grid on the pupil ((y, x) in F&F pixels, degrees
-        counter-clockwise, size ratio); see :mod:`drivers.sim.registration`
+        counter-clockwise, size ratio); see :mod:`ffloop.drivers.sim.registration`
     slm_lut_gain : phase the SLM makes per phase asked of a grey level (1: calibrated)
     pupil_rotation_rate_deg_s : the pupil (spiders, LWE) turns at this rate with the bench
         clock (field tracking; 0: fixed)
@@ -293,7 +293,7 @@ class OpticalBench:
     halo : optional per-frame XAO residual, drawn afresh for every exposure
     ff_pupil : (m, m) pupil F&F should assume (geometric, no apodiser), for convenience
     static_lwe : optional static LWE, part of the static aberration, that turns with the pupil
-    tip_tilt : optional tip-tilt mirror, loop and jitter (:class:`~drivers.sim.tiptilt.TipTilt`)
+    tip_tilt : optional tip-tilt mirror, loop and jitter (:class:`~ffloop.drivers.sim.tiptilt.TipTilt`)
     pupil_kind, pupil_rotation_deg : what ``pupil`` is (``clear`` or ``vlt``) and its angle,
         so that :meth:`set_pupil_rotation_deg` can turn it (``None``: it cannot turn)
     pupil_rotation_rate_deg_s : the pupil turns at this rate as :meth:`advance` goes
