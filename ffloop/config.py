@@ -1,28 +1,33 @@
 """The ffloop configuration: TOML validated by pydantic, with dotted-path overrides.
 
-Every model forbids unknown keys, so a typo is an error that names the key. Driver
-sections are discriminated unions on ``kind``.
+Every model forbids unknown keys, so a typo is an error that names the key. A driver section
+is validated by the options model of its ``kind``'s driver, found in the driver registry.
 """
 
 from __future__ import annotations
 
-import math
 import tomllib
 import types
 import typing
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Self, Union
 
 from pydantic import (
     AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
+    PlainValidator,
     ValidationError,
+    create_model,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
+from ffloop.drivers.errors import DriverError
+from ffloop.drivers.options import DriverOptions, Finite
+from ffloop.drivers.registry import ACTUATORS, CAMERAS, Registry
 from ffloop.endpoints import is_loopback_endpoint, is_loopback_host
 from ffloop.ff.engines import ALGORITHMS
 
@@ -30,21 +35,8 @@ if TYPE_CHECKING:
     from ffloop.drivers.sim.shared import BenchSetup
 
 
-# A camera's read-out window: (x, y, width, height) in unbinned sensor pixels.
-SensorRoi = tuple[
-    Annotated[int, Field(ge=0)],
-    Annotated[int, Field(ge=0)],
-    Annotated[int, Field(ge=1)],
-    Annotated[int, Field(ge=1)],
-]
-Binning = tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]]  # (x, y) pixels
-
-
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-
-Finite = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class BenchConfig(Strict):
@@ -93,326 +85,104 @@ class BenchConfig(Strict):
 
 
 # ---------------------------------------------------------------------- drivers
-# Each driver section is a model with exactly the options its driver's constructor takes (the
-# factory ``ffloop.drivers.factory`` passes them through), plus ``kind``. Options the driver gets from
-# elsewhere are not repeated: the F&F resolution (``n_pupil``) is ``ff.pupil_px``, and the
-# simulated drivers get the shared bench. The ``sim-*`` camera fields listed in ``BENCH_FIELDS``
-# shape the simulated bench's detector rather than the driver.
+# A [camera] or [actuator] section is validated by the options model its driver declares
+# (``ffloop.drivers.options``), found in the registry by ``kind``: a driver registered at run
+# time is configurable like the built-in ones, and its options are written in one place.
 
-SIMULATED_CAMERAS = ("sim-hawaii", "sim-coolsnap")
-SIMULATED_ACTUATORS = ("sim-slm", "sim-saxo")
-INF = float("inf")
-PixelYX = tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]]
-LimitPolicy = Literal["clip", "refuse"]
+DRIVER_REGISTRIES: dict[str, Registry[Any]] = {"camera": CAMERAS, "actuator": ACTUATORS}
+_SECTION_MODELS: dict[tuple[str, str, type[DriverOptions]], type[DriverOptions]] = {}
 
 
-class DriverConfig(Strict):
-    """A driver section: ``kind`` plus the driver's constructor options."""
+def section_model(role: str, kind: str) -> type[DriverOptions]:
+    """The model of a ``role`` section of ``kind``: the driver's options plus ``kind``.
 
-    BENCH_FIELDS: ClassVar[tuple[str, ...]] = ()
-
-    def driver_options(self) -> dict[str, Any]:
-        """Keyword arguments for the driver's constructor."""
-        skip = {"kind", *self.BENCH_FIELDS}
-        return {name: getattr(self, name) for name in type(self).model_fields if name not in skip}
-
-
-class SimCameraFaults(DriverConfig):
-    """Fault knobs of the simulated cameras (``ffloop.drivers.sim.cameras``)."""
-
-    stall_after_frames: int | None = Field(None, ge=0)
-    stall_s: float | None = Field(None, gt=0)  # None: the stall lasts until changed at run time
-    nan_pixels: list[PixelYX] = []
-    saturated_pixels: list[PixelYX] = []
-    error_every_n_frames: int | None = Field(None, ge=1)
-
-    @model_validator(mode="after")
-    def _exposure_fits_a_frame(self) -> Self:
-        exposure = getattr(self, "exposure_s", None)
-        rate = self.frame_rate_hz  # type: ignore[attr-defined]
-        if exposure is not None and exposure * rate > 1.0 + 1e-9:
-            raise ValueError(
-                f"exposure_s={exposure} is longer than a frame at frame_rate_hz={rate}"
-            )
-        return self
-
-
-class SimHawaiiCameraConfig(SimCameraFaults):
-    """``sim-hawaii``: the SPHERE DTTS (Hawaii-I), simulated."""
-
-    BENCH_FIELDS = ("fov_px", "sampling_px_per_lod", "frame_rate_hz", "read_noise_e")
-    kind: Literal["sim-hawaii"] = "sim-hawaii"
-    fov_px: int = Field(32, ge=8, le=512)
-    sampling_px_per_lod: float = Field(3.5, gt=1.0, le=20.0)
-    # up to 4 kHz, beyond the real DTTS (1 kHz, ffloop/drivers/dtts.py), to measure the loop's margin
-    frame_rate_hz: float = Field(100.0, ge=1.0, le=4000.0)  # nominal: bench clock, exposure
-    read_noise_e: float | None = Field(None, ge=0)
-    exposure_s: float | None = Field(None, ge=2.5e-4, le=1.0)  # None: 1 / frame_rate_hz
-
-
-class SimCoolsnapCameraConfig(SimCameraFaults):
-    """``sim-coolsnap``: the MITHIC CoolSnap HQ2, simulated.
-
-    ``fov_px`` and ``sampling_px_per_lod`` are the F&F frame (32 px at 3.3 on MITHIC);
-    ``numerical_binning`` says who bins the native 9.6 px per lambda/D to it: the simulated
-    camera (``"camera"``) or the worker (``"worker"``: the camera delivers the CCD's own pixels,
-    the ``roi`` (default the full frame) with on-chip ``binning``).
+    Raises
+    ------
+    ffloop.drivers.errors.DriverError
+        ``kind`` is not registered or its driver cannot be loaded.
     """
-
-    BENCH_FIELDS = ("fov_px", "sampling_px_per_lod", "frame_rate_hz", "read_noise_e")
-    kind: Literal["sim-coolsnap"] = "sim-coolsnap"
-    fov_px: int = Field(32, ge=8, le=512)
-    sampling_px_per_lod: float = Field(3.3, gt=1.0, le=9.6)
-    frame_rate_hz: float = Field(10.0, gt=0, le=100)
-    read_noise_e: float | None = Field(None, ge=0)
-    numerical_binning: Literal["camera", "worker"] = "camera"
-    exposure_s: float = Field(1e-3, ge=1e-5, le=60.0)
-    roi: SensorRoi | None = None
-    binning: Binning = (1, 1)
-    psf_xy_px: tuple[Annotated[int, Field(ge=0)], Annotated[int, Field(ge=0)]] | None = None
-
-    @model_validator(mode="after")
-    def _sensor_options_need_native_frames(self) -> Self:
-        if self.numerical_binning == "camera":
-            used = [k for k in ("roi", "psf_xy_px") if getattr(self, k) is not None]
-            if self.binning != (1, 1):
-                used.append("binning")
-            if used:
-                raise ValueError(
-                    f"{', '.join(used)} need numerical_binning = 'worker' (allowed: "
-                    "'camera', 'worker'); with 'camera' the frames are binned numerically"
-                )
-        return self
+    options = DRIVER_REGISTRIES[role].options(kind)
+    key = (role, kind, options)
+    model = _SECTION_MODELS.get(key)
+    if model is None:
+        model = create_model(
+            options.__name__,
+            __base__=options,
+            __module__=options.__module__,
+            kind=(Literal[kind], kind),  # type: ignore[valid-type]
+        )
+        _SECTION_MODELS[key] = model
+    return model
 
 
-class DttsCameraConfig(DriverConfig):
-    """``dtts``: real DTTS frames from the instrument gateway's ZeroMQ stream."""
-
-    kind: Literal["dtts"] = "dtts"
-    endpoint: str = Field(pattern=r"^[a-z]+://.+")
-    shape: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]] = (32, 32)
-    dtype: str = "<u2"
-    sampling_px_per_lod: float = Field(3.5, gt=0)
-    wavelength_nm: float = Field(1536.0, gt=0)
-    nominal_exposure_s: float = Field(1e-3, gt=0)
-    max_rate_hz: float = Field(1000.0, gt=0)
-    saturation_level: float | None = None
-    rcvhwm: int = Field(64, ge=1)
-    topic: str = Field("dtts.frame", min_length=1)
-    log_interval_s: float = Field(10.0, gt=0)
-
-    def driver_options(self) -> dict[str, Any]:
-        options = super().driver_options()
-        options["topic"] = self.topic.encode()
-        return options
+def simulated_kinds(role: str) -> tuple[str, ...]:
+    """The registered kinds of ``role`` that drive the simulated bench (those that load)."""
+    registry = DRIVER_REGISTRIES[role]
+    found = []
+    for kind in registry.kinds():
+        try:
+            simulated = registry.options(kind).SIMULATED
+        except DriverError:
+            continue
+        if simulated:
+            found.append(kind)
+    return tuple(found)
 
 
-class FitsReplayCameraConfig(DriverConfig):
-    """``fits-replay``: a recorded FITS cube replayed at a chosen rate."""
+def _driver_section(role: str) -> Any:
+    registry = DRIVER_REGISTRIES[role]
 
-    kind: Literal["fits-replay"] = "fits-replay"
-    path: str = Field(min_length=1)
-    hdu: int | str | None = None
-    loop: bool = False
-    drop_late: bool = False
-    sampling_px_per_lod: float | None = Field(None, gt=0)
-    wavelength_nm: float | None = Field(None, gt=0)
-    exposure_s: float | None = Field(None, gt=0)
-    saturation_level: float | None = None
-    max_rate_hz: float = Field(10_000.0, gt=0)
-    memmap: bool = True
+    def validate(value: Any) -> DriverOptions:
+        if isinstance(value, DriverOptions):
+            kind = getattr(value, "kind", None)
+            if kind in registry and type(value) is section_model(role, kind):
+                return value
+            value = value.model_dump()  # another model's section: validated again
+        if not isinstance(value, dict):
+            raise PydanticCustomError(
+                "section_type", "expected a table with a kind, got {got}", {"got": repr(value)}
+            )
+        kind = value.get("kind")
+        expected = ", ".join(repr(k) for k in registry.kinds())
+        if kind is None:
+            raise PydanticCustomError(
+                "union_tag_not_found", "kind missing", {"expected_tags": expected}
+            )
+        if not isinstance(kind, str) or kind not in registry:
+            raise PydanticCustomError(
+                "union_tag_invalid",
+                "unknown kind {tag}",
+                {"tag": str(kind), "expected_tags": expected},
+            )
+        try:
+            model = section_model(role, kind)
+        except DriverError as exc:
+            raise PydanticCustomError(
+                "driver_unavailable", "{error}", {"error": str(exc)}
+            ) from None
+        try:
+            return model.model_validate(value)
+        except ValidationError as exc:
+            # The kind goes into each location, as a discriminated union puts its tag.
+            raise ValidationError.from_exception_data(
+                exc.title,
+                [
+                    {
+                        "type": PydanticCustomError(e["type"], "{msg}", {"msg": e["msg"]}),
+                        "loc": (kind, *e["loc"]),
+                        "input": e["input"],
+                    }
+                    for e in exc.errors()
+                ],
+            ) from None
 
-
-class PvcamCameraConfig(DriverConfig):
-    """``pvcam``: the CoolSnap HQ2 through Photometrics PVCAM (extra ``pvcam``)."""
-
-    kind: Literal["pvcam"] = "pvcam"
-    camera_name: str | None = None
-    sampling_px_per_lod: float = Field(9.6, gt=0)  # unbinned pixels
-    wavelength_nm: float = Field(677.0, gt=0)
-    exposure_s: float = Field(1e-3, gt=0)
-    roi: SensorRoi | None = None
-    binning: Binning = (1, 1)
-    buffer_frame_count: int = Field(16, ge=2)
-    max_rate_hz: float = Field(30.0, gt=0)
-    saturation_level: float | None = None
-    readout_port: int | None = None
-    gain: int | None = None
-    clear_mode: str | int | None = None
-
-
-MilkStreamName = Annotated[str, Field(pattern=r"^[^/\x00]{1,79}$")]
-
-
-class MilkCameraConfig(DriverConfig):
-    """``milk``: frames from a CACAO / milk shared-memory stream (``docs/milk.md``)."""
-
-    kind: Literal["milk"] = "milk"
-    stream: MilkStreamName
-    shm_dir: str | None = None  # None: $MILK_SHM_DIR, /milk/shm, /tmp (as ImageStreamIO)
-    shape: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]] | None = None
-    sampling_px_per_lod: float = Field(gt=0)
-    wavelength_nm: float = Field(gt=0)
-    exposure_s: float = Field(1e-3, gt=0)
-    max_rate_hz: float = Field(10_000.0, gt=0)
-    saturation_level: float | None = None
-    wake: Literal["semaphore", "poll"] = "semaphore"
-    semaphore_index: int | None = Field(None, ge=0, le=65535)
-    poll_interval_s: float = Field(1e-4, gt=0, le=1)
+    return PlainValidator(validate)
 
 
-CameraConfig = Annotated[
-    SimHawaiiCameraConfig
-    | SimCoolsnapCameraConfig
-    | DttsCameraConfig
-    | FitsReplayCameraConfig
-    | PvcamCameraConfig
-    | MilkCameraConfig,
-    Field(discriminator="kind"),
-]
-
-
-class ActuatorLimits(DriverConfig):
-    """Limits every actuator takes (``ffloop.drivers.actuator.Actuator``)."""
-
-    stroke_rad: float = Field(gt=0)
-    max_step_rad: float = Field(INF, gt=0)
-    limit_policy: LimitPolicy = "clip"
-    settle_time_s: float = Field(ge=0)
-
-
-class SimActuatorFaults(ActuatorLimits):
-    """Slow settling and failures of the simulated actuators (``ffloop.drivers.sim.actuators``)."""
-
-    block_until_settled: bool = False
-    fail_every_n: int | None = Field(None, ge=1)
-    fail_after_n: int | None = Field(None, ge=0)
-
-
-class SlmRegistration(Strict):
-    """Where the F&F pupil sits on the SLM panel and how phase becomes grey levels."""
-
-    panel_shape: tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]] = (1024, 1272)
-    pupil_center_xy_px: tuple[float, float] | None = None
-    rotation_deg: float = 0.0
-    flip_x: bool = False
-    flip_y: bool = False
-    interpolation_order: Literal[1, 3] = 1
-    flat_path: str | None = None
-    flat_units: Literal["rad", "grey"] = "rad"
-    grey_2pi: int = Field(213, ge=2, le=256)
-
-
-class SlmActuatorConfig(SlmRegistration, ActuatorLimits):
-    """``slm``: the Hamamatsu LCOS-SLM, on its display output or a file sink."""
-
-    kind: Literal["slm"] = "slm"
-    stroke_rad: float = Field(4.0 * math.pi, gt=0)
-    settle_time_s: float = Field(0.1, ge=0)
-    pupil_diameter_px: float = Field(273.0, gt=0)
-    lut_path: str | None = None
-    sink: Literal["file", "display"] = "file"
-    sink_dir: str | None = None
-    file_format: Literal["png", "npy", "fits"] = "png"
-    basename: str = Field("slm", pattern=r"^[^/]+$")
-    history: bool = False
-    display_index: int = Field(1, ge=0)
-
-    @model_validator(mode="after")
-    def _file_sink_needs_a_directory(self) -> Self:
-        if self.sink == "file" and self.sink_dir is None:
-            raise ValueError("sink = 'file' needs sink_dir (or sink = 'display')")
-        return self
-
-
-class SimSlmActuatorConfig(SlmRegistration, SimActuatorFaults):
-    """``sim-slm``: the LCOS-SLM, simulated (the same mapping, applied to the bench)."""
-
-    kind: Literal["sim-slm"] = "sim-slm"
-    stroke_rad: float = Field(4.0 * math.pi, gt=0)
-    settle_time_s: float = Field(0.1, ge=0)
-    pupil_diameter_px: float | None = Field(None, gt=0)  # None: the bench's beam (bench.pupil_px)
-
-
-class ShackHartmannOptions(Strict):
-    """The SAXO Shack-Hartmann geometry (``ffloop.drivers.saxo.ShackHartmannModel``)."""
-
-    n_subap: int = Field(40, ge=1)
-    telescope_diameter_m: float = Field(8.0, gt=0)
-    obscuration: float = Field(0.14, ge=0, lt=1)
-    illumination_threshold: float = Field(0.5, gt=0, le=1)
-    valid_mask_path: str | None = None
-    rotation_deg: float = 0.0
-    flip_x: bool = False
-    flip_y: bool = False
-    max_slope_px: float = Field(INF, gt=0)
-
-
-class SaxoActuatorConfig(ShackHartmannOptions, ActuatorLimits):
-    """``saxo``: reference-slope offsets to the SAXO RTC gateway or FITS files."""
-
-    kind: Literal["saxo"] = "saxo"
-    stroke_rad: float = Field(2.0 * math.pi, gt=0)
-    settle_time_s: float = Field(0.5, ge=0)
-    sink: Literal["req", "push", "file"] = "req"
-    endpoint: str | None = Field(None, pattern=r"^[a-z]+://.+")
-    request_timeout_s: float = Field(2.0, gt=0)
-    sink_dir: str | None = None
-    basename: str = Field("saxo_refslopes", pattern=r"^[^/]+$")
-    history: bool = False
-    wavelength_nm: float = Field(1536.0, gt=0)
-    pixel_scale_arcsec_per_px: float = Field(gt=0)
-    rcond: float = Field(1e-9, gt=0)
-
-    @model_validator(mode="after")
-    def _sink_needs_a_target(self) -> Self:
-        if self.sink in ("req", "push") and self.endpoint is None:
-            raise ValueError(f"sink = {self.sink!r} needs endpoint (e.g. 'tcp://saxo-gw:5571')")
-        if self.sink == "file" and self.sink_dir is None:
-            raise ValueError("sink = 'file' needs sink_dir")
-        return self
-
-
-class SimSaxoActuatorConfig(ShackHartmannOptions, SimActuatorFaults):
-    """``sim-saxo``: SAXO offsets, simulated: an AO loop around a 41x41 DM on the bench."""
-
-    kind: Literal["sim-saxo"] = "sim-saxo"
-    stroke_rad: float = Field(2.0 * math.pi, gt=0)
-    settle_time_s: float = Field(0.02, ge=0)
-    wavelength_nm: float | None = Field(None, gt=0)  # None: the bench's
-    pixel_scale_arcsec_per_px: float = Field(0.4, gt=0)
-    smoothness: float = Field(1e-3, ge=0)
-    regularisation: float = Field(1e-6, gt=0)
-    stuck_actuators: list[
-        tuple[Annotated[int, Field(ge=0, le=40)], Annotated[int, Field(ge=0, le=40)], float]
-    ] = []
-    actuator_stroke_rad: float | None = Field(None, gt=0)
-
-
-class MilkActuatorConfig(ActuatorLimits):
-    """``milk``: commands written to a CACAO DM channel stream (``docs/milk.md``)."""
-
-    kind: Literal["milk"] = "milk"
-    stream: MilkStreamName
-    shm_dir: str | None = None
-    wavelength_nm: float = Field(gt=0)
-    wavefront_nm_per_unit: float = Field(gt=0)  # 2000: a channel in um of DM surface
-    pupil_diameter_act: float = Field(gt=0)
-    pupil_center_xy_act: tuple[float, float] | None = None  # None: the actuator grid's centre
-    rotation_deg: float = 0.0
-    flip_x: bool = False
-    flip_y: bool = False
-    settle_time_s: float = Field(1e-3, ge=0)
-
-
-ActuatorConfig = Annotated[
-    SlmActuatorConfig
-    | SimSlmActuatorConfig
-    | SaxoActuatorConfig
-    | SimSaxoActuatorConfig
-    | MilkActuatorConfig,
-    Field(discriminator="kind"),
-]
+# Any: the model depends on the kind (section_model); code that needs a kind's own options
+# narrows with isinstance on the driver's options class.
+CameraConfig = Annotated[Any, _driver_section("camera")]
+ActuatorConfig = Annotated[Any, _driver_section("actuator")]
 
 
 @dataclass(frozen=True)
@@ -684,8 +454,8 @@ class WebConfig(Strict):
 
 class Config(Strict):
     bench: BenchConfig = BenchConfig()
-    camera: CameraConfig = SimCoolsnapCameraConfig()
-    actuator: ActuatorConfig = SimSlmActuatorConfig()
+    camera: CameraConfig = Field(default_factory=lambda: section_model("camera", "sim-coolsnap")())
+    actuator: ActuatorConfig = Field(default_factory=lambda: section_model("actuator", "sim-slm")())
     ff: FFConfig = FFConfig()
     simulation: SimulationConfig = SimulationConfig()
     bus: BusConfig = Field(default_factory=BusConfig)
@@ -726,11 +496,11 @@ class Config(Strict):
 
     @model_validator(mode="after")
     def _simulated_drivers_go_together(self) -> Self:
-        cam_sim = self.camera.kind in SIMULATED_CAMERAS
-        act_sim = self.actuator.kind in SIMULATED_ACTUATORS
+        cam_sim = self.camera.SIMULATED
+        act_sim = self.actuator.SIMULATED
         if cam_sim != act_sim:
             sim, real = ("camera", "actuator") if cam_sim else ("actuator", "camera")
-            allowed = SIMULATED_ACTUATORS if cam_sim else SIMULATED_CAMERAS
+            allowed = simulated_kinds(real)
             raise ValueError(
                 f"{sim}.kind = {getattr(self, sim).kind!r} is simulated but "
                 f"{real}.kind = {getattr(self, real).kind!r} is real hardware; the simulated "
@@ -797,7 +567,7 @@ class Config(Strict):
     @property
     def simulated(self) -> bool:
         """True when the camera and the actuator are the simulated bench's."""
-        return self.camera.kind in SIMULATED_CAMERAS
+        return bool(self.camera.SIMULATED)
 
     def simulated_bench_setup(self) -> BenchSetup:
         """The plain values the simulated drivers' shared bench is built from.
@@ -814,19 +584,21 @@ class Config(Strict):
         ValueError
             The camera or the actuator is not simulated.
         """
+        from ffloop.drivers.sim.actuators import SimSaxoOptions, SimSlmOptions
         from ffloop.drivers.sim.bench import BenchSpec
+        from ffloop.drivers.sim.cameras import SimCoolsnapOptions, SimHawaiiOptions
         from ffloop.drivers.sim.detectors import CoolSnapDetector, coolsnap_native_fov
         from ffloop.drivers.sim.shared import BenchSetup
 
         b, cam, act = self.bench, self.camera, self.actuator
-        if not isinstance(cam, SimHawaiiCameraConfig | SimCoolsnapCameraConfig) or not isinstance(
-            act, SimSlmActuatorConfig | SimSaxoActuatorConfig
+        if not isinstance(cam, SimHawaiiOptions | SimCoolsnapOptions) or not isinstance(
+            act, SimSlmOptions | SimSaxoOptions
         ):
             # ValueError, not TypeError: a configuration value, not a programming error.
             raise ValueError(
                 f"the simulated bench needs simulated drivers, got camera.kind={cam.kind!r} and "
-                f"actuator.kind={act.kind!r} (simulated: camera {SIMULATED_CAMERAS}, "
-                f"actuator {SIMULATED_ACTUATORS})"
+                f"actuator.kind={act.kind!r} (simulated: camera {simulated_kinds('camera')}, "
+                f"actuator {simulated_kinds('actuator')})"
             )
         ff_spec = BenchSpec(
             wavelength_nm=b.wavelength_nm,
@@ -864,7 +636,7 @@ class Config(Strict):
         if b.tip_tilt_zero_point_px is not None:
             ff_spec.tip_tilt_zero_point_px = b.tip_tilt_zero_point_px
         camera_spec = ff_spec
-        if isinstance(cam, SimCoolsnapCameraConfig) and cam.numerical_binning == "worker":
+        if isinstance(cam, SimCoolsnapOptions) and cam.numerical_binning == "worker":
             native = CoolSnapDetector.NATIVE_SAMPLING
             window = coolsnap_native_fov(cam.fov_px, native, cam.sampling_px_per_lod)
             # the zero point is given in pixels of the F&F frame: the same place on native ones
@@ -880,7 +652,7 @@ class Config(Strict):
             camera_spec=camera_spec,
             ff_spec=ff_spec,
             exposure_s=1.0 / cam.frame_rate_hz if cam.exposure_s is None else cam.exposure_s,
-            grey_2pi=act.grey_2pi if isinstance(act, SimSlmActuatorConfig) else None,
+            grey_2pi=act.grey_2pi if isinstance(act, SimSlmOptions) else None,
         )
 
 
@@ -922,10 +694,11 @@ def _section_model(loc: tuple[Any, ...]) -> tuple[type[BaseModel] | None, list[s
             model = None
             continue
         annotation = field.annotation
-        if typing.get_origin(annotation) in (Union, types.UnionType) and parts:
-            tag = parts.pop(0)
-            members = [m for m in typing.get_args(annotation) if _kind_of(m) == tag]
-            model = members[0] if members else None
+        if model is Config and part in DRIVER_REGISTRIES and parts:
+            model = _loaded_section_model(str(part), parts.pop(0))
+        elif typing.get_origin(annotation) in (Union, types.UnionType) and parts:
+            parts.pop(0)  # the member of the union that failed
+            model = None
         elif isinstance(annotation, type) and issubclass(annotation, BaseModel):
             model = annotation
         else:
@@ -933,9 +706,11 @@ def _section_model(loc: tuple[Any, ...]) -> tuple[type[BaseModel] | None, list[s
     return model, path
 
 
-def _kind_of(model: Any) -> Any:
-    field = getattr(model, "model_fields", {}).get("kind")
-    return None if field is None else field.default
+def _loaded_section_model(role: str, kind: Any) -> type[BaseModel] | None:
+    try:
+        return section_model(role, str(kind))
+    except DriverError:
+        return None
 
 
 def _format(err: ValidationError) -> str:
@@ -945,11 +720,7 @@ def _format(err: ValidationError) -> str:
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] in ("union_tag_invalid", "union_tag_not_found"):
             path = _section_model(loc)[1]
-            field = Config.model_fields.get(path[0]) if len(path) == 1 else None
-            kinds = [_kind_of(m) for m in typing.get_args(field.annotation)] if field else []
-            expected = ", ".join(repr(k) for k in kinds) or e.get("ctx", {}).get(
-                "expected_tags", ""
-            )
+            expected = e.get("ctx", {}).get("expected_tags", "")
             if e["type"] == "union_tag_not_found":
                 got = "missing"
             else:

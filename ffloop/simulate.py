@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ffloop.config import SIMULATED_ACTUATORS, SIMULATED_CAMERAS, Config, ConfigError
+from ffloop.config import Config, ConfigError, simulated_kinds
 from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.ff.configure import ff_engine
 from ffloop.ff.engines import build_engine
@@ -26,9 +26,10 @@ def require_simulated(cfg: Config, command: str = "ffloop simulate") -> None:
 
     ``command`` names the command that needs the bench in the message (``ffloop demo``...).
     """
-    for section, allowed in (("camera", SIMULATED_CAMERAS), ("actuator", SIMULATED_ACTUATORS)):
+    for section in ("camera", "actuator"):
         kind = getattr(cfg, section).kind
-        if kind not in allowed:
+        if not getattr(cfg, section).SIMULATED:
+            allowed = simulated_kinds(section)
             raise ConfigError(
                 f"{section}.kind: {command} runs on the simulated bench, not on "
                 f"{kind!r}; allowed: {', '.join(repr(k) for k in allowed)}"

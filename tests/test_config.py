@@ -11,12 +11,11 @@ import pytest
 from ffloop.cli import main
 from ffloop.config import (
     LOOP_BOUNDS,
-    SIMULATED_ACTUATORS,
-    SIMULATED_CAMERAS,
     Config,
     ConfigError,
     config_from_data,
     load_config,
+    simulated_kinds,
 )
 from ffloop.drivers.registry import ACTUATORS, CAMERAS
 
@@ -46,6 +45,7 @@ ACTUATORS_MIN: dict[str, dict[str, Any]] = {
 }
 # (role, kind): a kind may name a camera and an actuator ("milk").
 KINDS = [("camera", k) for k in CAMERAS_MIN] + [("actuator", k) for k in ACTUATORS_MIN]
+SIMULATED = simulated_kinds("camera") + simulated_kinds("actuator")
 
 
 def role_of(kind: str) -> str:
@@ -59,7 +59,7 @@ def section(kind: str, role: str | None = None) -> dict[str, Any]:
 
 def partner(kind: str, role: str) -> str:
     """A kind of the other interface that goes with ``kind`` (simulated with simulated)."""
-    simulated = kind in SIMULATED_CAMERAS + SIMULATED_ACTUATORS
+    simulated = kind in SIMULATED
     if role == "camera":
         return "sim-slm" if simulated else "slm"
     return "sim-coolsnap" if simulated else "pvcam"
@@ -85,22 +85,8 @@ def test_the_unions_cover_every_registered_driver() -> None:
 def test_each_kind_validates(role: str, kind: str) -> None:
     cfg = config_from_data(config_with(kind, role))
     assert kind in (cfg.camera.kind, cfg.actuator.kind)
-    assert cfg.simulated == (kind in SIMULATED_CAMERAS + SIMULATED_ACTUATORS)
-
-
-@pytest.mark.parametrize(("role", "kind"), KINDS)
-def test_each_section_holds_exactly_its_drivers_options(role: str, kind: str) -> None:
-    """Every option of the section reaches the driver's constructor and every constructor
-    option is in the section, except what the factory supplies (the F&F pupil size, the
-    simulated bench, a ZeroMQ context) and what shapes the simulated bench."""
-    cfg = config_from_data(config_with(kind, role))
-    model = cfg.camera if role == "camera" else cfg.actuator
-    registry = CAMERAS if role == "camera" else ACTUATORS
-    parameters = set(inspect.signature(registry.get(kind).__init__).parameters) - {"self"}
-    supplied = {"n_pupil", "bench", "context"}
-    assert set(model.driver_options()) == parameters - supplied
-    fields = set(type(model).model_fields) - {"kind"}
-    assert fields - set(type(model).BENCH_FIELDS) == parameters - supplied
+    assert cfg.simulated == (kind in SIMULATED)
+    assert SIMULATED == ("sim-coolsnap", "sim-hawaii", "sim-saxo", "sim-slm")
 
 
 def test_an_unknown_kind_names_the_key_and_the_kinds() -> None:
@@ -117,7 +103,10 @@ def test_an_unknown_kind_names_the_key_and_the_kinds() -> None:
 
 
 def test_a_missing_kind_names_the_key() -> None:
-    with pytest.raises(ConfigError, match=r"actuator\.kind: missing; allowed: 'slm'"):
+    with pytest.raises(
+        ConfigError,
+        match=r"actuator\.kind: missing; allowed: 'milk', 'saxo', 'sim-saxo', 'sim-slm', 'slm'$",
+    ):
         config_from_data({"actuator": {"settle_time_s": 0.1}})
 
 

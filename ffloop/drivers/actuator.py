@@ -42,7 +42,7 @@ import threading
 import time
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Literal, NamedTuple, Self
+from typing import Any, ClassVar, NamedTuple, Self
 
 import numpy as np
 import structlog
@@ -51,10 +51,10 @@ from ffloop.drivers._limits import clip_step, copy_finite_peak
 from ffloop.drivers._limits import warm_up as warm_up_limits
 from ffloop.drivers._validate import as_int, non_negative, positive
 from ffloop.drivers.errors import ActuatorError, CommandRejected
+from ffloop.drivers.options import ActuatorOptions, DriverOptions, LimitPolicy
 
 __all__ = ["Actuator", "Applied", "Conversion", "LimitPolicy"]
 
-LimitPolicy = Literal["clip", "refuse"]
 _POLICIES = ("clip", "refuse")
 
 
@@ -111,6 +111,8 @@ class Actuator(abc.ABC):
     settle_time_s : float
         Time the device needs after :meth:`apply` before it holds the new shape.
     """
+
+    Options: ClassVar[type[DriverOptions]] = ActuatorOptions  # what a configuration may give
 
     def __init__(
         self,

@@ -34,13 +34,14 @@ import abc
 import math
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Self
+from typing import ClassVar, Self
 
 import numpy as np
 import structlog
 
 from ffloop.drivers._validate import as_int, as_real, positive
 from ffloop.drivers.errors import CameraError, NotSupported
+from ffloop.drivers.options import CameraOptions, DriverOptions
 
 __all__ = ["Camera", "FrameMeta", "Roi"]
 
@@ -101,6 +102,8 @@ class Camera(abc.ABC):
     wavelength_nm : float, optional
         Central wavelength of the images, in nanometres.
     """
+
+    Options: ClassVar[type[DriverOptions]] = CameraOptions  # what a configuration may give
 
     def __init__(
         self,

@@ -31,11 +31,13 @@ from typing import Any
 import msgpack
 import numpy as np
 import zmq
+from pydantic import Field
 
 from ffloop.bus import unique_map
 from ffloop.drivers._validate import as_int, positive
 from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
 from ffloop.drivers.errors import CameraError, FrameTimeout
+from ffloop.drivers.options import DriverOptions, Shape
 
 __all__ = ["DTTS_TOPIC", "REJECT_REASONS", "WIRE_VERSION", "DttsStreamCamera"]
 
@@ -62,6 +64,27 @@ REJECT_REASONS = (
     "non_monotonic_frame_number",
     "non_monotonic_timestamp",
 )
+
+
+class DttsOptions(DriverOptions):
+    """``dtts``: real DTTS frames from the instrument gateway's ZeroMQ stream."""
+
+    endpoint: str = Field(pattern=r"^[a-z]+://.+")
+    shape: Shape = (32, 32)
+    dtype: str = "<u2"
+    sampling_px_per_lod: float = Field(3.5, gt=0)
+    wavelength_nm: float = Field(1536.0, gt=0)
+    nominal_exposure_s: float = Field(1e-3, gt=0)
+    max_rate_hz: float = Field(1000.0, gt=0)
+    saturation_level: float | None = None
+    rcvhwm: int = Field(64, ge=1)
+    topic: str = Field(DTTS_TOPIC.decode(), min_length=1)  # sent as bytes
+    log_interval_s: float = Field(10.0, gt=0)
+
+    def driver_options(self) -> dict[str, Any]:
+        options = super().driver_options()
+        options["topic"] = self.topic.encode()
+        return options
 
 
 class _Reject(Exception):
@@ -101,6 +124,8 @@ class DttsStreamCamera(Camera):
     context : zmq.Context, optional
         Context to use (needed for ``inproc://`` endpoints); default the global instance.
     """
+
+    Options = DttsOptions
 
     def __init__(
         self,

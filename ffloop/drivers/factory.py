@@ -11,8 +11,8 @@ Each driver gets its section's options (``cfg.camera.driver_options()``) and, fo
 ``n_pupil = cfg.ff.pupil_px``. Simulated drivers also get the simulated bench: the one passed
 in, or the bench of this configuration that has no driver of that role yet
 (:meth:`ffloop.drivers.sim.shared.SimulatedBench.for_setup`), so a camera and an actuator built one
-after the other see the same bench, and a later pair gets a fresh one. Nothing is imported until a kind is built (vendor SDKs
-load when the driver is opened).
+after the other see the same bench, and a later pair gets a fresh one. A section whose options
+are ``SIMULATED`` takes the bench. Vendor SDKs load when the driver is opened.
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from ffloop.drivers.actuator import Actuator
 from ffloop.drivers.camera import Camera
+from ffloop.drivers.options import DriverOptions
 from ffloop.drivers.registry import ACTUATORS, CAMERAS
 
 if TYPE_CHECKING:
@@ -29,9 +30,6 @@ if TYPE_CHECKING:
     from ffloop.drivers.sim.shared import SimulatedBench
 
 __all__ = ["build_actuator", "build_camera", "simulated_bench"]
-
-SIM_CAMERAS = ("sim-hawaii", "sim-coolsnap")
-SIM_ACTUATORS = ("sim-slm", "sim-saxo")
 
 
 def simulated_bench(
@@ -48,15 +46,18 @@ def simulated_bench(
     return SimulatedBench.for_setup(cfg.simulated_bench_setup(), role)
 
 
-def _with_bench(
-    kind: str, simulated: tuple[str, ...], options: dict[str, Any], cfg: Config, bench: Any
-) -> dict[str, Any]:
-    if kind in simulated:
-        role = "camera" if simulated is SIM_CAMERAS else "actuator"
-        options["bench"] = simulated_bench(cfg, bench, role)  # type: ignore[arg-type]
+def _options(
+    role: Literal["camera", "actuator"], cfg: Config, bench: Any
+) -> tuple[str, dict[str, Any]]:
+    """The section's kind and the keyword arguments of its driver."""
+    section: DriverOptions = getattr(cfg, role)
+    kind: str = getattr(cfg, role).kind
+    options = section.driver_options()
+    if section.SIMULATED:
+        options["bench"] = simulated_bench(cfg, bench, role)
     elif bench is not None:
         raise ValueError(f"{kind!r} drives real hardware: it takes no simulated bench")
-    return options
+    return kind, options
 
 
 def build_camera(cfg: Config, bench: OpticalBench | SimulatedBench | None = None) -> Camera:
@@ -69,14 +70,12 @@ def build_camera(cfg: Config, bench: OpticalBench | SimulatedBench | None = None
     ValueError, TypeError
         The driver refused an option (the configuration had already checked its type).
     """
-    section = cfg.camera
-    options = _with_bench(section.kind, SIM_CAMERAS, section.driver_options(), cfg, bench)
-    return CAMERAS.create(section.kind, **options)
+    kind, options = _options("camera", cfg, bench)
+    return CAMERAS.create(kind, **options)
 
 
 def build_actuator(cfg: Config, bench: OpticalBench | SimulatedBench | None = None) -> Actuator:
     """The actuator of ``cfg.actuator`` (not opened), commanding ``cfg.ff.pupil_px`` maps."""
-    section = cfg.actuator
-    options = _with_bench(section.kind, SIM_ACTUATORS, section.driver_options(), cfg, bench)
+    kind, options = _options("actuator", cfg, bench)
     options["n_pupil"] = cfg.ff.pupil_px
-    return ACTUATORS.create(section.kind, **options)
+    return ACTUATORS.create(kind, **options)

@@ -29,12 +29,29 @@ from typing import Any
 
 import numpy as np
 from astropy.io import fits
+from pydantic import Field
 
 from ffloop.drivers._validate import as_bool, positive
 from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
 from ffloop.drivers.errors import CameraError, EndOfData, FrameTimeout
+from ffloop.drivers.options import DriverOptions
 
 __all__ = ["FitsReplayCamera"]
+
+
+class FitsReplayOptions(DriverOptions):
+    """``fits-replay``: a recorded FITS cube replayed at a chosen rate."""
+
+    path: str = Field(min_length=1)
+    hdu: int | str | None = None
+    loop: bool = False
+    drop_late: bool = False
+    sampling_px_per_lod: float | None = Field(None, gt=0)
+    wavelength_nm: float | None = Field(None, gt=0)
+    exposure_s: float | None = Field(None, gt=0)
+    saturation_level: float | None = None
+    max_rate_hz: float = Field(10_000.0, gt=0)
+    memmap: bool = True
 
 
 class FitsReplayCamera(Camera):
@@ -57,6 +74,8 @@ class FitsReplayCamera(Camera):
     memmap : bool
         Map the file instead of reading it (unscaled data only; scaled integer data is read).
     """
+
+    Options = FitsReplayOptions
 
     def __init__(
         self,

@@ -21,16 +21,18 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
+from pydantic import Field
 
 from ffloop.drivers._validate import as_bool, as_int, as_real, positive
 from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
 from ffloop.drivers.camera import Camera, FrameMeta, saturation_flag
 from ffloop.drivers.errors import ActuatorError, CameraError, DriverError, FrameTimeout
 from ffloop.drivers.milk_stream import MilkStream, semaphores_available, stream_path
+from ffloop.drivers.options import ActuatorOptions, DriverOptions, Shape
 
 __all__ = ["MilkActuator", "MilkCamera"]
 
@@ -38,6 +40,25 @@ Wake = Literal["semaphore", "poll"]
 
 
 # ------------------------------------------------------------------ camera
+MilkStreamName = Annotated[str, Field(pattern=r"^[^/\x00]{1,79}$")]
+
+
+class MilkCameraOptions(DriverOptions):
+    """``milk``: frames from a CACAO / milk shared-memory stream (``docs/milk.md``)."""
+
+    stream: MilkStreamName
+    shm_dir: str | None = None  # None: $MILK_SHM_DIR, /milk/shm, /tmp (as ImageStreamIO)
+    shape: Shape | None = None
+    sampling_px_per_lod: float = Field(gt=0)
+    wavelength_nm: float = Field(gt=0)
+    exposure_s: float = Field(1e-3, gt=0)
+    max_rate_hz: float = Field(10_000.0, gt=0)
+    saturation_level: float | None = None
+    wake: Literal["semaphore", "poll"] = "semaphore"
+    semaphore_index: int | None = Field(None, ge=0, le=65535)
+    poll_interval_s: float = Field(1e-4, gt=0, le=1)
+
+
 class MilkCamera(Camera):
     """Frames from a milk stream, as a camera process writes them.
 
@@ -65,6 +86,8 @@ class MilkCamera(Camera):
     poll_interval_s : float
         Pause between two reads of ``cnt0`` with ``wake = "poll"``.
     """
+
+    Options = MilkCameraOptions
 
     def __init__(
         self,
@@ -252,6 +275,21 @@ def _bilinear_matrix(
     return matrix
 
 
+class MilkActuatorOptions(ActuatorOptions):
+    """``milk``: commands written to a CACAO DM channel stream (``docs/milk.md``)."""
+
+    stream: MilkStreamName
+    shm_dir: str | None = None
+    wavelength_nm: float = Field(gt=0)
+    wavefront_nm_per_unit: float = Field(gt=0)  # 2000: a channel in um of DM surface
+    pupil_diameter_act: float = Field(gt=0)
+    pupil_center_xy_act: tuple[float, float] | None = None  # None: the actuator grid's centre
+    rotation_deg: float = 0.0
+    flip_x: bool = False
+    flip_y: bool = False
+    settle_time_s: float = Field(1e-3, ge=0)
+
+
 class MilkActuator(Actuator):
     """F&F commands written to a milk DM channel stream (CACAO's ``dmNNdispMM``).
 
@@ -283,6 +321,8 @@ class MilkActuator(Actuator):
         As :class:`~ffloop.drivers.actuator.Actuator`.
     """
 
+    Options = MilkActuatorOptions
+
     def __init__(
         self,
         *,
@@ -299,7 +339,7 @@ class MilkActuator(Actuator):
         stroke_rad: float,
         max_step_rad: float = float("inf"),
         limit_policy: LimitPolicy = "clip",
-        settle_time_s: float = 0.0,
+        settle_time_s: float = 1e-3,
     ) -> None:
         super().__init__(
             n_pupil=n_pupil,

@@ -24,10 +24,12 @@ import time
 from typing import Any
 
 import numpy as np
+from pydantic import Field
 
 from ffloop.drivers._validate import as_int, positive
 from ffloop.drivers.camera import Camera, FrameMeta, Roi, saturation_flag
 from ffloop.drivers.errors import CameraError, FrameTimeout, MissingExtra
+from ffloop.drivers.options import Binning, DriverOptions, SensorRoi
 
 __all__ = ["PVCAM_EXTRA_MESSAGE", "PvcamCamera"]
 
@@ -46,6 +48,23 @@ def _import_pyvcam() -> tuple[Any, Any, Any]:
     except ImportError as exc:
         raise MissingExtra(PVCAM_EXTRA_MESSAGE) from exc
     return pvc, PyvcamCamera, constants
+
+
+class PvcamOptions(DriverOptions):
+    """``pvcam``: the CoolSnap HQ2 through Photometrics PVCAM (extra ``pvcam``)."""
+
+    camera_name: str | None = None
+    sampling_px_per_lod: float = Field(9.6, gt=0)  # unbinned pixels
+    wavelength_nm: float = Field(677.0, gt=0)
+    exposure_s: float = Field(1e-3, gt=0)
+    roi: SensorRoi | None = None
+    binning: Binning = (1, 1)
+    buffer_frame_count: int = Field(16, ge=2)
+    max_rate_hz: float = Field(30.0, gt=0)
+    saturation_level: float | None = None
+    readout_port: int | None = None
+    gain: int | None = None
+    clear_mode: str | int | None = None
 
 
 class PvcamCamera(Camera):
@@ -76,6 +95,8 @@ class PvcamCamera(Camera):
     clear_mode : str or int, optional
         PVCAM clear mode (e.g. ``"Pre-Sequence"``), default left as is.
     """
+
+    Options = PvcamOptions
 
     def __init__(
         self,

@@ -4,6 +4,9 @@ The configuration names a driver by its kind (``kind = "dtts"``); the registry m
 ``"module:Class"`` string and imports the module only when the class is asked for. A machine
 without a vendor SDK, or without the simulator modules, can therefore still use every other
 driver. Modules must not import their SDK at import time either (they do it in ``open()``).
+A driver class declares what it can be configured with as ``Options``
+(:mod:`ffloop.drivers.options`); the configuration validates a section through it, so a kind
+registered here at run time is configurable like the built-in ones.
 
 >>> from ffloop.drivers.registry import CAMERAS
 >>> CAMERAS.kinds()[:3]
@@ -22,6 +25,7 @@ from typing import Any, Generic, TypeVar, cast
 from ffloop.drivers.actuator import Actuator
 from ffloop.drivers.camera import Camera
 from ffloop.drivers.errors import DriverError, UnknownDriver
+from ffloop.drivers.options import DriverOptions
 
 __all__ = ["ACTUATORS", "CAMERAS", "Registry"]
 
@@ -31,7 +35,7 @@ _TARGET = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
 
 
 class Registry(Generic[T]):
-    """A closed table ``kind -> "module:Class"`` with lazy, cached imports.
+    """A table ``kind -> "module:Class"`` with lazy, cached imports.
 
     Parameters
     ----------
@@ -62,6 +66,13 @@ class Registry(Generic[T]):
             self._targets[kind] = target
             self._classes.pop(kind, None)
 
+    def unregister(self, kind: str) -> None:
+        """Remove ``kind`` (a plug-in's, say); unknown kinds raise :class:`UnknownDriver`."""
+        self.target(kind)
+        with self._lock:
+            self._targets.pop(kind, None)
+            self._classes.pop(kind, None)
+
     def kinds(self) -> tuple[str, ...]:
         """Registered kinds, sorted."""
         return tuple(sorted(self._targets))
@@ -90,6 +101,16 @@ class Registry(Generic[T]):
             cls = cast("type[T]", loaded)
             self._classes[kind] = cls
             return cls
+
+    def options(self, kind: str) -> type[DriverOptions]:
+        """The options model the driver of ``kind`` declares (its class's ``Options``)."""
+        cls = self.get(kind)
+        model = getattr(cls, "Options", None)
+        if not (isinstance(model, type) and issubclass(model, DriverOptions)):
+            raise DriverError(
+                f"{self._what} kind {kind!r}: {cls.__name__}.Options is not a DriverOptions model"
+            )
+        return model
 
     def create(self, kind: str, /, **kwargs: Any) -> T:
         """Instantiate the driver of ``kind`` with keyword arguments (not opened)."""

@@ -41,17 +41,19 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 import msgpack
 import numpy as np
 import scipy.sparse as sp
 import zmq
+from pydantic import Field, model_validator
 
 from ffloop.drivers._limits import limited_product
 from ffloop.drivers._validate import as_bool, as_int, as_real, positive
 from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
 from ffloop.drivers.errors import ActuatorError, CommandRejected
+from ffloop.drivers.options import INF, ActuatorOptions, DriverOptions
 
 __all__ = [
     "ARCSEC_PER_RAD",
@@ -389,6 +391,44 @@ def _bilinear(
     return index, value
 
 
+class ShackHartmannOptions(DriverOptions):
+    """The SAXO Shack-Hartmann geometry (:class:`ShackHartmannModel`)."""
+
+    n_subap: int = Field(40, ge=1)
+    telescope_diameter_m: float = Field(8.0, gt=0)
+    obscuration: float = Field(0.14, ge=0, lt=1)
+    illumination_threshold: float = Field(0.5, gt=0, le=1)
+    valid_mask_path: str | None = None
+    rotation_deg: float = 0.0
+    flip_x: bool = False
+    flip_y: bool = False
+    max_slope_px: float = Field(INF, gt=0)
+
+
+class SaxoOptions(ShackHartmannOptions, ActuatorOptions):
+    """``saxo``: reference-slope offsets to the SAXO RTC gateway or FITS files."""
+
+    stroke_rad: float = Field(2.0 * math.pi, gt=0)
+    settle_time_s: float = Field(0.5, ge=0)
+    sink: Literal["req", "push", "file"] = "req"
+    endpoint: str | None = Field(None, pattern=r"^[a-z]+://.+")
+    request_timeout_s: float = Field(2.0, gt=0)
+    sink_dir: str | None = None
+    basename: str = Field("saxo_refslopes", pattern=r"^[^/]+$")
+    history: bool = False
+    wavelength_nm: float = Field(1536.0, gt=0)
+    pixel_scale_arcsec_per_px: float = Field(gt=0)
+    rcond: float = Field(1e-9, gt=0)
+
+    @model_validator(mode="after")
+    def _sink_needs_a_target(self) -> Self:
+        if self.sink in ("req", "push") and self.endpoint is None:
+            raise ValueError(f"sink = {self.sink!r} needs endpoint (e.g. 'tcp://saxo-gw:5571')")
+        if self.sink == "file" and self.sink_dir is None:
+            raise ValueError("sink = 'file' needs sink_dir")
+        return self
+
+
 class SaxoActuator(Actuator):
     """Reference-slope offsets for SAXO, through the RTC gateway or FITS files.
 
@@ -415,6 +455,8 @@ class SaxoActuator(Actuator):
     context : zmq.Context, optional
         Context for the gateway socket (``inproc://`` needs the gateway's).
     """
+
+    Options = SaxoOptions
 
     def __init__(
         self,

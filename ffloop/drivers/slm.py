@@ -35,13 +35,15 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from ffloop.drivers._validate import as_bool, as_int, as_real, positive
 from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
 from ffloop.drivers.errors import ActuatorError, MissingExtra
+from ffloop.drivers.options import ActuatorOptions, DriverOptions, Shape
 
 __all__ = ["SLM_DISPLAY_EXTRA_MESSAGE", "SlmActuator", "SlmMapping", "SlmPattern"]
 
@@ -345,6 +347,41 @@ def _wrap_pi(phase: np.ndarray) -> np.ndarray:
     return wrapped
 
 
+class SlmRegistration(DriverOptions):
+    """Where the F&F pupil sits on the SLM panel and how phase becomes grey levels."""
+
+    panel_shape: Shape = (1024, 1272)
+    pupil_center_xy_px: tuple[float, float] | None = None
+    rotation_deg: float = 0.0
+    flip_x: bool = False
+    flip_y: bool = False
+    interpolation_order: Literal[1, 3] = 1
+    flat_path: str | None = None
+    flat_units: Literal["rad", "grey"] = "rad"
+    grey_2pi: int = Field(213, ge=2, le=256)
+
+
+class SlmOptions(SlmRegistration, ActuatorOptions):
+    """``slm``: the Hamamatsu LCOS-SLM, on its display output or a file sink."""
+
+    stroke_rad: float = Field(4.0 * math.pi, gt=0)
+    settle_time_s: float = Field(0.1, ge=0)
+    pupil_diameter_px: float = Field(273.0, gt=0)
+    lut_path: str | None = None
+    sink: Literal["file", "display"] = "file"
+    sink_dir: str | None = None
+    file_format: Literal["png", "npy", "fits"] = "png"
+    basename: str = Field("slm", pattern=r"^[^/]+$")
+    history: bool = False
+    display_index: int = Field(1, ge=0)
+
+    @model_validator(mode="after")
+    def _file_sink_needs_a_directory(self) -> Self:
+        if self.sink == "file" and self.sink_dir is None:
+            raise ValueError("sink = 'file' needs sink_dir (or sink = 'display')")
+        return self
+
+
 class SlmActuator(Actuator):
     """Hamamatsu LCOS-SLM driven through its display input or a file sink.
 
@@ -375,6 +412,8 @@ class SlmActuator(Actuator):
     display_index : int
         pygame display number of the SLM output.
     """
+
+    Options = SlmOptions
 
     def __init__(
         self,

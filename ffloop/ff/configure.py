@@ -6,7 +6,7 @@ core derives the F&F geometry without the simulator (``ffloop.simulate`` re-expo
 
 from __future__ import annotations
 
-from ffloop.config import Config, ConfigError, SimCoolsnapCameraConfig, SimHawaiiCameraConfig
+from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.optics.pupils import make_pupil
@@ -40,13 +40,14 @@ def ff_geometry(
     """
     f, b, cam = cfg.ff, cfg.bench, cfg.camera
     if fov_px is None or sampling_px_per_lod is None:
-        if not isinstance(cam, SimHawaiiCameraConfig | SimCoolsnapCameraConfig):
+        frame = cam.ff_frame()
+        if frame is None:
             raise ConfigError(
                 f"camera.kind = {cam.kind!r}: give fov_px and sampling_px_per_lod of the F&F frame"
             )
-        fov_px = cam.fov_px if fov_px is None else fov_px
+        fov_px = frame[0] if fov_px is None else fov_px
         if sampling_px_per_lod is None:
-            sampling_px_per_lod = cam.sampling_px_per_lod
+            sampling_px_per_lod = frame[1]
     kind = b.pupil if f.pupil == "bench" else f.pupil
     rotation = b.pupil_rotation_deg if f.pupil_rotation_deg is None else f.pupil_rotation_deg
     return FFGeometry(

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from ffloop.config import SIMULATED_CAMERAS, Config
+from ffloop.config import Config
 
 __all__ = ["INSTRUMENTS", "Physics", "physics_of"]
 
@@ -105,7 +105,7 @@ def physics_of(cfg: Config, exposure_s: float | None = None) -> Physics:
     if exposure_s is None:
         exposure_s = getattr(cam, "exposure_s", None) or getattr(cam, "nominal_exposure_s", None)
         rate = getattr(cam, "frame_rate_hz", None)
-        if exposure_s is None and cam.kind in SIMULATED_CAMERAS and rate:
+        if exposure_s is None and cam.SIMULATED and rate:
             exposure_s = 1.0 / rate  # the simulated detector integrates the whole frame
     b = cfg.bench
     return Physics(

@@ -33,16 +33,18 @@ import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import scipy.sparse as sp
+from pydantic import Field
 from scipy.linalg import cho_factor, cho_solve
 
 from ffloop.drivers._validate import as_bool, as_int, as_real, non_negative, positive
 from ffloop.drivers.actuator import Actuator, Conversion, LimitPolicy
 from ffloop.drivers.errors import ActuatorError
-from ffloop.drivers.saxo import ShackHartmannModel
+from ffloop.drivers.options import ActuatorOptions
+from ffloop.drivers.saxo import ShackHartmannModel, ShackHartmannOptions
 from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.drivers.sim.correctors import (
     DmCorrector,
@@ -53,12 +55,45 @@ from ffloop.drivers.sim.correctors import (
 )
 from ffloop.drivers.sim.opcache import load_or_build
 from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
-from ffloop.drivers.slm import SlmMapping
+from ffloop.drivers.slm import SlmMapping, SlmRegistration
 
 __all__ = ["SimSaxoActuator", "SimSlmActuator"]
 
 _NS = 1_000_000_000
 TWO_PI = 2.0 * math.pi
+
+
+class SimActuatorOptions(ActuatorOptions):
+    """Slow settling and failures of the simulated actuators."""
+
+    SIMULATED = True
+
+    block_until_settled: bool = False
+    fail_every_n: int | None = Field(None, ge=1)
+    fail_after_n: int | None = Field(None, ge=0)
+
+
+class SimSlmOptions(SlmRegistration, SimActuatorOptions):
+    """``sim-slm``: the LCOS-SLM, simulated (the same mapping, applied to the bench)."""
+
+    stroke_rad: float = Field(4.0 * math.pi, gt=0)
+    settle_time_s: float = Field(0.1, ge=0)
+    pupil_diameter_px: float | None = Field(None, gt=0)  # None: the bench's beam (bench.pupil_px)
+
+
+class SimSaxoOptions(ShackHartmannOptions, SimActuatorOptions):
+    """``sim-saxo``: SAXO offsets, simulated: an AO loop around a 41x41 DM on the bench."""
+
+    stroke_rad: float = Field(2.0 * math.pi, gt=0)
+    settle_time_s: float = Field(0.02, ge=0)
+    wavelength_nm: float | None = Field(None, gt=0)  # None: the bench's
+    pixel_scale_arcsec_per_px: float = Field(0.4, gt=0)
+    smoothness: float = Field(1e-3, ge=0)
+    regularisation: float = Field(1e-6, gt=0)
+    stuck_actuators: list[
+        tuple[Annotated[int, Field(ge=0, le=40)], Annotated[int, Field(ge=0, le=40)], float]
+    ] = Field(default_factory=list)
+    actuator_stroke_rad: float | None = Field(None, gt=0)
 
 
 class _SimActuator(OnSharedBench, Actuator):
@@ -183,6 +218,8 @@ class SimSlmActuator(_SimActuator):
     fail_every_n, fail_after_n
         Fault knobs (module docstring).
     """
+
+    Options = SimSlmOptions
 
     def __init__(
         self,
@@ -477,6 +514,8 @@ class SimSaxoActuator(_SimActuator):
     fail_every_n, fail_after_n
         Fault knobs (module docstring).
     """
+
+    Options = SimSaxoOptions
 
     def __init__(
         self,

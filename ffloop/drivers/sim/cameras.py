@@ -46,13 +46,15 @@ import math
 import threading
 import time
 from collections.abc import Iterable
-from typing import Literal
+from typing import Literal, Self
 
 import numpy as np
+from pydantic import Field, model_validator
 
 from ffloop.drivers._validate import as_int, positive
 from ffloop.drivers.camera import Camera, FrameMeta, Roi
 from ffloop.drivers.errors import CameraError, FrameTimeout, NotSupported
+from ffloop.drivers.options import Binning, DriverOptions, PixelYX, SensorRoi
 from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector
 from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
@@ -110,6 +112,76 @@ def _pixel_set(name: str, pixels: Iterable[Iterable[int]] | None) -> frozenset[t
             (as_int(f"{name} y", pair[0], minimum=0), as_int(f"{name} x", pair[1], minimum=0))
         )
     return frozenset(result)
+
+
+class SimCameraOptions(DriverOptions):
+    """What both simulated cameras take: the F&F frame the bench renders, and fault knobs."""
+
+    BENCH_FIELDS = ("fov_px", "sampling_px_per_lod", "frame_rate_hz", "read_noise_e")
+    SIMULATED = True
+
+    fov_px: int = Field(32, ge=8, le=512)
+    sampling_px_per_lod: float
+    frame_rate_hz: float
+    read_noise_e: float | None = Field(None, ge=0)
+    stall_after_frames: int | None = Field(None, ge=0)
+    stall_s: float | None = Field(None, gt=0)  # None: the stall lasts until changed at run time
+    nan_pixels: list[PixelYX] | None = None
+    saturated_pixels: list[PixelYX] | None = None
+    error_every_n_frames: int | None = Field(None, ge=1)
+
+    def ff_frame(self) -> tuple[int, float]:
+        return self.fov_px, self.sampling_px_per_lod
+
+    @model_validator(mode="after")
+    def _exposure_fits_a_frame(self) -> Self:
+        exposure = getattr(self, "exposure_s", None)
+        rate = self.frame_rate_hz
+        if exposure is not None and exposure * rate > 1.0 + 1e-9:
+            raise ValueError(
+                f"exposure_s={exposure} is longer than a frame at frame_rate_hz={rate}"
+            )
+        return self
+
+
+class SimHawaiiOptions(SimCameraOptions):
+    """``sim-hawaii``: the SPHERE DTTS (Hawaii-I), simulated."""
+
+    sampling_px_per_lod: float = Field(3.5, gt=1.0, le=20.0)
+    # up to 4 kHz, beyond the real DTTS (1 kHz, ffloop/drivers/dtts.py), to measure the loop's margin
+    frame_rate_hz: float = Field(100.0, ge=1.0, le=4000.0)  # nominal: bench clock, exposure
+    exposure_s: float | None = Field(None, ge=2.5e-4, le=1.0)  # None: 1 / frame_rate_hz
+
+
+class SimCoolsnapOptions(SimCameraOptions):
+    """``sim-coolsnap``: the MITHIC CoolSnap HQ2, simulated.
+
+    ``fov_px`` and ``sampling_px_per_lod`` are the F&F frame (32 px at 3.3 on MITHIC);
+    ``numerical_binning`` says who bins the native 9.6 px per lambda/D to it: the simulated
+    camera (``"camera"``) or the worker (``"worker"``: the camera delivers the CCD's own pixels,
+    the ``roi`` (default the full frame) with on-chip ``binning``).
+    """
+
+    sampling_px_per_lod: float = Field(3.3, gt=1.0, le=9.6)
+    frame_rate_hz: float = Field(10.0, gt=0, le=100)
+    numerical_binning: Literal["camera", "worker"] = "camera"
+    exposure_s: float = Field(1e-3, ge=1e-5, le=60.0)
+    roi: SensorRoi | None = None
+    binning: Binning = (1, 1)
+    psf_xy_px: PixelYX | None = None
+
+    @model_validator(mode="after")
+    def _sensor_options_need_native_frames(self) -> Self:
+        if self.numerical_binning == "camera":
+            used = [k for k in ("roi", "psf_xy_px") if getattr(self, k) is not None]
+            if self.binning != (1, 1):
+                used.append("binning")
+            if used:
+                raise ValueError(
+                    f"{', '.join(used)} need numerical_binning = 'worker' (allowed: "
+                    "'camera', 'worker'); with 'camera' the frames are binned numerically"
+                )
+        return self
 
 
 class _SimCamera(OnSharedBench, Camera):
@@ -448,6 +520,8 @@ class SimHawaiiCamera(_SimCamera):
         Fault knobs (module docstring).
     """
 
+    Options = SimHawaiiOptions
+
     MIN_RATE_HZ = 1.0
     MAX_RATE_HZ = 4000.0
     _exposure_range_s = (2.5e-4, 1.0)
@@ -538,6 +612,8 @@ class SimCoolsnapCamera(_SimCamera):
     stall_after_frames, stall_s, nan_pixels, saturated_pixels, error_every_n_frames
         Fault knobs (module docstring).
     """
+
+    Options = SimCoolsnapOptions
 
     SENSOR_SHAPE = COOLSNAP_SENSOR_SHAPE
     NATIVE_SAMPLING = CoolSnapDetector.NATIVE_SAMPLING
