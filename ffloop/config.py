@@ -11,7 +11,7 @@ import types
 import typing
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Self, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Self, Union, cast
 
 from pydantic import (
     AfterValidator,
@@ -103,13 +103,16 @@ def section_model(role: str, kind: str) -> type[DriverOptions]:
     """
     options = DRIVER_REGISTRIES[role].options(kind)
     key = (role, kind, options)
-    model = _SECTION_MODELS.get(key)
+    model: type[DriverOptions] | None = _SECTION_MODELS.get(key)
     if model is None:
-        model = create_model(
-            options.__name__,
-            __base__=options,
-            __module__=options.__module__,
-            kind=(Literal[kind], kind),  # type: ignore[valid-type]
+        model = cast(
+            "type[DriverOptions]",
+            create_model(
+                options.__name__,
+                __base__=options,
+                __module__=options.__module__,
+                kind=(Literal[kind], kind),  # type: ignore[arg-type]
+            ),
         )
         _SECTION_MODELS[key] = model
     return model
@@ -135,7 +138,11 @@ def _driver_section(role: str) -> Any:
     def validate(value: Any) -> DriverOptions:
         if isinstance(value, DriverOptions):
             kind = getattr(value, "kind", None)
-            if kind in registry and type(value) is section_model(role, kind):
+            if (
+                isinstance(kind, str)
+                and kind in registry
+                and type(value) is section_model(role, kind)
+            ):
                 return value
             value = value.model_dump()  # another model's section: validated again
         if not isinstance(value, dict):
@@ -614,10 +621,10 @@ class Config(Strict):
             xao_halo_rms_nm=b.xao_halo_rms_nm,
             snr=b.snr,
             seed=b.seed,
-            detector="hawaii" if cam.kind == "sim-hawaii" else "coolsnap",
+            detector="hawaii" if isinstance(cam, SimHawaiiOptions) else "coolsnap",
             fov_px=cam.fov_px,
             sampling_px_per_lod=cam.sampling_px_per_lod,
-            corrector="slm" if act.kind == "sim-slm" else "dm",
+            corrector="slm" if isinstance(act, SimSlmOptions) else "dm",
             ff_pupil_px=self.ff.pupil_px,
             actuator_gain_error_rms=b.actuator_gain_error_rms,
             bandwidth_frac=b.bandwidth_frac,
