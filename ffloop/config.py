@@ -19,6 +19,7 @@ from pydantic import (
     ConfigDict,
     Field,
     PlainValidator,
+    SerializeAsAny,
     ValidationError,
     create_model,
     model_validator,
@@ -186,10 +187,16 @@ def _driver_section(role: str) -> Any:
     return PlainValidator(validate)
 
 
-# Any: the model depends on the kind (section_model); code that needs a kind's own options
-# narrows with isinstance on the driver's options class.
-CameraConfig = Annotated[Any, _driver_section("camera")]
-ActuatorConfig = Annotated[Any, _driver_section("actuator")]
+if TYPE_CHECKING:
+    # Any: the model depends on the kind (section_model); code that needs a kind's own
+    # options narrows with isinstance on the driver's options class.
+    CameraConfig = Any
+    ActuatorConfig = Any
+else:
+    # SerializeAsAny: a section is written by its own model (through Any, JSON would get
+    # null for inf).
+    CameraConfig = Annotated[SerializeAsAny[DriverOptions], _driver_section("camera")]
+    ActuatorConfig = Annotated[SerializeAsAny[DriverOptions], _driver_section("actuator")]
 
 
 @dataclass(frozen=True)
