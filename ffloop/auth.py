@@ -36,7 +36,7 @@ from zmq.auth.thread import ThreadAuthenticator
 from ffloop.endpoints import is_loopback_endpoint
 
 if TYPE_CHECKING:
-    from ffloop.config import ControlAuthConfig
+    from ffloop.config_sections import ControlAuthConfig
 
 __all__ = [
     "CLIENT_KEY_ENV",

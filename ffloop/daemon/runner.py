@@ -29,7 +29,8 @@ import zmq
 
 from ffloop import auth, logs
 from ffloop.bus import BusError
-from ffloop.config import Config, ConfigError, NodeEndpoints
+from ffloop.config import Config, ConfigError
+from ffloop.config_sections import NodeEndpoints
 from ffloop.daemon.actuator import ActuatorNode
 from ffloop.daemon.camera import CameraNode
 from ffloop.daemon.control import ControlNode

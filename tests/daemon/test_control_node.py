@@ -15,7 +15,8 @@ from ffloop import bus
 from ffloop.atomicfile import write_atomic
 from ffloop.client import Client, CommandError
 from ffloop.commands import CommandFailed, CommandServer, Dispatcher
-from ffloop.config import NodeEndpoints, load_config
+from ffloop.config import load_config
+from ffloop.config_sections import NodeEndpoints
 from ffloop.daemon.control import ControlNode
 from ffloop.daemon.state import ControlState, baseline
 

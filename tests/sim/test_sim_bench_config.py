@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ffloop.config import BenchConfig, ConfigError, config_from_data, load_config
+from ffloop.config import ConfigError, config_from_data, load_config
+from ffloop.config_sections import BenchConfig
 from ffloop.drivers.sim.actuators import SimSlmActuator
-from ffloop.drivers.sim.cameras import SimCoolsnapCamera
+from ffloop.drivers.sim.coolsnap import SimCoolsnapCamera
 from ffloop.drivers.sim.shared import SimulatedBench
 
 CONFIGS = Path(__file__).resolve().parents[2] / "configs"
