@@ -14,7 +14,8 @@ from astropy.io import fits
 from saxo_gateway import PIXEL_SCALE, SaxoGateway
 
 from ffloop.drivers.errors import ActuatorError, CommandRejected
-from ffloop.drivers.saxo import ARCSEC_PER_RAD, SaxoActuator, ShackHartmannModel, mask_digest
+from ffloop.drivers.saxo import SaxoActuator
+from ffloop.drivers.shack_hartmann import ARCSEC_PER_RAD, ShackHartmannModel, mask_digest
 
 N = 48
 WAVELENGTH_NM = 1536.0
