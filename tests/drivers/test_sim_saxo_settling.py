@@ -9,7 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ffloop.drivers.sim.actuators import SimSaxoActuator, _SettledShape
+from ffloop.drivers.sim.actuators import SimSaxoActuator
+from ffloop.drivers.sim.ao_loop import SettledShape
 from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
 from ffloop.drivers.sim.shared import SimulatedBench
 
@@ -55,7 +56,7 @@ def test_the_shape_is_solved_once_whoever_asks_first() -> None:
         calls.append(1)
         return np.ones((3, 3)), False
 
-    shape = _SettledShape(solve)
+    shape = SettledShape(solve)
     results: list[Any] = []
     threads = [threading.Thread(target=lambda: results.append(shape.get())) for _ in range(4)]
     for t in threads:

@@ -59,7 +59,8 @@ def test_a_corrupt_file_is_rebuilt_and_an_unusable_cache_only_costs_the_build(
 
 
 def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
-    from ffloop.drivers.sim.actuators import SimSaxoActuator, _ao_loop
+    from ffloop.drivers.sim.actuators import SimSaxoActuator
+    from ffloop.drivers.sim.ao_loop import ao_loop
     from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
     from ffloop.drivers.sim.correctors import _fit_inverse
 
@@ -68,14 +69,14 @@ def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
         return SimSaxoActuator(bench=OpticalBench.from_spec(spec), n_pupil=24, n_subap=20)
 
     _fit_inverse.cache_clear()
-    _ao_loop.cache_clear()
+    ao_loop.cache_clear()
     built = saxo()
     # SAXO's loop; the DM fit inverse only once something fits (SAXO sets the actuators)
     assert len(list(cache.glob("sim-*"))) == 1
     assert built.bench.corrector._reconstructor.ndim == 2
     assert len(list(cache.glob("sim-*"))) == 2
     _fit_inverse.cache_clear()
-    _ao_loop.cache_clear()
+    ao_loop.cache_clear()
     loaded = saxo()
     assert loaded.loop is not built.loop
     np.testing.assert_array_equal(loaded.loop.command_matrix, built.loop.command_matrix)
