@@ -9,6 +9,7 @@ STARTUP_MODULES = (
     "ffloop.ff.engine",
     "ffloop.drivers.sim.shared",
     "ffloop.drivers.sim.cameras",
+    "ffloop.drivers.sim.coolsnap",
     "ffloop.drivers.sim.actuators",
     "ffloop.drivers.sim.correctors",
     "ffloop.drivers.slm",

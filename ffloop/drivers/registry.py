@@ -137,7 +137,7 @@ CAMERAS: Registry[Camera] = Registry(
     Camera,
     {
         "sim-hawaii": "ffloop.drivers.sim.cameras:SimHawaiiCamera",
-        "sim-coolsnap": "ffloop.drivers.sim.cameras:SimCoolsnapCamera",
+        "sim-coolsnap": "ffloop.drivers.sim.coolsnap:SimCoolsnapCamera",
         "dtts": "ffloop.drivers.dtts:DttsStreamCamera",
         "fits-replay": "ffloop.drivers.fits_replay:FitsReplayCamera",
         "pvcam": "ffloop.drivers.pvcam:PvcamCamera",

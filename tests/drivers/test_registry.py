@@ -24,7 +24,7 @@ def test_every_kind_is_registered() -> None:
     assert CAMERAS.kinds() == ("dtts", "fits-replay", "milk", "pvcam", "sim-coolsnap", "sim-hawaii")
     assert ACTUATORS.kinds() == ("milk", "saxo", "sim-saxo", "sim-slm", "slm")
     assert CAMERAS.target("sim-hawaii") == "ffloop.drivers.sim.cameras:SimHawaiiCamera"
-    assert CAMERAS.target("sim-coolsnap") == "ffloop.drivers.sim.cameras:SimCoolsnapCamera"
+    assert CAMERAS.target("sim-coolsnap") == "ffloop.drivers.sim.coolsnap:SimCoolsnapCamera"
     assert ACTUATORS.target("sim-slm") == "ffloop.drivers.sim.actuators:SimSlmActuator"
     assert ACTUATORS.target("sim-saxo") == "ffloop.drivers.sim.actuators:SimSaxoActuator"
     assert "dtts" in CAMERAS and "slm" not in CAMERAS
@@ -34,7 +34,7 @@ def test_the_registry_imports_nothing_until_asked() -> None:
     code = (
         "import sys\n"
         "import ffloop.drivers.registry as r\n"
-        "lazy = ['ffloop.drivers.sim.cameras', 'ffloop.drivers.sim.actuators', 'ffloop.drivers.dtts',\n"
+        "lazy = ['ffloop.drivers.sim.cameras', 'ffloop.drivers.sim.coolsnap', 'ffloop.drivers.sim.actuators', 'ffloop.drivers.dtts',\n"
         "        'ffloop.drivers.fits_replay', 'ffloop.drivers.pvcam', 'ffloop.drivers.slm', 'ffloop.drivers.saxo',\n"
         "        'pyvcam', 'pygame']\n"
         "loaded = [m for m in lazy if m in sys.modules]\n"

@@ -29,11 +29,10 @@ from ffloop.drivers.errors import ActuatorError, CameraError, CommandRejected, F
 from ffloop.drivers.factory import build_camera
 from ffloop.drivers.sim.actuators import SimSaxoActuator, SimSlmActuator
 from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
-from ffloop.drivers.sim.cameras import (
+from ffloop.drivers.sim.cameras import READOUT_TIMER_SLACK_NS, SimHawaiiCamera
+from ffloop.drivers.sim.coolsnap import (
     COOLSNAP_FULL_FRAME_RATE_HZ,
-    READOUT_TIMER_SLACK_NS,
     SimCoolsnapCamera,
-    SimHawaiiCamera,
     coolsnap_readout_s,
 )
 from ffloop.drivers.sim.correctors import grid_coordinates
