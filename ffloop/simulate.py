@@ -28,8 +28,8 @@ def require_simulated(cfg: Config, command: str = "ffloop simulate") -> None:
     """
     for section in ("camera", "actuator"):
         kind = getattr(cfg, section).kind
-        if not getattr(cfg, section).SIMULATED:
-            allowed = simulated_kinds(section)
+        allowed = simulated_kinds(section)
+        if kind not in allowed:
             raise ConfigError(
                 f"{section}.kind: {command} runs on the simulated bench, not on "
                 f"{kind!r}; allowed: {', '.join(repr(k) for k in allowed)}"
