@@ -37,10 +37,10 @@ from ffloop.config_sections import (
 )
 from ffloop.drivers.errors import DriverError
 from ffloop.drivers.options import DriverOptions
-from ffloop.drivers.registry import ACTUATORS, CAMERAS, Registry
 from ffloop.ff.engines import ALGORITHMS
 
 if TYPE_CHECKING:
+    from ffloop.drivers.registry import Registry
     from ffloop.drivers.sim.shared import BenchSetup
 
 
@@ -49,7 +49,15 @@ if TYPE_CHECKING:
 # (``ffloop.drivers.options``), found in the registry by ``kind``: a driver registered at run
 # time is configurable like the built-in ones, and its options are written in one place.
 
-DRIVER_REGISTRIES: dict[str, Registry[Any]] = {"camera": CAMERAS, "actuator": ACTUATORS}
+DRIVER_ROLES = ("camera", "actuator")
+
+
+def driver_registry(role: str) -> Registry[Any]:
+    """The registry of ``role``'s kinds (imported on first use: the drivers' interfaces load
+    numpy, which reading a configuration file does not need until a section is validated)."""
+    from ffloop.drivers.registry import ACTUATORS, CAMERAS
+
+    return CAMERAS if role == "camera" else ACTUATORS
 _SECTION_MODELS: dict[tuple[str, str, type[DriverOptions]], type[DriverOptions]] = {}
 
 
@@ -61,7 +69,7 @@ def section_model(role: str, kind: str) -> type[DriverOptions]:
     ffloop.drivers.errors.DriverError
         ``kind`` is not registered or its driver cannot be loaded.
     """
-    options = DRIVER_REGISTRIES[role].options(kind)
+    options = driver_registry(role).options(kind)
     key = (role, kind, options)
     model: type[DriverOptions] | None = _SECTION_MODELS.get(key)
     if model is None:
@@ -80,7 +88,7 @@ def section_model(role: str, kind: str) -> type[DriverOptions]:
 
 def simulated_kinds(role: str) -> tuple[str, ...]:
     """The registered kinds of ``role`` that drive the simulated bench (those that load)."""
-    registry = DRIVER_REGISTRIES[role]
+    registry = driver_registry(role)
     found = []
     for kind in registry.kinds():
         try:
@@ -93,9 +101,8 @@ def simulated_kinds(role: str) -> tuple[str, ...]:
 
 
 def _driver_section(role: str) -> Any:
-    registry = DRIVER_REGISTRIES[role]
-
     def validate(value: Any) -> DriverOptions:
+        registry = driver_registry(role)
         if isinstance(value, DriverOptions):
             kind = getattr(value, "kind", None)
             if (
@@ -416,7 +423,7 @@ def _section_model(loc: tuple[Any, ...]) -> tuple[type[BaseModel] | None, list[s
             model = None
             continue
         annotation = field.annotation
-        if model is Config and part in DRIVER_REGISTRIES and parts:
+        if model is Config and part in DRIVER_ROLES and parts:
             model = _loaded_section_model(str(part), parts.pop(0))
         elif typing.get_origin(annotation) in (Union, types.UnionType) and parts:
             parts.pop(0)  # the member of the union that failed

@@ -27,3 +27,16 @@ def test_the_daemon_and_the_simulated_drivers_do_not_import_scipy_ndimage():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert out.stdout.strip() == "[]"
+
+
+def test_the_configuration_module_and_ctl_load_no_numpy():
+    # `ffloop ctl` imports the configuration module (parse_value): the driver registry, whose
+    # interfaces load numpy and numba, is imported only when a driver section is validated.
+    code = (
+        "import sys\nimport ffloop.config, ffloop.ctl\n"
+        "print(sorted(m for m in ('numpy', 'numba', 'ffloop.drivers.registry') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]"
