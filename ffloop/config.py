@@ -58,6 +58,8 @@ def driver_registry(role: str) -> Registry[Any]:
     from ffloop.drivers.registry import ACTUATORS, CAMERAS
 
     return CAMERAS if role == "camera" else ACTUATORS
+
+
 _SECTION_MODELS: dict[tuple[str, str, type[DriverOptions]], type[DriverOptions]] = {}
 
 

@@ -1,4 +1,4 @@
-"""Driver sections of the configuration: one discriminated union per interface."""
+"""Driver sections of the configuration: validated by the options of each registered kind."""
 
 from __future__ import annotations
 
@@ -75,7 +75,7 @@ def config_with(kind: str, role: str | None = None, **options: Any) -> dict[str,
     )
 
 
-def test_the_unions_cover_every_registered_driver() -> None:
+def test_every_registered_kind_has_a_smallest_section_here() -> None:
     assert set(CAMERAS_MIN) == set(CAMERAS.kinds())
     assert set(ACTUATORS_MIN) == set(ACTUATORS.kinds())
 
