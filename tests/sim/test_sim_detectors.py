@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from ffloop.drivers.sim.detectors import CoolSnapDetector, Hawaii1Detector, coolsnap_native_fov
+from ffloop.drivers.sim.noise import bitgen_pointers, draw_noise, poisson_table
 
 
 def test_read_noise_std_matches_the_noise_floor():
@@ -167,9 +168,9 @@ def test_the_compiled_poisson_and_normal_draws_are_numpys_to_the_bit():
     )
     mine, ref = np.random.default_rng(11), np.random.default_rng(11)
     expected, e, noise = np.empty_like(lam), np.empty_like(lam), np.empty_like(lam)
-    pointers, table = noise.bitgen_pointers(mine), noise.poisson_table(lam.size)
+    pointers, table = bitgen_pointers(mine), poisson_table(lam.size)
     for _ in range(2):  # the per-pixel constants computed, then reused
-        assert noise.draw_noise(lam, 1.0, 0.0, True, pointers, table, expected, e, noise)
+        assert draw_noise(lam, 1.0, 0.0, True, pointers, table, expected, e, noise)
         np.testing.assert_array_equal(expected, lam)
         np.testing.assert_array_equal(e, ref.poisson(lam))
         np.testing.assert_array_equal(noise, ref.standard_normal(lam.size))
