@@ -13,7 +13,7 @@ lost messages always learns what the actuator holds.
 
 Restarts: with a ``state_file``, the node saves what the actuator holds (at most once every
 ``state_interval_s``, from a writer thread, and at stop) and, at start, re-applies the saved
-command through the driver's checked ``apply`` (``ffloop.daemon.state``, ``docs/state.md``).
+command through the driver's checked ``apply`` (``ffloop.daemon.actuator_state``, ``docs/state.md``).
 
 A correction is refused (and the current state republished with ``refused_command_id``) if it
 is malformed, not newer than the last applied id, or refused by the driver; the worker then
@@ -32,8 +32,9 @@ import zmq
 
 from ffloop import bus
 from ffloop.commands import CommandFailed, Handler, NoArgs
+from ffloop.daemon.actuator_state import ActuatorState
 from ffloop.daemon.node import Node
-from ffloop.daemon.state import ActuatorState, PeriodicWriter, read_state, set_aside
+from ffloop.daemon.state import PeriodicWriter, read_state, set_aside
 from ffloop.drivers.actuator import Actuator, Applied
 from ffloop.drivers.errors import ActuatorError, CommandRejected
 from ffloop.lane import RECONNECT_S, LaneReceiver, lane_path, polled

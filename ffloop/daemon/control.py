@@ -14,7 +14,7 @@ anyone; metrics carry ``iteration`` so gaps show) and never slows the loop.
 Process death (``ffloop.daemon.liveness``): the node asks every node for its status each
 ``node_check_interval_s``; one silent for ``node_lost_s`` is reported (event ``node_lost``,
 ``nodes.<name>.alive`` false) and skipped by ``status`` until it answers again (``node_back``).
-Restarts (``ffloop.daemon.state``): run-time ``set`` changes and ``load-reference`` are saved to
+Restarts (``ffloop.daemon.control_state``): run-time ``set`` changes and ``load-reference`` are saved to
 the control state file and sent to the worker and camera nodes at start and whenever one of
 them is back or restarted (a new process has the configured values).
 """
@@ -35,9 +35,9 @@ from ffloop.auth import ServerKeys
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import Config
+from ffloop.daemon.control_state import RuntimeStore, baseline
 from ffloop.daemon.liveness import NodeWatch, Transition
 from ffloop.daemon.node import Node
-from ffloop.daemon.state import RuntimeStore, baseline
 
 __all__ = ["STATUS_FIELDS", "ControlNode"]
 

@@ -6,63 +6,56 @@ Two files, one writer each, so no two processes ever write one file:
     ``command_rad`` (float64, ``(N, N)``, the last applied command) and ``meta``, a JSON string
     (0-d unicode array: loads with ``allow_pickle=False``) with the command id, shape, actuator
     kind and times. Written by a background thread at most once every ``state_interval_s``,
-    and at stop.
+    and at stop. Its content: :mod:`ffloop.daemon.actuator_state`.
 ``<state_file>.json`` (control node)
     The parameters changed at run time with ``set`` (and by ``load-reference``), the last
     loaded reference name, and the configured values they override (``baseline``). Written
-    after each such command.
+    after each such command. Its content: :mod:`ffloop.daemon.control_state`.
 
-Every write is atomic: a temporary file in the same directory, flush, fsync, rename, fsync of
-the directory; a reader sees the old file or the new one, never half of one. A file that
-cannot be used (unreadable, invalid, for another actuator, refused by the driver) is reported,
-moved aside to ``<name>.corrupt`` and ignored; start-up goes on. See ``docs/state.md``.
+This module holds what both share: where the files are, reading one without ever failing
+start-up, setting a bad one aside, and the periodic writer. Every write is atomic
+(:func:`ffloop.atomicfile.write_atomic`): a reader sees the old file or the new one, never half
+of one. A file that cannot be used (unreadable, invalid, for another actuator, refused by the
+driver) is reported, moved aside to ``<name>.corrupt`` and ignored; start-up goes on. See
+``docs/state.md``.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-import io
-import json
-import math
 import os
 import threading
 import time
-import zipfile
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
-from typing import Annotated, Any, Generic, Literal, TypeVar
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
 
-import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from ffloop.atomicfile import write_atomic
-from ffloop.bus import unique_map
-from ffloop.commands import SetArgs
 
 __all__ = [
-    "ACTUATOR_FORMAT",
-    "CONTROL_FORMAT",
-    "ActuatorState",
-    "ControlState",
+    "CORRUPT_SUFFIX",
+    "FRESH_SUFFIX",
+    "MAX_STATE_BYTES",
+    "VERSION",
     "Loaded",
     "PeriodicWriter",
-    "RuntimeStore",
     "StateFileError",
-    "baseline",
     "read_state",
+    "refuse_constant",
     "set_aside",
     "state_paths",
+    "utc_now",
+    "validated",
 ]
 
-ACTUATOR_FORMAT = "ffloop-actuator-state"
-CONTROL_FORMAT = "ffloop-control-state"
 VERSION = 1
+
 MAX_STATE_BYTES = 64 * 1024 * 1024  # far above any command; refuses a runaway file unread
 CORRUPT_SUFFIX = ".corrupt"
 FRESH_SUFFIX = ".fresh"
-# What a `set` can change, in SetArgs order; frame_rate_hz belongs to the camera node.
-SETTABLE = tuple(SetArgs.model_fields)
 
 T = TypeVar("T")
 
@@ -71,7 +64,8 @@ class StateFileError(ValueError):
     """A state file that cannot be used; the message says why."""
 
 
-def _utc_now() -> str:
+def utc_now() -> str:
+    """Now, as the ISO 8601 UTC time a state file records."""
     return dt.datetime.now(dt.UTC).isoformat(timespec="milliseconds")
 
 
@@ -137,260 +131,29 @@ def read_state(path: Path, decode: Callable[[bytes], T]) -> Loaded[T]:
     return Loaded(state=state)
 
 
-# -- the actuator's state -------------------------------------------------------------------
-
-
-# Command ids a state file may hold: -1 (the flat an actuator opens with) up to an id every
-# JSON reader holds exactly (2**53), that still counts on for 28 000 years at 10 kHz without
-# reaching the bus's 64-bit bound; a file beyond either was not written by ffloop.
-MIN_COMMAND_ID = -1
-MAX_COMMAND_ID = 2**53
-MAX_ACTUATOR_PX = 4096  # across: above any corrector the F&F grid (ff.pupil_px <= 256) maps to
-
-
-class _ActuatorMeta(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-
-    format: Literal["ffloop-actuator-state"]
-    version: Literal[1]
-    command_id: int = Field(ge=MIN_COMMAND_ID, le=MAX_COMMAND_ID)
-    # JSON has no tuples
-    shape: list[Annotated[int, Field(ge=1, le=MAX_ACTUATOR_PX)]] = Field(min_length=2, max_length=2)
-    actuator_kind: str
-    clipped: bool
-    applied_utc: str
-    saved_utc: str
-
-
-@dataclass(frozen=True, eq=False)
-class ActuatorState:
-    """The last command an actuator applied.
-
-    Attributes
-    ----------
-    command_rad : numpy.ndarray
-        ``(N, N)`` float64, what the device held (``Applied.command_rad``).
-    command_id : int
-        Its id.
-    actuator_kind : str
-        ``actuator.kind`` of the configuration it was applied with.
-    clipped : bool
-        Whether a limit had changed it.
-    applied_utc, saved_utc : str
-        ISO 8601 times it was applied and written.
-    """
-
-    command_rad: np.ndarray
-    command_id: int
-    actuator_kind: str
-    clipped: bool = False
-    applied_utc: str = ""
-    saved_utc: str = ""
-
-    @classmethod
-    def from_applied(cls, applied: Any, actuator_kind: str) -> ActuatorState:
-        """From a ``ffloop.drivers.actuator.Applied`` (its monotonic timestamp turned into UTC)."""
-        age_s = (time.monotonic_ns() - applied.timestamp_ns) / 1e9
-        applied_at = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=max(age_s, 0.0))
-        return cls(
-            command_rad=applied.command_rad,
-            command_id=int(applied.command_id),
-            actuator_kind=actuator_kind,
-            clipped=bool(applied.clipped),
-            applied_utc=applied_at.isoformat(timespec="milliseconds"),
-        )
-
-    def encode(self) -> bytes:
-        command = np.ascontiguousarray(self.command_rad, dtype=np.float64)
-        meta = {
-            "format": ACTUATOR_FORMAT,
-            "version": VERSION,
-            "command_id": self.command_id,
-            "shape": list(command.shape),
-            "actuator_kind": self.actuator_kind,
-            "clipped": self.clipped,
-            "applied_utc": self.applied_utc,
-            "saved_utc": self.saved_utc or _utc_now(),
-        }
-        buf = io.BytesIO()
-        np.savez(buf, command_rad=command, meta=np.array(json.dumps(meta)))
-        return buf.getvalue()
-
-    @classmethod
-    def decode(cls, data: bytes) -> ActuatorState:
-        """Parse and validate ``.npz`` bytes; raises :class:`StateFileError`."""
-        try:
-            loaded = np.load(io.BytesIO(data), allow_pickle=False)
-            if not isinstance(loaded, np.lib.npyio.NpzFile):
-                raise StateFileError("not an .npz archive")
-            with loaded as npz:
-                names = set(npz.files)
-                if names != {"command_rad", "meta"}:
-                    raise StateFileError(f"holds {sorted(names)}, expected ['command_rad', 'meta']")
-                command = np.array(npz["command_rad"])
-                meta_text = npz["meta"]
-                if meta_text.dtype.kind != "U" or meta_text.ndim != 0:
-                    raise StateFileError("'meta' is not a JSON string")
-                raw = json.loads(
-                    str(meta_text), parse_constant=_no_constant, object_pairs_hook=unique_map
-                )
-        except StateFileError:
-            raise
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
-            raise StateFileError(f"not a readable .npz state file: {exc}") from None
-        meta = _validated(_ActuatorMeta, raw)
-        if command.dtype != np.float64 or list(command.shape) != meta.shape:
-            raise StateFileError(
-                f"command is {command.dtype} {list(command.shape)}, meta says float64 "
-                f"{list(meta.shape)}"
-            )
-        if not np.isfinite(command).all():
-            raise StateFileError("command has non-finite values")
-        command.setflags(write=False)
-        return cls(
-            command_rad=command,
-            command_id=meta.command_id,
-            actuator_kind=meta.actuator_kind,
-            clipped=meta.clipped,
-            applied_utc=meta.applied_utc,
-            saved_utc=meta.saved_utc,
-        )
-
-    def mismatch(self, shape: tuple[int, int], actuator_kind: str) -> str | None:
-        """Why this state does not belong to an actuator of ``shape`` and kind, or None."""
-        if tuple(self.command_rad.shape) != tuple(shape):
-            return f"saved for a {list(self.command_rad.shape)} actuator, this one is {list(shape)}"
-        if self.actuator_kind != actuator_kind:
-            return f"saved for actuator.kind {self.actuator_kind!r}, this one is {actuator_kind!r}"
-        return None
-
-
-# -- the control node's state ---------------------------------------------------------------
-
-
-def _reference_name(name: str) -> str:
-    """A name ``load-reference`` could have been given: relative, inside the reference
-    directory (no ``..``), no NUL. The directory itself is checked when the name is used."""
-    path = PurePosixPath(name)
-    if "\x00" in name or path.is_absolute() or ".." in path.parts:
-        raise ValueError(f"{name[:80]!r} is not a name inside the reference directory")
-    return name
-
-
-class _ControlFile(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-
-    format: Literal["ffloop-control-state"]
-    version: Literal[1]
-    saved_utc: str
-    settings: dict[str, Any]
-    reference: (
-        Annotated[str, Field(min_length=1, max_length=255), AfterValidator(_reference_name)] | None
-    )
-    baseline: dict[str, Any]
-
-
-def baseline(cfg: Any) -> dict[str, Any]:
-    """The configured values of what ``set`` can change (``frame_rate_hz`` None: the camera's
-    maximum). A saved state made on top of another baseline is not restored."""
-    ff = cfg.ff
-    values: dict[str, Any] = {key: getattr(ff, key) for key in SETTABLE if hasattr(ff, key)}
-    values["frame_rate_hz"] = getattr(cfg.camera, "frame_rate_hz", None)
-    return values
-
-
-@dataclass
-class ControlState:
-    """Run-time changes of the loop parameters and the last loaded reference.
-
-    Attributes
-    ----------
-    settings : dict
-        Parameters changed at run time (keys of ``SetArgs``), their latest values.
-    reference : str or None
-        Path (relative to the reference directory) of the last ``load-reference``.
-    baseline : dict
-        The configured values (:func:`baseline`) these changes were made on.
-    saved_utc : str
-        When it was written.
-    """
-
-    settings: dict[str, Any] = field(default_factory=dict)
-    reference: str | None = None
-    baseline: dict[str, Any] = field(default_factory=dict)
-    saved_utc: str = ""
-
-    def encode(self) -> bytes:
-        body = {
-            "format": CONTROL_FORMAT,
-            "version": VERSION,
-            "saved_utc": _utc_now(),
-            "settings": self.settings,
-            "reference": self.reference,
-            "baseline": self.baseline,
-        }
-        return (json.dumps(body, indent=1, allow_nan=False) + "\n").encode()
-
-    @classmethod
-    def decode(cls, data: bytes) -> ControlState:
-        """Parse and validate JSON bytes; raises :class:`StateFileError`."""
-        try:
-            raw = json.loads(
-                data.decode("utf-8"), parse_constant=_no_constant, object_pairs_hook=unique_map
-            )
-        except (UnicodeDecodeError, ValueError) as exc:
-            raise StateFileError(f"not JSON: {exc}") from None
-        body = _validated(_ControlFile, raw)
-        settings = body.settings
-        if settings:
-            try:
-                settings = SetArgs.model_validate(settings).changes()
-            except ValidationError as exc:
-                raise StateFileError(f"invalid settings: {_errors(exc)}") from None
-        return cls(
-            settings=settings,
-            reference=body.reference,
-            baseline=body.baseline,
-            saved_utc=body.saved_utc,
-        )
-
-    def baseline_change(self, configured: dict[str, Any]) -> str | None:
-        """Which configured values changed since this state was saved, or None."""
-        keys = sorted(set(self.baseline) | set(configured))
-        changed = [
-            f"{key}: {self.baseline.get(key)!r} -> {configured.get(key)!r}"
-            for key in keys
-            if not _same(self.baseline.get(key), configured.get(key))
-        ]
-        return ", ".join(changed) or None
-
-
-def _same(a: Any, b: Any) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return math.isclose(a, b, rel_tol=1e-12, abs_tol=0.0)
-    return bool(a == b)
-
-
-def _no_constant(name: str) -> Any:
+def refuse_constant(name: str) -> Any:
+    """``parse_constant`` for ``json.loads``: NaN and infinities are no state."""
     raise StateFileError(f"{name} is not a number a state file can hold")
 
 
-def _validated(model: type[BaseModel], raw: Any) -> Any:
+def validated(model: type[BaseModel], raw: Any) -> Any:
+    """``raw`` (decoded JSON) checked by ``model``; raises :class:`StateFileError`."""
     if not isinstance(raw, dict):
         raise StateFileError(f"expected a JSON object, got {type(raw).__name__}")
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        raise StateFileError(_errors(exc)) from None
+        raise StateFileError(validation_errors(exc)) from None
 
 
-def _errors(exc: ValidationError) -> str:
+def validation_errors(exc: ValidationError) -> str:
+    """A pydantic error as one line: where in the file, and what is wrong."""
     return "; ".join(
         f"{'.'.join(str(p) for p in e['loc']) or '(file)'}: {e['msg']}" for e in exc.errors()
     )
 
 
-# -- the actuator's writer ------------------------------------------------------------------
+# -- the periodic writer --------------------------------------------------------------------
 
 
 class PeriodicWriter(Generic[T]):
@@ -482,128 +245,3 @@ class PeriodicWriter(Generic[T]):
             self._thread.join()
             self._thread = None
         self.write_if_changed()
-
-
-# -- the control node's keeper --------------------------------------------------------------
-
-
-class RuntimeStore:
-    """The control node's run-time changes, in memory and in its state file (its one writer).
-
-    Parameters
-    ----------
-    path : Path
-        The ``.json`` state file.
-    configured : dict
-        :func:`baseline` of the running configuration.
-    log : structlog logger
-        Where loading and writing problems go.
-
-    Notes
-    -----
-    ``lock`` serialises a change (routed to a node, then recorded) with a re-send of the saved
-    changes to a node that came back, so neither overtakes the other; it may be held for a
-    request's time, so the data has its own short lock and ``status`` never waits on a node.
-    """
-
-    def __init__(self, path: Path, configured: dict[str, Any], log: Any) -> None:
-        self.path = path
-        self._configured = dict(configured)
-        self._log = log
-        self.state = ControlState(baseline=dict(configured))
-        self.lock = threading.RLock()
-        self._data = threading.Lock()
-        self.report: dict[str, Any] = {"outcome": "none"}
-        self.writes = 0
-        self.errors = 0
-        self.last_error: str | None = None
-
-    def load(self) -> dict[str, Any]:
-        """Take the saved changes from the file, unless it is unusable or was made on another
-        configuration (then it is moved aside); returns the report (``outcome``, ``reason``)."""
-        loaded = read_state(self.path, ControlState.decode)
-        state, problem, aside = loaded.state, loaded.problem, loaded.set_aside_to
-        if loaded.missing:
-            self.report = {"outcome": "none", "reason": f"no state file {self.path}"}
-            self._log.info("no run-time settings to restore", path=str(self.path))
-            return self.report
-        if state is not None:
-            changed = state.baseline_change(self._configured)
-            if changed is None:
-                with self._data:
-                    self.state = state
-                self.report = {
-                    "outcome": "restored",
-                    "settings": dict(state.settings),
-                    "reference": state.reference,
-                    "saved_utc": state.saved_utc,
-                }
-                # One line an operator cannot miss: these values are not the file's.
-                self._log.warning(
-                    "saved run-time settings win over the configuration file",
-                    restored_settings=self.restored_settings(),
-                    hint="ffloop run --fresh starts from the configuration file",
-                    path=str(self.path),
-                    **self.report,
-                )
-                return self.report
-            problem = f"the configuration changed since it was saved ({changed})"
-            aside = set_aside(self.path)
-        self.report = {
-            "outcome": "ignored",
-            "reason": problem,
-            "set_aside_to": str(aside) if aside is not None else None,
-        }
-        self._log.error("run-time settings ignored", path=str(self.path), **self.report)
-        return self.report
-
-    def record(self, settings: dict[str, Any], reference: str | None = None) -> str | None:
-        """Merge changes (and the reference just loaded, if any) and write the file; returns
-        why it could not be written (the changes are then kept in memory only), or None."""
-        with self._data:
-            self.state.settings.update(settings)
-            if reference is not None:
-                self.state.reference = reference
-            try:
-                write_atomic(self.path, self.state.encode())
-            except (OSError, ValueError) as exc:
-                self.errors += 1
-                self.last_error = f"cannot write {self.path}: {exc}"
-                self._log.error("state file not written", path=str(self.path), error=str(exc))
-                return self.last_error
-            self.writes += 1
-            self.last_error = None
-            return None
-
-    def settings_for(self, node: str) -> dict[str, Any]:
-        """The saved changes ``node`` owns: ``frame_rate_hz`` the camera, the rest the worker."""
-        with self._data:
-            settings = dict(self.state.settings)
-        if node == "camera":
-            return {k: v for k, v in settings.items() if k == "frame_rate_hz"}
-        if node == "worker":
-            return {k: v for k, v in settings.items() if k != "frame_rate_hz"}
-        return {}
-
-    def reference(self) -> str | None:
-        with self._data:
-            return self.state.reference
-
-    def restored_settings(self) -> list[str]:
-        """Names of the parameters taken from the state file at start, not from the
-        configuration (``status.restored_settings``)."""
-        if self.report.get("outcome") != "restored":
-            return []
-        return sorted(self.report.get("settings", {}))
-
-    def status(self) -> dict[str, Any]:
-        with self._data:
-            return {
-                "file": str(self.path),
-                "restore": self.report,
-                "settings": dict(self.state.settings),
-                "reference": self.state.reference,
-                "writes": self.writes,
-                "write_errors": self.errors,
-                "last_error": self.last_error,
-            }

@@ -16,7 +16,7 @@ from ffloop import bus
 from ffloop.atomicfile import write_atomic
 from ffloop.commands import NoArgs
 from ffloop.daemon.actuator import ActuatorNode
-from ffloop.daemon.state import ActuatorState
+from ffloop.daemon.actuator_state import ActuatorState
 from ffloop.drivers.actuator import Actuator
 
 _names = itertools.count()

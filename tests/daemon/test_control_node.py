@@ -17,7 +17,7 @@ from ffloop.client import Client, CommandError
 from ffloop.commands import CommandFailed, CommandServer, Dispatcher
 from ffloop.config import NodeEndpoints, load_config
 from ffloop.daemon.control import ControlNode
-from ffloop.daemon.state import ControlState, baseline
+from ffloop.daemon.control_state import ControlState, baseline
 
 _names = itertools.count()
 

@@ -13,7 +13,8 @@ from polling import wait_until
 from ffloop import Client
 from ffloop.config import load_config
 from ffloop.daemon import Daemon
-from ffloop.daemon.state import ActuatorState, StateFileError
+from ffloop.daemon.actuator_state import ActuatorState
+from ffloop.daemon.state import StateFileError
 from ffloop.sdnotify import Notifier
 
 

@@ -17,17 +17,10 @@ from polling import wait_until
 from ffloop.atomicfile import write_atomic
 from ffloop.commands import SetArgs
 from ffloop.config import load_config
-from ffloop.daemon import state
-from ffloop.daemon.state import (
-    ActuatorState,
-    ControlState,
-    PeriodicWriter,
-    RuntimeStore,
-    StateFileError,
-    baseline,
-    read_state,
-    state_paths,
-)
+from ffloop.daemon import actuator_state, state
+from ffloop.daemon.actuator_state import ActuatorState
+from ffloop.daemon.control_state import ControlState, RuntimeStore, baseline
+from ffloop.daemon.state import PeriodicWriter, StateFileError, read_state, state_paths
 
 LOG = structlog.get_logger("test")
 
@@ -254,7 +247,7 @@ def test_the_actuator_state_loader_refuses_or_returns_a_usable_command(changes):
         loaded = ActuatorState.decode(_npz(command_rad=np.zeros(size), meta=meta))
     except StateFileError:
         return
-    assert state.MIN_COMMAND_ID <= loaded.command_id <= state.MAX_COMMAND_ID
+    assert actuator_state.MIN_COMMAND_ID <= loaded.command_id <= actuator_state.MAX_COMMAND_ID
     assert np.isfinite(loaded.command_rad).all() and min(loaded.command_rad.shape) >= 1
 
 
