@@ -50,8 +50,8 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 class BenchConfig(Strict):
     """The simulated optical bench (used by the ``sim-*`` drivers and ``ffloop simulate``).
 
-    Each key and its unit is in ``docs/bench.md``; ``ffloop.drivers.sim.bench.BenchSpec`` is what
-    they become.
+    Each key and its unit is in ``docs/bench.md``; ``ffloop.drivers.sim.benchspec.BenchSpec``
+    is what they become.
     """
 
     wavelength_nm: float = Field(677.0, gt=0)
@@ -75,7 +75,7 @@ class BenchConfig(Strict):
     actuator_magnification: float = Field(1.0, ge=0.5, le=2.0)
     slm_lut_gain: float = Field(1.0, gt=0, le=2.0)  # SLM only
     tip_tilt_loop: bool = False
-    # None: the simulator's defaults (ffloop.drivers.sim.bench.BenchSpec); they need the loop
+    # None: the simulator's defaults (ffloop.drivers.sim.benchspec.BenchSpec); they need the loop
     tip_tilt_loop_gain: float | None = Field(None, gt=0, le=1)
     tip_tilt_zero_point_px: tuple[Finite, Finite] | None = None  # (y, x), F&F frame pixels
     tip_tilt_jitter_lod: float = Field(0.0, ge=0, le=10)  # per axis, per frame
@@ -814,7 +814,7 @@ class Config(Strict):
         ValueError
             The camera or the actuator is not simulated.
         """
-        from ffloop.drivers.sim.bench import BenchSpec
+        from ffloop.drivers.sim.benchspec import BenchSpec
         from ffloop.drivers.sim.detectors import CoolSnapDetector, coolsnap_native_fov
         from ffloop.drivers.sim.shared import BenchSetup
 

@@ -128,7 +128,8 @@ def test_set_frame_rate_restarts_the_camera_between_frames():
 
 
 def start_on_a_simulated_bench(rate_hz: float = 200.0, bench_interval_s: float = 0.0):
-    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.bench import OpticalBench
+    from ffloop.drivers.sim.benchspec import BenchSpec
     from ffloop.drivers.sim.cameras import SimHawaiiCamera
     from ffloop.drivers.sim.shared import SimulatedBench
 

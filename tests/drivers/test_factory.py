@@ -14,7 +14,8 @@ from ffloop.drivers.actuator import Actuator
 from ffloop.drivers.camera import Camera
 from ffloop.drivers.factory import build_actuator, build_camera
 from ffloop.drivers.registry import ACTUATORS, CAMERAS
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.shared import SimulatedBench
 from ffloop.ff.configure import ff_geometry, ff_settings
 from ffloop.ff.engine import FastAndFurious

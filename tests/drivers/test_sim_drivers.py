@@ -28,7 +28,8 @@ from ffloop.drivers.camera import Camera, FrameMeta
 from ffloop.drivers.errors import ActuatorError, CameraError, CommandRejected, FrameTimeout
 from ffloop.drivers.factory import build_camera
 from ffloop.drivers.sim.actuators import SimSaxoActuator, SimSlmActuator
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.cameras import (
     COOLSNAP_FULL_FRAME_RATE_HZ,
     READOUT_TIMER_SLACK_NS,
@@ -821,7 +822,8 @@ def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
 
 
 def test_the_shared_bench_truth_is_that_of_the_command_it_holds():
-    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.bench import OpticalBench
+    from ffloop.drivers.sim.benchspec import BenchSpec
     from ffloop.drivers.sim.shared import SimulatedBench
 
     sim = SimulatedBench.of(OpticalBench.from_spec(BenchSpec.dtts(lwe_pattern="random", seed=2)))

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from ffloop.drivers.sim.actuators import SimSaxoActuator, _SettledShape
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.shared import SimulatedBench
 
 N = 48

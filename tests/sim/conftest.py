@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.correctors import DmCorrector
 
 

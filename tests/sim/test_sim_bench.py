@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from ffloop import metrics
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.correctors import SlmCorrector
 from ffloop.drivers.sim.detectors import CoolSnapDetector
 from ffloop.optics.modes import zernike

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from ffloop import metrics
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.correctors import DmCorrector, SlmCorrector
 from ffloop.drivers.sim.registration import Registration
 from ffloop.drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil

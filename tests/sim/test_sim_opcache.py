@@ -60,7 +60,8 @@ def test_a_corrupt_file_is_rebuilt_and_an_unusable_cache_only_costs_the_build(
 
 def test_operators_loaded_from_disk_give_the_same_dm_and_saxo(cache) -> None:
     from ffloop.drivers.sim.actuators import SimSaxoActuator, _ao_loop
-    from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+    from ffloop.drivers.sim.bench import OpticalBench
+    from ffloop.drivers.sim.benchspec import BenchSpec
     from ffloop.drivers.sim.correctors import _fit_inverse
 
     def saxo() -> SimSaxoActuator:

@@ -35,7 +35,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import ClassVar, Literal
 
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.correctors import SlmCorrector
 
 __all__ = ["BenchSetup", "BenchTruth", "OnSharedBench", "SimulatedBench"]
