@@ -245,8 +245,8 @@ def _buffer(frame: Any) -> memoryview:
     return view
 
 
-# Topics already validated: a node hears a handful, and the check (a regular expression)
-# was a sixth of decoding a correction.
+# Topics already validated: a node hears a handful, and a dict lookup is cheaper than the
+# regular expression on every message (docs/performance.md, figures moved from the code).
 _KNOWN_TOPICS: dict[bytes, str] = {}
 _MAX_KNOWN_TOPICS = 1024
 
