@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -287,16 +286,7 @@ class ControlNode(Node):
         """Publish a control event on telemetry (from any thread)."""
 
         def send() -> None:
-            if self._pub is not None:
-                header = {
-                    "kind": bus.KIND_EVENT,
-                    "event": event,
-                    "node": self.name,
-                    "timestamp_ns": time.monotonic_ns(),
-                    **fields,
-                    "seq": self._next_seq(bus.TOPIC_EVENT),
-                }
-                bus.send(self._pub, bus.TOPIC_EVENT, header)
+            self._send_event(self._pub, event, fields)
 
         self.mailbox.post(send)
 
