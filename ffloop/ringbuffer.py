@@ -13,6 +13,10 @@ and the consumer (the worker) reads views::
 
 Nothing is allocated per frame: the pixel storage, the metadata arrays and the slot objects are
 all made once. On overflow the ring applies its explicit ``policy`` and counts every lost frame.
+
+One module, kept whole at about 600 lines: the slots read the ring's own metadata arrays and
+the write context drives its reserve and commit, so split apart they would reach into another
+module's private state.
 """
 
 from __future__ import annotations
