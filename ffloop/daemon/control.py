@@ -14,7 +14,7 @@ anyone; metrics carry ``iteration`` so gaps show) and never slows the loop.
 Process death (``ffloop.daemon.liveness``): the node asks every node for its status each
 ``node_check_interval_s``; one silent for ``node_lost_s`` is reported (event ``node_lost``,
 ``nodes.<name>.alive`` false) and skipped by ``status`` until it answers again (``node_back``).
-Restarts (``ffloop.daemon.state``): run-time ``set`` changes and ``load-reference`` are saved to
+Restarts (``ffloop.daemon.control_state``): run-time ``set`` changes and ``load-reference`` are saved to
 the control state file and sent to the worker and camera nodes at start and whenever one of
 them is back or restarted (a new process has the configured values).
 """
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -35,9 +34,9 @@ from ffloop.auth import ServerKeys
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import Config
+from ffloop.daemon.control_state import RuntimeStore, baseline
 from ffloop.daemon.liveness import NodeWatch, Transition
 from ffloop.daemon.node import Node
-from ffloop.daemon.state import RuntimeStore, baseline
 
 __all__ = ["STATUS_FIELDS", "ControlNode"]
 
@@ -287,16 +286,7 @@ class ControlNode(Node):
         """Publish a control event on telemetry (from any thread)."""
 
         def send() -> None:
-            if self._pub is not None:
-                header = {
-                    "kind": bus.KIND_EVENT,
-                    "event": event,
-                    "node": self.name,
-                    "timestamp_ns": time.monotonic_ns(),
-                    **fields,
-                    "seq": self._next_seq(bus.TOPIC_EVENT),
-                }
-                bus.send(self._pub, bus.TOPIC_EVENT, header)
+            self._send_event(self._pub, event, fields)
 
         self.mailbox.post(send)
 
