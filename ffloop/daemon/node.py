@@ -19,7 +19,7 @@ from typing import Any, ClassVar
 
 import zmq
 
-from ffloop import logs
+from ffloop import bus, logs
 from ffloop.auth import ServerKeys
 from ffloop.commands import CommandFailed, CommandServer, Dispatcher, Handler, NoArgs
 from ffloop.daemon.mailbox import Mailbox
@@ -202,6 +202,20 @@ class Node(abc.ABC):
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         return seq
+
+    def _send_event(self, pub: zmq.Socket | None, event: str, fields: Mapping[str, Any]) -> None:
+        """Publish ``event`` with ``fields`` on ``pub`` (nothing before it is open). Call from
+        the thread that owns the socket."""
+        if pub is not None:
+            header = {
+                "kind": bus.KIND_EVENT,
+                "event": event,
+                "node": self.name,
+                "timestamp_ns": time.monotonic_ns(),
+                **fields,
+                "seq": self._next_seq(bus.TOPIC_EVENT),
+            }
+            bus.send(pub, bus.TOPIC_EVENT, header)
 
     def _summarise(self) -> None:
         """Log one summary line per interval: counters with their change, never per frame."""

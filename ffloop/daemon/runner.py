@@ -499,7 +499,7 @@ class Daemon:
         worker = self.nodes.get("worker")
         if isinstance(worker, Worker):
             return (
-                f"loop {worker.state.value}, iteration {worker.iteration}, "
+                f"loop {worker.loop.state.value}, iteration {worker.iteration}, "
                 f"Strehl estimate {worker.strehl_estimate:.3f}, "
                 f"{worker.frames_received} frames, {worker.frames_dropped} dropped"
             )

@@ -50,7 +50,7 @@ def test_one_process_closes_the_loop_and_shuts_down_on_command(tmp_path):
             assert status["commands_applied"] >= status["iteration"] - 1  # one may be in flight
             # the corrections' path was kept warm, and nothing but corrections was applied
             worker, actuator = daemon.nodes["worker"], daemon.nodes["actuator"]
-            assert 0 < actuator.warm_ups_received <= worker.warm_ups_sent
+            assert 0 < actuator.warm_ups_received <= worker.counts.warm_ups_sent
             assert actuator.malformed == 0
             client.save_reference("r.npz")
             assert (tmp_path / "refs" / "r.npz").is_file()

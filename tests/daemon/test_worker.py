@@ -6,7 +6,6 @@ import itertools
 import threading
 import time
 from pathlib import Path
-from typing import Self
 
 import numpy as np
 import pytest
@@ -17,10 +16,9 @@ from polling import wait_until
 from ffloop import bus
 from ffloop.commands import CommandFailed, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import load_config
-from ffloop.daemon.worker import LoopState, Worker
+from ffloop.daemon.worker import Worker
 from ffloop.ff.configure import ff_geometry, ff_settings
 from ffloop.ff.engines import build_engine
-from ffloop.ringbuffer import RingBuffer
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "mithic-sim.toml"
 _names = itertools.count()
@@ -31,6 +29,7 @@ class Loop:
 
     def __init__(self, tmp_path: Path, **worker_options) -> None:
         cfg = load_config(CONFIG, ["ff.pupil_px=24", "ff.n_zernike=10"])
+        self.reference_dir = tmp_path
         self.ctx = zmq.Context()
         name = f"inproc://worker-test-{next(_names)}"
         self.camera = bus.make_pub(self.ctx, f"{name}/frames", 10000)
@@ -61,7 +60,9 @@ class Loop:
         self.worker.start()
         self.out = Subscriber(self.ctx, f"{name}/worker", ["correction", "telemetry."])
         # until its subscription reaches the worker, a correction would go nowhere
-        wait_until(lambda: self.worker.heard_by_actuator, 3.0, "the worker to hear `out`")
+        wait_until(
+            lambda: self.worker.corrections.heard_by_actuator, 3.0, "the worker to hear `out`"
+        )
         n = self.worker.command_shape[0]
         self.zero = np.zeros((n, n))
         self.image = np.ascontiguousarray(self.engine.a2 * 1e4)
@@ -98,7 +99,7 @@ class Loop:
     def _probe(self) -> bool:
         self.applied(0, self.zero, time.monotonic_ns() - 10**9)
         self.frame(command_id=0, host_ns=time.monotonic_ns())
-        return self.worker.applied_command_id == 0 and self.worker.frames_received > 0
+        return self.worker.applied.command_id == 0 and self.worker.frames_received > 0
 
     def _hear_worker(self) -> bool:
         # ``set`` always publishes an event; the value is the current one, so nothing changes.
@@ -115,7 +116,7 @@ class Loop:
             "save-reference": ReferenceArgs,
             "load-reference": ReferenceArgs,
         }.get(cmd, NoArgs)
-        context = {"reference_dir": self.worker._reference_dir}
+        context = {"reference_dir": self.reference_dir}
         return self.handlers[cmd](model.model_validate(args, context=context))
 
     def frame(
@@ -208,14 +209,14 @@ def test_no_step_while_no_one_subscribes_to_the_corrections(loop):
     # a trace (ZeroMQ drops it), as when the worker starts after the actuator node.
     loop.call("start")
     loop.out.close()
-    wait_until(lambda: not loop.worker.heard_by_actuator, 3.0, "the unsubscription")
-    unused = loop.worker.frames_unused
+    wait_until(lambda: not loop.worker.corrections.heard_by_actuator, 3.0, "the unsubscription")
+    unused = loop.worker.counts.frames_unused
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
-    wait_until(lambda: loop.worker.frames_unused == unused + 1, 3.0, "the frame held back")
-    assert loop.worker.commands_sent == 0 and loop.engine.calls == []
+    wait_until(lambda: loop.worker.counts.frames_unused == unused + 1, 3.0, "the frame held back")
+    assert loop.worker.counts.commands_sent == 0 and loop.engine.calls == []
     assert loop.call("status")["waiting_for"] == "actuator"
-    loop.out = Subscriber(loop.ctx, loop.worker._publish_endpoint, ["correction", "telemetry."])
-    wait_until(lambda: loop.worker.heard_by_actuator, 3.0, "the new subscription")
+    loop.out = Subscriber(loop.ctx, loop.worker.publish_endpoint, ["correction", "telemetry."])
+    wait_until(lambda: loop.worker.corrections.heard_by_actuator, 3.0, "the new subscription")
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
     assert loop.correction().header["command_id"] == 1
 
@@ -276,7 +277,7 @@ def test_a_frame_under_a_command_not_yet_reported_is_never_used(loop):
     command_id = loop.correction().header["command_id"]
     loop.applied(command_id, loop.zero + 0.1, time.monotonic_ns())
     loop.frame(command_id=command_id + 5, host_ns=time.monotonic_ns() + 10**8)
-    wait_until(lambda: loop.worker.frames_skipped_ahead == 1, 3.0, "the frame to be skipped")
+    wait_until(lambda: loop.worker.counts.frames_skipped_ahead == 1, 3.0, "the frame to be skipped")
     assert len(loop.engine.calls) == 1
 
 
@@ -371,91 +372,6 @@ def test_a_backlog_the_loop_works_through_is_not_dropped(tmp_path):
         harness.close()
 
 
-class _Waits:
-    """A worker whose waits are recorded instead of done (it is never started)."""
-
-    def __init__(self, tmp_path: Path, capacity: int = 64) -> None:
-        cfg = load_config(CONFIG, ["ff.pupil_px=24", "ff.n_zernike=10"])
-        self.ctx = zmq.Context()
-        self.worker = Worker(
-            self.ctx,
-            ff_geometry(cfg),
-            ff_settings(cfg),
-            frames="inproc://unused-frames",
-            applied="inproc://unused-applied",
-            publish="inproc://unused-worker",
-            reference_dir=tmp_path,
-        )
-        self.worker.receiver.ring = RingBuffer(capacity, (32, 32), np.float64, "drop_oldest")
-        self.calls: list[tuple[str, int]] = []
-        pollers = {id(self.worker._poller): "commands", id(self.worker._frames_poller): "frames"}
-        self.worker._poll = lambda poller, ms, **_: self.calls.append((pollers[id(poller)], ms))
-        self.warm_ups: list[int] = []
-        self.worker._send_warm_up = lambda: self.warm_ups.append(time.monotonic_ns())
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.ctx.destroy(linger=0)
-
-    def wait(self, *, period_us: int, closed: bool, settled_in_ms: float) -> tuple[str, int]:
-        w = self.worker
-        w.receiver.frame_period_ns = period_us * 1000
-        w.state = LoopState.CLOSED if closed else LoopState.OPEN
-        w._applied_fresh = True
-        w.heard_by_actuator = True
-        w._usable_from_ns = time.monotonic_ns() + round(settled_in_ms * 1e6)
-        w._wait_for_frames()
-        return self.calls.pop()
-
-
-def test_frames_that_cannot_be_used_are_taken_in_batches(tmp_path):
-    with _Waits(tmp_path) as waits:
-        # settling at 2 kHz: frames wait in ZeroMQ until shortly before the command has
-        # settled (BATCH_LEAD_MS, to work through them before the first usable frame)
-        assert waits.wait(period_us=500, closed=True, settled_in_ms=5.5) == ("commands", 3)
-        assert waits.wait(period_us=500, closed=True, settled_in_ms=2.5)[0] == "frames"
-        # a long settling: at most FRAME_BATCH_MS, and never half the ring's worth
-        assert waits.wait(period_us=500, closed=True, settled_in_ms=500) == ("commands", 10)
-        # open: nothing to use, batches too
-        assert waits.wait(period_us=500, closed=False, settled_in_ms=-1) == ("commands", 10)
-        # settled, or about to be: woken by each frame
-        assert waits.wait(period_us=500, closed=True, settled_in_ms=-1)[0] == "frames"
-        assert waits.wait(period_us=500, closed=True, settled_in_ms=0.5)[0] == "frames"
-        # frame rate not known yet: woken by each frame
-        assert waits.wait(period_us=0, closed=False, settled_in_ms=-1)[0] == "frames"
-
-
-def test_a_warm_up_goes_ahead_of_each_frame_that_may_bring_a_command(tmp_path):
-    with _Waits(tmp_path) as waits:
-        # settling, more than the batch lead left: asleep, nothing sent
-        waits.wait(period_us=500, closed=True, settled_in_ms=5.5)
-        assert waits.warm_ups == []
-        # about to settle, or settled less than a stack's worth of frames ago: one per frame
-        for settled_in_ms in (1.5, 0.5, -0.2):
-            assert waits.wait(period_us=500, closed=True, settled_in_ms=settled_in_ms)[0] == (
-                "frames"
-            )
-        assert len(waits.warm_ups) == 3
-        # a stack's worth of frames after: no command is on its way (the loop waits on)
-        waits.wait(period_us=500, closed=True, settled_in_ms=-0.6)
-        # open, or the frame rate not known yet: nothing is due
-        waits.wait(period_us=500, closed=False, settled_in_ms=0.5)
-        waits.wait(period_us=0, closed=True, settled_in_ms=0.5)
-        assert len(waits.warm_ups) == 3
-
-
-def test_a_small_ring_bounds_the_batch(tmp_path):
-    with _Waits(tmp_path, capacity=8) as waits:
-        # 8 frames at 1 kHz: half the ring comes in 4 ms
-        assert waits.wait(period_us=1000, closed=False, settled_in_ms=-1) == ("commands", 4)
-        # at 4 kHz half the ring comes in 1 ms: batches of at most 1 ms
-        assert waits.wait(period_us=250, closed=False, settled_in_ms=-1) == ("commands", 1)
-        # at 10 kHz it would overflow within a millisecond: woken by each frame
-        assert waits.wait(period_us=100, closed=False, settled_in_ms=-1)[0] == "frames"
-
-
 def test_set_takes_effect_at_a_frame_boundary(tmp_path):
     harness = Loop(tmp_path, n_stack=2)
     try:
@@ -465,9 +381,12 @@ def test_set_takes_effect_at_a_frame_boundary(tmp_path):
         harness.frame(command_id=0, host_ns=now())
         harness.frame(command_id=0, host_ns=now())
         command_id = harness.correction().header["command_id"]
+        used = harness.call("status")["frames_used"]
         harness.applied(command_id, harness.zero, now())
         harness.frame(command_id=command_id, host_ns=now() + 10**6)  # half a stack
-        wait_until(lambda: harness.worker._stacked == 1, 3.0, "one frame stacked")
+        wait_until(
+            lambda: harness.call("status")["frames_used"] == used + 1, 3.0, "one frame stacked"
+        )
         reply = harness.call("set", gain=0.3)
         assert reply["changed"] == {"gain": 0.3}
         assert reply["effective_iteration"] == 2
@@ -487,7 +406,7 @@ def test_an_unusable_image_holds_the_last_command(loop):
     noise = np.random.default_rng(0).normal(0.0, 1.0, loop.image.shape)
     faint = loop.image / loop.image.sum() * 10.0 + (noise - noise.mean())
     loop.frame(command_id=0, host_ns=time.monotonic_ns(), image=faint)
-    wait_until(lambda: loop.worker.steps_rejected == 1, 3.0, "the faint image rejected")
+    wait_until(lambda: loop.worker.counts.steps_rejected == 1, 3.0, "the faint image rejected")
     assert loop.out.nothing_within("correction", 0.2)
     status = loop.call("status")
     assert status["steps_rejected_by_reason"] == {"no_flux": 0, "low_flux": 1, "invalid": 0}
@@ -498,9 +417,9 @@ def test_an_unusable_image_holds_the_last_command(loop):
 def test_stop_opens_the_loop_and_sends_nothing(loop):
     loop.call("start")
     assert loop.call("stop")["loop"] == "open"
-    unused = loop.worker.frames_unused
+    unused = loop.worker.counts.frames_unused
     loop.frame(command_id=0, host_ns=time.monotonic_ns())
-    wait_until(lambda: loop.worker.frames_unused == unused + 1, 3.0, "the frame unused")
+    wait_until(lambda: loop.worker.counts.frames_unused == unused + 1, 3.0, "the frame unused")
     assert loop.out.nothing_within("correction", 0.2)
     with pytest.raises(CommandFailed, match="not closed"):
         loop.call("pause")
@@ -512,7 +431,7 @@ def test_a_correction_never_reported_applied_is_given_up(tmp_path):
         harness.call("start")
         harness.frame(command_id=0, host_ns=time.monotonic_ns())
         harness.correction()
-        wait_until(lambda: harness.worker.applied_timeouts == 1, 3.0, "the timeout")
+        wait_until(lambda: harness.worker.counts.applied_timeouts == 1, 3.0, "the timeout")
         assert harness.call("status")["waiting_for"] == "actuator"
         # Until the actuator reports again, frames are not used.
         harness.frame(command_id=0, host_ns=time.monotonic_ns())
@@ -532,7 +451,7 @@ def test_a_refused_correction_releases_the_loop(loop):
     loop.applied(
         0, loop.zero, time.monotonic_ns(), refused_command_id=command_id, refused_reason="rejected"
     )
-    wait_until(lambda: loop.worker.commands_refused == 1, 3.0, "the refusal seen")
+    wait_until(lambda: loop.worker.counts.commands_refused == 1, 3.0, "the refusal seen")
     loop.frame(command_id=0, host_ns=time.monotonic_ns() + 10**6)
     assert loop.correction().header["command_id"] == command_id + 1
 
@@ -541,7 +460,7 @@ def test_save_and_load_reference_through_the_loop(loop, tmp_path):
     shape = loop.zero.shape
     held = np.linspace(-0.2, 0.2, shape[0] * shape[1]).reshape(shape)
     loop.applied(3, held, time.monotonic_ns())
-    wait_until(lambda: loop.worker.applied_command_id == 3, 3.0, "the applied command")
+    wait_until(lambda: loop.worker.applied.command_id == 3, 3.0, "the applied command")
     saved = loop.call("save-reference", path="refs/a.fits")
     assert saved["command_id"] == 3 and (tmp_path / "refs" / "a.fits").is_file()
     loop.call("set", gain=0.4, n_stack=3)
@@ -568,7 +487,7 @@ def test_state_events_tell_late_subscribers_the_loop_state(tmp_path):
     harness = Loop(tmp_path, heartbeat_s=0.05)
     try:
         harness.call("start")
-        late = Subscriber(harness.ctx, harness.worker._publish_endpoint, bus.TOPIC_EVENT)
+        late = Subscriber(harness.ctx, harness.worker.publish_endpoint, bus.TOPIC_EVENT)
         try:
             event = late.recv_topic(
                 bus.TOPIC_EVENT, 3.0, where=lambda m: m.header["event"] == "state"

@@ -63,7 +63,9 @@ class LaneLoop:
     def connect_actuator(self) -> None:
         self.actuator = LaneReceiver(f"{self.dir}/worker.lane")
         assert self.actuator.connected
-        wait_until(lambda: self.worker.heard_by_actuator, 3.0, "the worker to accept the lane")
+        wait_until(
+            lambda: self.worker.corrections.heard_by_actuator, 3.0, "the worker to accept the lane"
+        )
 
     def frame(self, command_id: int = 0) -> None:
         self.camera.accept()
@@ -97,7 +99,7 @@ class LaneLoop:
         def heard() -> bool:
             self.applied(0, self.zero)
             self.frame()
-            return self.worker.applied_command_id == 0 and self.worker.ring is not None
+            return self.worker.applied.command_id == 0 and self.worker.ring is not None
 
         wait_until(heard, 5.0, "the worker to hear the camera's lane and the actuator")
 
@@ -136,7 +138,9 @@ def test_frames_come_down_the_camera_lane_and_corrections_go_down_the_workers(la
     lanes.connect_actuator()
     lanes.join()
     others = Subscriber(lanes.ctx, f"ipc://{lanes.dir}/worker", ["correction"])
-    wait_until(lambda: b"correction" in lanes.worker._subscribed, 3.0, "the ZeroMQ subscriber")
+    wait_until(
+        lambda: b"correction" in lanes.worker.corrections.subscribed, 3.0, "the ZeroMQ subscriber"
+    )
     lanes.start()
     lanes.frame()
     first = lanes.correction()
@@ -153,10 +157,10 @@ def test_frames_come_down_the_camera_lane_and_corrections_go_down_the_workers(la
 def test_no_step_until_the_actuator_lane_connects_and_none_after_it_left(lanes):
     lanes.join()
     lanes.start()
-    unused = lanes.worker.frames_unused
+    unused = lanes.worker.counts.frames_unused
     lanes.frame()
-    wait_until(lambda: lanes.worker.frames_unused > unused, 3.0, "the frame held back")
-    assert lanes.worker.commands_sent == 0
+    wait_until(lambda: lanes.worker.counts.frames_unused > unused, 3.0, "the frame held back")
+    assert lanes.worker.counts.commands_sent == 0
     assert lanes.status()["waiting_for"] == "actuator"
     lanes.connect_actuator()
     lanes.frame()
@@ -165,7 +169,7 @@ def test_no_step_until_the_actuator_lane_connects_and_none_after_it_left(lanes):
     assert lanes.actuator is not None
     lanes.actuator.close()
     wait_until(
-        lambda: not lanes.worker.heard_by_actuator,
+        lambda: not lanes.worker.corrections.heard_by_actuator,
         3 * lane.TEND_S + 2.0,
         "the worker to see the lane's receiver gone",
     )
