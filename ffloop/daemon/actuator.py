@@ -387,16 +387,7 @@ class ActuatorNode(Node):
             self.republished += 1
 
     def _event(self, event: str, **fields: Any) -> None:
-        if self._xpub is not None:
-            header = {
-                "kind": bus.KIND_EVENT,
-                "event": event,
-                "node": self.name,
-                "timestamp_ns": time.monotonic_ns(),
-                **fields,
-                "seq": self._next_seq(bus.TOPIC_EVENT),
-            }
-            bus.send(self._xpub, bus.TOPIC_EVENT, header)
+        self._send_event(self._xpub, event, fields)
 
     def _next_id(self) -> int:
         return max(self.current.command_id, 0) + 1

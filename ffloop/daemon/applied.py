@@ -3,8 +3,8 @@
 The actuator node reports every command it applied (or refused) on ``applied``. The worker
 keeps the last report's array (the real diversity of the next step: the device's
 reproduction, clipping and quantisation included) and waits for the report of each
-correction it sent before it uses another frame. Plain bookkeeping on the headers the worker
-receives: no socket here.
+correction it sent before it uses another frame. Apart from ``receive``, which takes a report
+off the socket, this is plain bookkeeping on the headers (tests drive ``on_applied``).
 """
 
 from __future__ import annotations
@@ -15,6 +15,9 @@ from enum import Enum
 from typing import Any
 
 import numpy as np
+import zmq
+
+from ffloop import bus
 
 __all__ = ["REFUSED_REASONS", "AppliedTracker", "Outcome", "Pending", "refusal"]
 
@@ -112,6 +115,19 @@ class AppliedTracker:
         answers, else (an applied state the worker did not command: a restore at start, a
         flat) the applied command itself."""
         return self.sent if self.command_id == self.sent_id else self.command
+
+    def receive(self, sock: zmq.Socket, log: Any) -> Mapping[str, Any] | None:
+        """Take one report off ``sock``, its array into ``command``; returns its header
+        (``None``: nothing there, or not an ``applied`` report; a malformed one is logged)."""
+        try:
+            message = bus.recv_into(sock, self.command, zmq.NOBLOCK)
+        except zmq.Again:
+            return None
+        except bus.MalformedMessage as exc:
+            log.warning("malformed applied message", reason=exc.reason, error=str(exc))
+            return None
+        header = message.header
+        return header if header["kind"] == bus.KIND_APPLIED else None
 
     def on_applied(self, header: Mapping[str, Any]) -> Outcome | None:
         """Take the header of a report whose array is in ``command``; returns what it says of

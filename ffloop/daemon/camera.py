@@ -359,16 +359,7 @@ class CameraNode(Node):
         self._truth_thread = None
 
     def _event(self, event: str, **fields: Any) -> None:
-        if self._pub is not None:
-            header = {
-                "kind": bus.KIND_EVENT,
-                "event": event,
-                "node": self.name,
-                "timestamp_ns": time.monotonic_ns(),
-                **fields,
-                "seq": self._next_seq(bus.TOPIC_EVENT),
-            }
-            bus.send(self._pub, bus.TOPIC_EVENT, header)
+        self._send_event(self._pub, event, fields)
 
     def summary_fields(self) -> dict[str, Any]:
         return {

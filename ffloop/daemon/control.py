@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -286,19 +285,7 @@ class ControlNode(Node):
     def publish_event(self, event: str, **fields: Any) -> None:
         """Publish a control event on telemetry (from any thread)."""
 
-        def send() -> None:
-            if self._pub is not None:
-                header = {
-                    "kind": bus.KIND_EVENT,
-                    "event": event,
-                    "node": self.name,
-                    "timestamp_ns": time.monotonic_ns(),
-                    **fields,
-                    "seq": self._next_seq(bus.TOPIC_EVENT),
-                }
-                bus.send(self._pub, bus.TOPIC_EVENT, header)
-
-        self.mailbox.post(send)
+        self.mailbox.post(lambda: self._send_event(self._pub, event, fields))
 
     def summary_fields(self) -> dict[str, Any]:
         counters = self.server.counters if self.server is not None else {}

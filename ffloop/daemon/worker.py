@@ -18,10 +18,9 @@ One thread, the loop:
 
 Commands that change the loop run in the loop thread between two frames (the mailbox), so a
 change never lands inside a step. Metrics go out per iteration once the correction is applied,
-with the stage latencies; frames and corrections go out decimated
-(:mod:`ffloop.daemon.worker_telemetry`); state changes as events. The loop's states and their
-transitions are :mod:`ffloop.daemon.loop_state`; its counters and status fields,
-:mod:`ffloop.daemon.worker_status`.
+with the stage latencies; frames and corrections decimated, state changes as events
+(:mod:`~ffloop.daemon.worker_telemetry`). The loop's states are
+:mod:`~ffloop.daemon.loop_state`; its counters and status, :mod:`~ffloop.daemon.worker_status`.
 
 Faults: frames that must not drive a step are refused by the receiver and counted by reason;
 a refused step (the engine found no usable flux) holds the last command. A camera stall or
@@ -51,7 +50,13 @@ from ffloop.daemon.pacing import batch_wait_ms, warm_up_due
 from ffloop.daemon.receiver import FrameReceiver, readable
 from ffloop.daemon.watchdog import DivergenceWatchdog, WatchdogSettings
 from ffloop.daemon.worker_control import LoopControl
-from ffloop.daemon.worker_status import LoopTimings, WorkerCounts, metrics, summary_fields
+from ffloop.daemon.worker_status import (
+    LoopTimings,
+    WorkerCounts,
+    metrics,
+    step_reject_reason,
+    summary_fields,
+)
 from ffloop.daemon.worker_telemetry import FaultReports, WorkerTelemetry
 from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FFGeometry, FFSettings
@@ -305,9 +310,8 @@ class Worker(Node):
             ring = receiver.ring
             room = None if ring is None else ring.capacity - len(ring)
             receiver.drain(room, self._unusable_before_ns(), until_queued=1)
-            self.control.hold_after_camera_restart(
-                self.receiver.camera_restarts
-            )  # before its frames can drive a step
+            # before its frames can drive a step
+            self.control.hold_after_camera_restart(receiver.camera_restarts)
             ring = receiver.ring
             if ring is None or not len(ring):
                 return
@@ -415,7 +419,7 @@ class Worker(Node):
         except ValueError as exc:
             # An unusable image (no flux, too noisy): hold the last command.
             self.counts.steps_rejected += 1
-            self.counts.steps_rejected_by.count(_step_reason(str(exc)), str(exc))
+            self.counts.steps_rejected_by.count(step_reject_reason(str(exc)), str(exc))
             self.last_error = f"step rejected: {exc}"
             self._stacked = 0
             return
@@ -469,7 +473,7 @@ class Worker(Node):
         self.watchdog.reset()
         self._stacked = 0
         self.event(event, **self.state_fields(), **fields)
-        self._republish_applied()
+        self.telemetry.republish_applied(self.applied)
 
     def send_without_step(self) -> int:
         """Send ``correction`` (a reset, a reference, a restore) and wait for its report before
@@ -512,26 +516,18 @@ class Worker(Node):
 
     def _await_applied(self) -> None:
         now = time.monotonic_ns()
-        pending = self.applied.timed_out(now)
-        if pending is not None:
-            self.control.applied_timeout(pending)
-            return
         pending = self.applied.pending
         assert pending is not None
+        if self.applied.timed_out(now) is not None:
+            self.control.applied_timeout(pending)
+            return
         wait_ms = max(1, min(round(FRAME_WAIT_S * 1000), (pending.deadline_ns - now) // 1_000_000))
         self._poll(self._frames_poller, wait_ms)  # frames go on into the ring meanwhile
 
     def _receive_applied(self, sock: zmq.Socket) -> None:
         applied = self.applied
-        try:
-            message = bus.recv_into(sock, applied.command, zmq.NOBLOCK)
-        except zmq.Again:
-            return
-        except bus.MalformedMessage as exc:
-            self.log.warning("malformed applied message", reason=exc.reason, error=str(exc))
-            return
-        header = message.header
-        if header["kind"] != bus.KIND_APPLIED:
+        header = applied.receive(sock, self.log)
+        if header is None:
             return
         self.telemetry.applied(header, applied.command)
         outcome = applied.on_applied(header)
@@ -554,15 +550,6 @@ class Worker(Node):
         self.control.refused(pending, header)
 
     # -- telemetry ----------------------------------------------------------------------------
-
-    def _republish_applied(self) -> None:
-        """The applied state the next step starts from, on telemetry (the loop just closed): a
-        recording begun shortly before then has its first diversity too."""
-        header = self.applied.header
-        if header is not None and self._pub is not None:
-            self.telemetry.applied(
-                {**header, "iteration": -1, "reason": "republish"}, self.applied.command, True
-            )
 
     def event(self, event: str, **fields: Any) -> None:
         """Publish a telemetry event (loop thread)."""
@@ -614,12 +601,3 @@ class Worker(Node):
     def handlers(self) -> Mapping[str, Handler]:
         # Handlers run on the node server's thread; changes go through the mailbox.
         return {**self.control.handlers(), "shutdown": self._shutdown}
-
-
-def _step_reason(error: str) -> str:
-    """The counted reason of an engine refusal (its ValueError's message)."""
-    if "no positive flux" in error:
-        return "no_flux"
-    if "flux too low" in error:
-        return "low_flux"
-    return "invalid"

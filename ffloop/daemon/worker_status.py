@@ -32,6 +32,7 @@ __all__ = [
     "WorkerCounts",
     "WorkerStatus",
     "metrics",
+    "step_reject_reason",
     "summary_fields",
     "worker_status",
 ]
@@ -39,6 +40,15 @@ __all__ = [
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
 STEP_REJECT_REASONS = ("no_flux", "low_flux", "invalid")
+
+
+def step_reject_reason(error: str) -> str:
+    """The counted reason of an engine refusal (its ValueError's message)."""
+    if "no positive flux" in error:
+        return "no_flux"
+    if "flux too low" in error:
+        return "low_flux"
+    return "invalid"
 
 
 @dataclass

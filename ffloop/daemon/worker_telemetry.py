@@ -17,6 +17,7 @@ import numpy as np
 import zmq
 
 from ffloop import bus
+from ffloop.daemon.applied import AppliedTracker
 from ffloop.daemon.receiver import FrameReceiver
 from ffloop.daemon.worker_status import WorkerCounts
 
@@ -145,6 +146,13 @@ class WorkerTelemetry:
         assert self.pub is not None
         # Copied by ZeroMQ: the array is overwritten by the next applied message.
         self.pub.send_multipart(bus.encode(bus.TOPIC_TELEMETRY_APPLIED, out, command), copy=True)
+
+    def republish_applied(self, applied: AppliedTracker) -> None:
+        """The applied state the next step starts from, whatever the interval (the loop just
+        closed): a recording begun shortly before then has its first diversity too."""
+        if applied.header is not None and self.pub is not None:
+            header = {**applied.header, "iteration": -1, "reason": "republish"}
+            self.applied(header, applied.command, force=True)
 
     def metrics(self, header: dict[str, Any]) -> None:
         """One iteration's metrics (``seq`` added here)."""

@@ -105,15 +105,15 @@ class ClippingActuator(Actuator):
 
 
 class SpyEngine:
-    """Wraps an engine and records what each step was given (copies)."""
+    """Wraps an engine (``wrapped``) and records what each step was given (copies)."""
 
     def __init__(self, engine: Any, step_delay_s: float = 0.0) -> None:
-        self._engine = engine
+        self.wrapped = engine
         self.step_delay_s = step_delay_s
         self.calls: list[dict[str, Any]] = []
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._engine, name)
+        return getattr(self.wrapped, name)
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         if self.step_delay_s:
@@ -122,16 +122,16 @@ class SpyEngine:
             {
                 "image": np.array(image),
                 "applied": np.array(applied_rad),
-                "gain": self._engine.settings.gain,
+                "gain": self.wrapped.settings.gain,
             }
         )
-        return self._engine.step(image, applied_rad)
+        return self.wrapped.step(image, applied_rad)
 
     def update(self, **changes: Any) -> None:
-        self._engine.update(**changes)
+        self.wrapped.update(**changes)
 
     def reset(self) -> None:
-        self._engine.reset()
+        self.wrapped.reset()
 
 
 class Subscriber:

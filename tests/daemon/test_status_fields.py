@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
 from ffloop import Client
 from ffloop.config import load_config
 from ffloop.daemon import Daemon
+from ffloop.daemon.worker_status import WorkerStatus
 from ffloop.sdnotify import Notifier
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,6 +37,13 @@ def test_the_table_is_read() -> None:
     fields = documented_fields()
     assert fields["loop"] == "worker" and fields["rms_nm"] == "camera"
     assert fields["commands_applied"] == "actuator" and fields["control"] == "control"
+
+
+def test_the_fields_documented_as_the_workers_are_declared_in_its_status() -> None:
+    # WorkerStatus is the one list of what the worker sends: no daemon needed to check it.
+    declared = {field.name for field in dataclasses.fields(WorkerStatus)}
+    documented = {name for name, node in documented_fields().items() if node == "worker"}
+    assert documented - declared == set()
 
 
 def test_the_documented_status_fields_are_the_ones_sent(tmp_path) -> None:

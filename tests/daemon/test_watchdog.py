@@ -101,7 +101,7 @@ class ScriptedStrehl(SpyEngine):
 def test_the_worker_opens_the_loop_and_sends_back_the_last_good_command(tmp_path):
     harness = Loop(tmp_path)
     harness.worker.engine = engine = ScriptedStrehl(
-        harness.engine._engine, [0.8, 0.9, 0.88, 0.6, 0.5, 0.4, 0.3]
+        harness.engine.wrapped, [0.8, 0.9, 0.88, 0.6, 0.5, 0.4, 0.3]
     )
     try:
         harness.call("start")

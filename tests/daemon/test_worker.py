@@ -223,7 +223,7 @@ def test_no_step_while_no_one_subscribes_to_the_corrections(loop):
 
 def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_applied(loop):
     order: list[tuple[str, np.ndarray]] = []
-    engine, spy = loop.engine._engine, loop.engine
+    engine, spy = loop.engine.wrapped, loop.engine
     prime, step = engine.prime, spy.step
     engine.prime = lambda applied: order.append(("prime", np.array(applied))) or prime(applied)
     spy.step = lambda image, applied: (
@@ -248,7 +248,7 @@ def test_the_step_is_primed_once_per_command_before_its_frame_with_what_was_appl
 
 def test_the_step_is_primed_when_the_next_frame_may_be_the_first_usable_one(loop):
     primes: list[int] = []
-    engine = loop.engine._engine
+    engine = loop.engine.wrapped
     prime = engine.prime
     engine.prime = lambda applied: primes.append(1) or prime(applied)
     loop.call("start")
