@@ -29,7 +29,7 @@ from ffloop.daemon.references import (
     save_reference,
 )
 from ffloop.daemon.watchdog import Divergence
-from ffloop.daemon.worker_status import worker_status
+from ffloop.daemon.worker_status import loop_settings, worker_status
 from ffloop.ff.engine import FFSettings
 from ffloop.ff.engines import build_engine
 from ffloop.optics.modes import in_basis
@@ -169,7 +169,7 @@ class LoopControl:
             "pause": self.pause,
             "resume": self.resume,
             "reset": self.reset,
-            "set": self.set,
+            "set": self.set_parameters,
             "get": self.get,
             "save-reference": self.save_reference,
             "load-reference": self.load_reference,
@@ -181,29 +181,10 @@ class LoopControl:
 
     def status(self, args: NoArgs) -> dict[str, Any]:
         w = self.worker
-        return {**w.common_status(), **worker_status(w, self.settings()).fields()}
-
-    def settings(self) -> dict[str, Any]:
-        """The loop parameters (``get``, status ``settings``)."""
-        w = self.worker
-        s = w.engine.settings
-        return {
-            "gain": s.gain,
-            "leak": s.leak,
-            "epsilon": s.epsilon,
-            "filter": s.filter,
-            "basis": w.geometry.basis,
-            "pupil_rotation_deg": w.geometry.pupil_rotation_deg,
-            "algorithm": w.algorithm,
-            "global_tip_tilt": s.global_tip_tilt,
-            "n_stack": w.n_stack,
-            "snr_threshold": s.snr_threshold,
-            "filter_width_px": s.filter_width_px,
-            "noise_sigma": s.noise_sigma,
-        }
+        return {**w.common_status(), **worker_status(w).fields()}
 
     def get(self, args: NoArgs) -> dict[str, Any]:
-        return self.settings()
+        return loop_settings(self.worker)
 
     def _loop_fields(self) -> dict[str, Any]:
         w = self.worker
@@ -270,7 +251,7 @@ class LoopControl:
 
         return self._call(reset)
 
-    def set(self, args: SetArgs) -> dict[str, Any]:
+    def set_parameters(self, args: SetArgs) -> dict[str, Any]:
         w = self.worker
         changes = args.changes()
         if "frame_rate_hz" in changes:
@@ -337,7 +318,7 @@ class LoopControl:
             return ReferenceState(
                 command_rad=w.applied.command.copy(),
                 settings={
-                    key: value for key, value in self.settings().items() if key in SETTING_KEYS
+                    key: value for key, value in loop_settings(w).items() if key in SETTING_KEYS
                 },
                 command_id=w.applied.command_id,
                 n_pupil_px=w.command_shape[0],

@@ -31,6 +31,7 @@ __all__ = [
     "LoopTimings",
     "WorkerCounts",
     "WorkerStatus",
+    "loop_settings",
     "metrics",
     "step_reject_reason",
     "summary_fields",
@@ -181,9 +182,8 @@ class WorkerStatus:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def worker_status(w: Worker, settings: dict[str, Any]) -> WorkerStatus:
-    """The status of worker ``w`` (whose loop parameters are ``settings``), read from the
-    command server's thread."""
+def worker_status(w: Worker) -> WorkerStatus:
+    """The status of worker ``w``, read from the command server's thread."""
     receiver, counts, ring = w.receiver, w.counts, w.ring
     frames = receiver.socket
     loop = w.loop.status()
@@ -241,9 +241,28 @@ def worker_status(w: Worker, settings: dict[str, Any]) -> WorkerStatus:
             "last": w.timings.last,
             "frame_to_applied": w.timings.latency_stats_us(),
         },
-        settings=settings,
+        settings=loop_settings(w),
         last_error=w.last_error or receiver.last_error,
     )
+
+
+def loop_settings(w: Worker) -> dict[str, Any]:
+    """The loop parameters of worker ``w`` (``get``, status ``settings``)."""
+    s = w.engine.settings
+    return {
+        "gain": s.gain,
+        "leak": s.leak,
+        "epsilon": s.epsilon,
+        "filter": s.filter,
+        "basis": w.geometry.basis,
+        "pupil_rotation_deg": w.geometry.pupil_rotation_deg,
+        "algorithm": w.algorithm,
+        "global_tip_tilt": s.global_tip_tilt,
+        "n_stack": w.n_stack,
+        "snr_threshold": s.snr_threshold,
+        "filter_width_px": s.filter_width_px,
+        "noise_sigma": s.noise_sigma,
+    }
 
 
 def summary_fields(w: Worker) -> dict[str, Any]:
