@@ -285,7 +285,10 @@ class ControlNode(Node):
     def publish_event(self, event: str, **fields: Any) -> None:
         """Publish a control event on telemetry (from any thread)."""
 
-        self.mailbox.post(lambda: self._send_event(self._pub, event, fields))
+        def send() -> None:
+            self._send_event(self._pub, event, fields)
+
+        self.mailbox.post(send)
 
     def summary_fields(self) -> dict[str, Any]:
         counters = self.server.counters if self.server is not None else {}

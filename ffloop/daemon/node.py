@@ -203,19 +203,20 @@ class Node(abc.ABC):
         self._seq[topic] = seq + 1
         return seq
 
-    def _send_event(self, pub: zmq.Socket | None, event: str, fields: Mapping[str, Any]) -> None:
-        """Publish ``event`` with ``fields`` on ``pub`` (nothing before it is open). Call from
-        the thread that owns the socket."""
-        if pub is not None:
-            header = {
-                "kind": bus.KIND_EVENT,
-                "event": event,
-                "node": self.name,
-                "timestamp_ns": time.monotonic_ns(),
-                **fields,
-                "seq": self._next_seq(bus.TOPIC_EVENT),
-            }
-            bus.send(pub, bus.TOPIC_EVENT, header)
+    def _send_event(self, sock: zmq.Socket | None, event: str, fields: Mapping[str, Any]) -> None:
+        """Publish a ``telemetry.event`` of this node on ``sock`` (None: not set up, nothing
+        sent). Call from the thread that owns ``sock``."""
+        if sock is None:
+            return
+        header = {
+            "kind": bus.KIND_EVENT,
+            "event": event,
+            "node": self.name,
+            "timestamp_ns": time.monotonic_ns(),
+            **fields,
+            "seq": self._next_seq(bus.TOPIC_EVENT),
+        }
+        bus.send(sock, bus.TOPIC_EVENT, header)
 
     def _summarise(self) -> None:
         """Log one summary line per interval: counters with their change, never per frame."""
