@@ -20,6 +20,7 @@ import math
 import sys
 from typing import TYPE_CHECKING, Any, TextIO
 
+from ffloop.commands import PATH_COMMANDS
 from ffloop.config import parse_value
 from ffloop.exitcodes import EXIT_FAILED, EXIT_NO_DAEMON, EXIT_USAGE
 
@@ -37,7 +38,6 @@ __all__ = [
 
 EXIT_REFUSED = EXIT_FAILED
 EXIT_NO_REPLY = EXIT_NO_DAEMON
-_PATH_COMMANDS = ("save-reference", "load-reference")
 
 
 class UsageError(ValueError):
@@ -50,7 +50,7 @@ def parse_args(cmd: str, items: list[str]) -> dict[str, Any]:
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:
-            if cmd in _PATH_COMMANDS and "path" not in args:
+            if cmd in PATH_COMMANDS and "path" not in args:
                 args["path"] = item
                 continue
             raise UsageError(f"expected NAME=VALUE, got {item!r}")

@@ -14,7 +14,7 @@ import zmq
 from ffloop import auth, bus
 from ffloop.cli import main
 from ffloop.client import Client, ClientTimeout, TelemetrySubscriber
-from ffloop.commands import CommandServer, Dispatcher
+from ffloop.command_server import CommandServer, Dispatcher
 from ffloop.config import ConfigError, config_from_data, load_config
 from ffloop.ctl import EXIT_NO_REPLY, run_ctl
 

@@ -12,7 +12,8 @@ import zmq
 
 from ffloop import bus
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError, TelemetrySubscriber
-from ffloop.commands import COMMANDS, CommandServer, Dispatcher, NoArgs, ReferenceArgs, SetArgs
+from ffloop.command_server import CommandServer, Dispatcher
+from ffloop.commands import COMMANDS, NoArgs, ReferenceArgs, SetArgs
 
 
 @pytest.fixture

@@ -1,4 +1,4 @@
-"""Command table, dispatcher and command server of ffloop.commands."""
+"""Command table (ffloop.commands), dispatcher and command server (ffloop.command_server)."""
 
 from __future__ import annotations
 
@@ -17,16 +17,8 @@ from polling import wait_until
 
 from ffloop import bus
 from ffloop.client import Client
-from ffloop.commands import (
-    COMMANDS,
-    ERROR_TYPES,
-    CommandFailed,
-    CommandServer,
-    Dispatcher,
-    NoArgs,
-    ReferenceArgs,
-    SetArgs,
-)
+from ffloop.command_server import ERROR_TYPES, CommandServer, Dispatcher
+from ffloop.commands import COMMANDS, CommandFailed, NoArgs, ReferenceArgs, SetArgs
 
 ALL_COMMANDS = [
     "status",

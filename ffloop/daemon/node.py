@@ -21,7 +21,8 @@ import zmq
 
 from ffloop import logs
 from ffloop.auth import ServerKeys
-from ffloop.commands import CommandFailed, CommandServer, Dispatcher, Handler, NoArgs
+from ffloop.command_server import CommandServer, Dispatcher
+from ffloop.commands import CommandFailed, Handler, NoArgs
 from ffloop.daemon.mailbox import Mailbox
 
 __all__ = ["Node"]

@@ -14,7 +14,8 @@ from polling import wait_until
 from ffloop import bus
 from ffloop.atomicfile import write_atomic
 from ffloop.client import Client, CommandError
-from ffloop.commands import CommandFailed, CommandServer, Dispatcher
+from ffloop.command_server import CommandServer, Dispatcher
+from ffloop.commands import CommandFailed
 from ffloop.config import NodeEndpoints, load_config
 from ffloop.daemon.control import ControlNode
 from ffloop.daemon.state import ControlState, baseline

@@ -5,7 +5,8 @@ from __future__ import annotations
 import zmq
 from polling import wait_until
 
-from ffloop.commands import COMMANDS, CommandServer, Dispatcher
+from ffloop.command_server import CommandServer, Dispatcher
+from ffloop.commands import COMMANDS
 from ffloop.daemon.liveness import NodeWatch
 
 

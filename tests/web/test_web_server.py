@@ -24,7 +24,7 @@ from web_helpers import (
 )
 
 from ffloop import bus
-from ffloop.commands import CommandServer, Dispatcher
+from ffloop.command_server import CommandServer, Dispatcher
 from ffloop.config import load_config
 from ffloop.web import server as web_server
 from ffloop.web.server import WebView, start_for_daemon
