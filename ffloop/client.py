@@ -162,7 +162,7 @@ class Client:
         return self.call("reset")
 
     def set(self, **params: Any) -> Any:
-        """Change loop parameters (gain, leak, basis, epsilon, filter, n_stack, frame_rate_hz)."""
+        """Change loop parameters: any of those ``ffloop.params`` declares settable."""
         return self.call("set", **params)
 
     def get(self) -> Any:

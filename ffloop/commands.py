@@ -15,7 +15,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from types import MappingProxyType
-from typing import Any, Literal, Self
+from typing import TYPE_CHECKING, Any, Self
 
 from pydantic import (
     BaseModel,
@@ -23,12 +23,12 @@ from pydantic import (
     Field,
     PrivateAttr,
     ValidationInfo,
+    create_model,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
 
-from ffloop.config import LOOP_BOUNDS
-from ffloop.ff.engines import ALGORITHMS
+from ffloop import params
 
 __all__ = [
     "COMMANDS",
@@ -55,58 +55,8 @@ class NoArgs(CommandArgs):
     """Arguments of a command that takes none."""
 
 
-class SetArgs(CommandArgs):
-    """Arguments of ``set``: loop parameters to change; at least one must be given.
-
-    Attributes
-    ----------
-    gain : float, optional
-        Integrator gain.
-    leak : float, optional
-        Integrator leak.
-    basis : {"ptt", "zernike", "ptt+zernike", "none"}, optional
-        Modal basis the correction is projected on.
-    epsilon : float, optional
-        Regularisation of the F&F inversion.
-    filter : {"adaptive", "none"}, optional
-        Temporal filter.
-    n_stack : int, optional
-        Frames summed per iteration.
-    frame_rate_hz : float, optional
-        Camera frame rate.
-    global_tip_tilt : {"control", "ignore"}, optional
-        Whether F&F corrects global tip-tilt or leaves it to another loop.
-    pupil_rotation_deg : float, optional
-        Pupil (spider) rotation F&F assumes, degrees; rebuilds the engine.
-    algorithm : str, optional
-        The engine (a key of :data:`ffloop.ff.engines.ENGINES`); rebuilds the engine, which
-        goes on from the old one's command.
-
-    Notes
-    -----
-    The numbers' ranges, and why, are ``ffloop.config.LOOP_BOUNDS``.
-    """
-
-    gain: float | None = LOOP_BOUNDS["gain"].field(None, "gain")
-    leak: float | None = LOOP_BOUNDS["leak"].field(None, "leak")
-    basis: Literal["ptt", "zernike", "ptt+zernike", "none"] | None = Field(
-        None, description="one of 'ptt', 'zernike', 'ptt+zernike', 'none'"
-    )
-    epsilon: float | None = LOOP_BOUNDS["epsilon"].field(None, "epsilon")
-    filter: Literal["adaptive", "none"] | None = Field(
-        None, description="one of 'adaptive', 'none'"
-    )
-    n_stack: int | None = LOOP_BOUNDS["n_stack"].field(None, "n_stack")
-    frame_rate_hz: float | None = LOOP_BOUNDS["frame_rate_hz"].field(None, "frame_rate_hz")
-    global_tip_tilt: Literal["control", "ignore"] | None = Field(
-        None, description="one of 'control', 'ignore'"
-    )
-    pupil_rotation_deg: float | None = Field(
-        None, ge=-360, le=360, allow_inf_nan=False, description="degrees, -360 to 360"
-    )
-    algorithm: Literal[ALGORITHMS] | None = Field(  # type: ignore[valid-type]
-        None, description=f"one of {', '.join(map(repr, ALGORITHMS))}"
-    )
+class _SetArgs(CommandArgs):
+    """What every ``set`` model has; its fields are built from ``ffloop.params``."""
 
     @model_validator(mode="after")
     def _not_empty(self) -> Self:
@@ -121,6 +71,38 @@ class SetArgs(CommandArgs):
     def changes(self) -> dict[str, Any]:
         """The parameters the client gave, as a dict."""
         return self.model_dump(exclude_none=True)
+
+
+def _set_args() -> type[_SetArgs]:
+    """``set``'s model: one optional argument per parameter ``set`` can change, its range
+    that of the configuration."""
+    settable = params.settable()
+    doc = [
+        "Arguments of ``set``: loop parameters to change; at least one must be given.",
+        "",
+        "Attributes",
+        "----------",
+    ]
+    for p in settable:
+        doc += [f"{p.name} : {p.type.__name__}, optional", f"    {p.doc[0].upper()}{p.doc[1:]}."]
+    doc += [
+        "",
+        "Notes",
+        "-----",
+        "Declared in ``ffloop.params.PARAMETERS``, with each range's reason.",
+    ]
+    fields: dict[str, Any] = {
+        p.name: (p.annotation(optional=True), p.field(None)) for p in settable
+    }
+    return create_model(
+        "SetArgs", __base__=_SetArgs, __module__=__name__, __doc__="\n".join(doc), **fields
+    )
+
+
+if TYPE_CHECKING:
+    SetArgs = _SetArgs
+else:
+    SetArgs = _set_args()
 
 
 class ReferenceArgs(CommandArgs):

@@ -10,7 +10,7 @@ import math
 import tomllib
 import types
 import typing
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, Self, Union
 
@@ -20,11 +20,12 @@ from pydantic import (
     ConfigDict,
     Field,
     ValidationError,
+    create_model,
     model_validator,
 )
 
 from ffloop.endpoints import is_loopback_endpoint, is_loopback_host
-from ffloop.ff.engines import ALGORITHMS
+from ffloop.params import PARAMETERS
 
 if TYPE_CHECKING:
     from ffloop.drivers.sim.shared import BenchSetup
@@ -415,85 +416,37 @@ ActuatorConfig = Annotated[
 ]
 
 
-@dataclass(frozen=True)
-class LoopBound:
-    """The range of a loop parameter that can change at run time, and why."""
-
-    low: float
-    high: float
-    reason: str
-
-    def field(self, default: Any, name: str) -> Any:
-        """A pydantic field of this range (``default`` None: optional, as in ``set``)."""
-        return Field(default, ge=self.low, le=self.high, description=self.describe(name))
-
-    def describe(self, name: str) -> str:
-        return f"{self.low:g} <= {name} <= {self.high:g}"
+def _loop_parameters() -> type[Strict]:
+    """The ``[ff]`` keys of the loop parameters, each field built from its declaration."""
+    fields: dict[str, Any] = {
+        p.name: (p.annotation(), p.field(p.default))
+        for p in PARAMETERS.values()
+        if p.section == "ff"
+    }
+    return create_model("LoopParameters", __base__=Strict, __module__=__name__, **fields)
 
 
-# The one statement of these ranges: [ff], the `set` command (ffloop.commands.SetArgs) and the
-# state loader (which validates saved settings as a `set`) take them from here.
-LOOP_BOUNDS: dict[str, LoopBound] = {
-    "gain": LoopBound(
-        1e-3,
-        1.0,
-        "F&F estimates the whole residual (1); below 1e-3 a step corrects less than "
-        "the noise of one estimate and the loop is an open loop that pretends",
-    ),
-    "leak": LoopBound(
-        0.0,
-        0.5,
-        "a leak forgets that share of the correction at each step; beyond half the "
-        "loop cannot hold a correction at all",
-    ),
-    "epsilon": LoopBound(
-        1e-6,
-        1.0,
-        "regularises y = a p / (2 a^2 + epsilon) where a (peak 1) vanishes; the paper "
-        "sets it ten times the image noise floor. Below 1e-6 (the noise of no camera, near "
-        "float32 resolution) it no longer regularises and the loop diverges; at 1 it halves "
-        "the even estimate at the PSF core",
-    ),
-    "n_stack": LoopBound(
-        1,
-        100,
-        "frames summed per step: 100 gains the SNR tenfold and is already 10 s per step "
-        "at 10 Hz; more holds the loop for longer than the low wind effect lasts",
-    ),
-    "frame_rate_hz": LoopBound(
-        0.1,
-        100_000.0,
-        "slower than one frame in 10 s a stall (worker.stall_timeout_s) cannot "
-        "be told from a frame; faster than 100 kHz no camera F&F runs on delivers",
-    ),
-}
+if TYPE_CHECKING:
+
+    class LoopParameters(Strict):
+        # What the type checker sees of the fields built from ffloop.params.PARAMETERS.
+        def __getattr__(self, name: str) -> Any: ...
+
+else:
+    LoopParameters = _loop_parameters()
 
 
-class FFConfig(Strict):
-    """The F&F engine (geometry fixed at start; the rest can change at run time)."""
+class FFConfig(LoopParameters):
+    """The F&F engine: the loop parameters (``ffloop.params``: their ranges, defaults and
+    which change at run time) and the geometry, fixed at start."""
 
-    algorithm: Literal[ALGORITHMS] = "ff"  # type: ignore[valid-type]  # ffloop.ff.engines
-
-    gain: float = LOOP_BOUNDS["gain"].field(1.0, "gain")
-    leak: float = LOOP_BOUNDS["leak"].field(0.0, "leak")
-    epsilon: float = LOOP_BOUNDS["epsilon"].field(1e-3, "epsilon")
-    basis: Literal["ptt", "zernike", "ptt+zernike", "none"] = "ptt+zernike"
     n_zernike: int = Field(50, ge=1, le=300)
-    filter: Literal["adaptive", "none"] = "adaptive"
-    snr_threshold: float = Field(2.5, gt=0)
-    filter_width_px: float = Field(1.0, gt=0, le=20)
-    noise_sigma: float | None = Field(None, gt=0)
-    n_stack: int = LOOP_BOUNDS["n_stack"].field(1, "n_stack")
     pupil_px: int = Field(40, ge=16, le=256)
     # What F&F assumes of the pupil: 'bench' takes the simulated bench's geometry.
     pupil: Literal["clear", "vlt", "bench"] = "bench"
-    pupil_rotation_deg: float | None = None  # None: the bench's rotation
     smoothing_fwhm_px: float | None = Field(None, ge=0)
     reference_offset_px: tuple[float, float] = (0.0, 0.0)
     orientation: tuple[Literal["flip_x", "flip_y", "transpose"], ...] = ()
-    # "ignore": global tip-tilt belongs to another loop (SPHERE's DTTS): F&F recentres
-    # each image and never corrects it (docs/control.md).
-    global_tip_tilt: Literal["control", "ignore"] = "control"
 
 
 class SimulationConfig(Strict):

@@ -10,7 +10,6 @@ import pytest
 
 from ffloop.cli import main
 from ffloop.config import (
-    LOOP_BOUNDS,
     SIMULATED_ACTUATORS,
     SIMULATED_CAMERAS,
     Config,
@@ -19,6 +18,7 @@ from ffloop.config import (
     load_config,
 )
 from ffloop.drivers.registry import ACTUATORS, CAMERAS
+from ffloop.params import PARAMETERS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 
@@ -277,16 +277,8 @@ def test_sockets_on_free_ports_or_other_hosts_do_not_clash() -> None:
     ],
 )
 def test_loop_parameters_outside_their_bounds_are_refused(key: str, value: float) -> None:
-    bound = LOOP_BOUNDS[key]
+    bound = PARAMETERS[key]
     with pytest.raises(ConfigError, match=f"ff.{key}"):
         config_from_data({"ff": {key: value}})
     for edge in (bound.low, bound.high):
         assert getattr(config_from_data({"ff": {key: edge}}).ff, key) == edge
-
-
-def test_every_bound_says_why_and_set_takes_the_same_ranges() -> None:
-    from ffloop.commands import SetArgs
-
-    for name, bound in LOOP_BOUNDS.items():
-        assert bound.low < bound.high and len(bound.reason) > 40
-        assert SetArgs.model_fields[name].description == bound.describe(name)

@@ -26,3 +26,17 @@ def test_the_daemon_and_the_simulated_drivers_do_not_import_scipy_ndimage():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     assert out.stdout.strip() == "[]"
+
+
+def test_the_configuration_the_parameters_and_the_command_table_load_neither_numpy_nor_zeromq():
+    # `ffloop ctl` and the configuration checks read them; the engine and the optics read
+    # ffloop.params, which must not pull pydantic into them either.
+    code = (
+        "import sys\nimport ffloop.params\nassert 'pydantic' not in sys.modules\n"
+        "import ffloop.config, ffloop.commands\n"
+        "print(sorted(m for m in ('numpy', 'zmq') if m in sys.modules))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]"

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.commands import CommandFailed, Handler, NoArgs, SetArgs
 from ffloop.daemon.node import Node
 from ffloop.drivers.camera import Camera
@@ -423,10 +423,11 @@ class CameraNode(Node):
 
     def _set(self, args: SetArgs) -> dict[str, Any]:
         changes = args.changes()
-        other = sorted(set(changes) - {"frame_rate_hz"})
+        other = sorted(set(changes) - set(params.owned_by("camera", changes)))
         if other:
+            mine = ", ".join(p.name for p in params.settable() if p.owner == "camera")
             raise CommandFailed(
-                f"the camera node sets frame_rate_hz only, not {', '.join(other)}", "unsupported"
+                f"the camera node sets {mine} only, not {', '.join(other)}", "unsupported"
             )
         rate = changes["frame_rate_hz"]
         if rate > self.camera.max_rate_hz:

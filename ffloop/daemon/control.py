@@ -2,8 +2,9 @@
 
 Clients talk to this node only. Each public command is validated against the closed table
 (``ffloop.commands``) and routed to the node that owns the state, over that node's command
-socket, with the same table and reply shape: loop commands to the worker, ``frame_rate_hz``
-to the camera node, ``flat`` to the actuator node (after opening the loop). ``status``
+socket, with the same table and reply shape: loop commands to the worker, each parameter of a
+``set`` to the node that owns it (``ffloop.params``), ``flat`` to the actuator node (after
+opening the loop). ``status``
 gathers all three; a node that does not answer is reported as such and the others still are.
 
 The telemetry socket republishes, verbatim, every ``telemetry.*`` message the nodes publish,
@@ -30,7 +31,7 @@ from typing import Any
 
 import zmq
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.auth import ServerKeys
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
@@ -42,6 +43,8 @@ from ffloop.daemon.state import RuntimeStore, baseline
 __all__ = ["STATUS_FIELDS", "ControlNode"]
 
 POLL_MS = 250
+# Also the order a `set` visits them in: a rate the camera cannot do is the likelier refusal,
+# and asked first nothing has changed yet.
 NODES = ("camera", "worker", "actuator")
 
 # Top-level fields of the status reply (docs/protocol.md, section 5).
@@ -414,19 +417,15 @@ class ControlNode(Node):
         changes = args.changes()
         result: dict[str, Any] = {"changed": changes}
         with self._recording():
-            # The camera first: a rate it cannot do is the likelier refusal, and nothing changed
-            # yet.
             saved = []
-            if "frame_rate_hz" in changes:
-                rate = changes["frame_rate_hz"]
-                result["camera"] = self._route("camera", "set", frame_rate_hz=rate)
-                saved.append(self._record({"frame_rate_hz": rate}))
-            loop = {k: v for k, v in changes.items() if k != "frame_rate_hz"}
-            if loop:
-                worker = self._route("worker", "set", **loop)
-                saved.append(self._record(loop))
-                result["effective_iteration"] = worker["effective_iteration"]
-                result["frame_number"] = worker["frame_number"]
+            for node, owned in params.by_owner(changes, NODES).items():
+                reply = self._route(node, "set", **owned)
+                saved.append(self._record(owned))
+                if node == "worker":  # the loop's: when the change takes effect
+                    result["effective_iteration"] = reply["effective_iteration"]
+                    result["frame_number"] = reply["frame_number"]
+                else:
+                    result[node] = reply
         return {**result, **self._saved(saved)}
 
     def _saved(self, records: list[str | None]) -> dict[str, Any]:
@@ -451,11 +450,12 @@ class ControlNode(Node):
 
     def _get(self, args: NoArgs) -> dict[str, Any]:
         config = self.cfg.model_dump(mode="json")
-        settings = self._route("worker", "get")
-        for key in ("gain", "leak", "epsilon", "filter", "basis", "n_stack"):
-            config["ff"][key] = settings[key]
-        camera = self._route("camera", "get")
-        config["camera"]["frame_rate_hz"] = camera["frame_rate_hz"]
+        live: dict[str, dict[str, Any]] = {}
+        for p in params.settable():
+            if p.owner not in live:
+                live[p.owner] = self._route(p.owner, "get")
+            if p.name in live[p.owner]:
+                config[p.section][p.name] = live[p.owner][p.name]
         return config
 
     def _flat(self, args: NoArgs) -> dict[str, Any]:

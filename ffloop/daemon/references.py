@@ -9,9 +9,10 @@ returns them. Two formats, chosen by the file name:
     ``command_rad`` (float64, ``(N, N)``) and ``meta``, a JSON string (0-d unicode array, so it
     loads with ``allow_pickle=False``).
 ``.fits`` / ``.fit``
-    The command as the primary image, the metadata as header cards: ``GAIN``, ``LEAK``,
-    ``EPSILON``, ``FILTER``, ``BASIS``, ``NSTACK``, ``CMDID``, ``NPUPIL``, ``FOVPX``,
-    ``SAMPLING``, ``DATE`` (UTC), ``ORIGIN = 'ffloop'``.
+    The command as the primary image, the metadata as header cards: one per loop parameter
+    a reference keeps (its ``card`` in ``ffloop.params``: ``GAIN``, ``LEAK``, ``EPSILON``,
+    ``FILTER``, ``BASIS``, ``NSTACK``), ``CMDID``, ``NPUPIL``, ``FOVPX``, ``SAMPLING``,
+    ``DATE`` (UTC), ``ORIGIN = 'ffloop'``.
 
 Files are written atomically (``ffloop.atomicfile``).
 """
@@ -29,18 +30,13 @@ from pydantic import ValidationError
 
 from ffloop.atomicfile import write_atomic
 from ffloop.commands import SetArgs
+from ffloop.params import REFERENCE_CARDS
 
 __all__ = ["SETTING_KEYS", "ReferenceError", "ReferenceState", "load_reference", "save_reference"]
 
-SETTING_KEYS = ("gain", "leak", "epsilon", "filter", "basis", "n_stack")
-_FITS_CARDS = {
-    "gain": "GAIN",
-    "leak": "LEAK",
-    "epsilon": "EPSILON",
-    "filter": "FILTER",
-    "basis": "BASIS",
-    "n_stack": "NSTACK",
-}
+# The loop parameters a reference keeps: those with a FITS card.
+_FITS_CARDS = REFERENCE_CARDS
+SETTING_KEYS = tuple(_FITS_CARDS)
 _SUFFIXES = (".npz", ".fits", ".fit")
 
 

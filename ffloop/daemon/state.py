@@ -36,6 +36,7 @@ from typing import Annotated, Any, Generic, Literal, TypeVar
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
+from ffloop import params
 from ffloop.atomicfile import write_atomic
 from ffloop.bus import unique_map
 from ffloop.commands import SetArgs
@@ -61,8 +62,6 @@ VERSION = 1
 MAX_STATE_BYTES = 64 * 1024 * 1024  # far above any command; refuses a runaway file unread
 CORRUPT_SUFFIX = ".corrupt"
 FRESH_SUFFIX = ".fresh"
-# What a `set` can change, in SetArgs order; frame_rate_hz belongs to the camera node.
-SETTABLE = tuple(SetArgs.model_fields)
 
 T = TypeVar("T")
 
@@ -291,12 +290,9 @@ class _ControlFile(BaseModel):
 
 
 def baseline(cfg: Any) -> dict[str, Any]:
-    """The configured values of what ``set`` can change (``frame_rate_hz`` None: the camera's
-    maximum). A saved state made on top of another baseline is not restored."""
-    ff = cfg.ff
-    values: dict[str, Any] = {key: getattr(ff, key) for key in SETTABLE if hasattr(ff, key)}
-    values["frame_rate_hz"] = getattr(cfg.camera, "frame_rate_hz", None)
-    return values
+    """The configured values of what ``set`` can change (:func:`ffloop.params.configured`).
+    A saved state made on top of another baseline is not restored."""
+    return params.configured(cfg)
 
 
 @dataclass
@@ -576,14 +572,9 @@ class RuntimeStore:
             return None
 
     def settings_for(self, node: str) -> dict[str, Any]:
-        """The saved changes ``node`` owns: ``frame_rate_hz`` the camera, the rest the worker."""
+        """The saved changes ``node`` owns (``ffloop.params``)."""
         with self._data:
-            settings = dict(self.state.settings)
-        if node == "camera":
-            return {k: v for k, v in settings.items() if k == "frame_rate_hz"}
-        if node == "worker":
-            return {k: v for k, v in settings.items() if k != "frame_rate_hz"}
-        return {}
+            return params.owned_by(node, self.state.settings)
 
     def reference(self) -> str | None:
         with self._data:

@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 import zmq
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.daemon.frame_checks import ReasonCounts
 from ffloop.daemon.gate import Verdict, classify
@@ -73,7 +73,7 @@ BATCH_LEAD_MS = 2  # a batch is taken this long before the first usable frame ca
 _CORRECTION = bus.TOPIC_CORRECTION.encode()  # the prefix the actuator node subscribes to
 LATENCY_HISTORY = 4096
 RATE_HISTORY = 256
-_ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter", "global_tip_tilt")
+_ENGINE_SETTINGS = params.SETTABLE_ENGINE_SETTINGS
 STEP_REJECT_REASONS = ("no_flux", "low_flux", "invalid")
 # refused_reason of an ``applied`` message (the actuator node's); "error" is a driver failure.
 REFUSED_REASONS = ("stale", "shape", "rejected", "error", "unknown")

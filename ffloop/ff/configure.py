@@ -10,23 +10,14 @@ from ffloop.config import Config, ConfigError, SimCoolsnapCameraConfig, SimHawai
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.optics.pupils import make_pupil
+from ffloop.params import engine_values
 
 __all__ = ["ff_engine", "ff_geometry", "ff_settings"]
 
 
 def ff_settings(cfg: Config) -> FFSettings:
-    """The step's settings from ``[ff]``."""
-    f = cfg.ff
-    return FFSettings(
-        gain=f.gain,
-        leak=f.leak,
-        epsilon=f.epsilon,
-        filter=f.filter,
-        snr_threshold=f.snr_threshold,
-        filter_width_px=f.filter_width_px,
-        noise_sigma=f.noise_sigma,
-        global_tip_tilt=f.global_tip_tilt,
-    )
+    """The step's settings from ``[ff]``: the engine settings of ``ffloop.params``."""
+    return FFSettings(**engine_values(cfg.ff))
 
 
 def ff_geometry(

@@ -26,11 +26,10 @@ from ffloop.optics.fourier import (
     point_reflect_index,
     shift_matrix,
 )
-from ffloop.optics.modes import BASIS_NAMES, modal_basis
+from ffloop.optics.modes import modal_basis
 from ffloop.optics.pupils import make_pupil, pupil_coordinates
+from ffloop.params import BASIS_NAMES, FILTER_NAMES, GLOBAL_TIP_TILT, PARAMETERS
 
-FILTER_NAMES = ("adaptive", "none")
-GLOBAL_TIP_TILT = ("control", "ignore")
 ORIENTATION_OPS = ("flip_x", "flip_y", "transpose")
 DM_ACTUATORS_ACROSS = 40  # 41x41 actuators: 40 pitches across the pupil
 _CACHE_LINE = 64  # bytes
@@ -50,18 +49,21 @@ def dm_smoothing_fwhm_px(n_pupil_px: int, actuators_across: int = DM_ACTUATORS_A
 
 @dataclass
 class FFSettings:
-    """Loop parameters that may change at run time (applied between steps)."""
+    """Loop parameters that may change at run time (applied between steps).
 
-    gain: float = 1.0  # F&F estimates the whole residual; Table 1 and Fig. 5 are met at 1
-    leak: float = 0.0
-    epsilon: float = 1e-3
-    filter: str = "adaptive"
-    snr_threshold: float = 2.5
-    filter_width_px: float = 1.0  # sigmoid scale: w = 1 / (1 + exp((r - r_c) / width))
-    noise_sigma: float | None = None  # image units; None: estimated from the image corners
-    # "ignore": another loop (SPHERE's DTTS) owns global tip-tilt: each image is recentred
-    # on the reference and global tip-tilt is taken out of every correction.
-    global_tip_tilt: str = "control"
+    Each field is the loop parameter of the same name, its meaning and default declared in
+    ``ffloop.params.PARAMETERS``; ``validate`` checks the step's domain only, the loop's
+    narrower ranges are the parameters'.
+    """
+
+    gain: float = PARAMETERS["gain"].default
+    leak: float = PARAMETERS["leak"].default
+    epsilon: float = PARAMETERS["epsilon"].default
+    filter: str = PARAMETERS["filter"].default
+    snr_threshold: float = PARAMETERS["snr_threshold"].default
+    filter_width_px: float = PARAMETERS["filter_width_px"].default
+    noise_sigma: float | None = PARAMETERS["noise_sigma"].default
+    global_tip_tilt: str = PARAMETERS["global_tip_tilt"].default
 
     def validate(self) -> None:
         if not 0.0 < self.gain <= 1.0:

@@ -7,8 +7,7 @@ from math import factorial
 import numpy as np
 
 from ffloop.optics.pupils import pupil_coordinates, segment_labels
-
-BASIS_NAMES = ("ptt", "zernike", "ptt+zernike", "none")
+from ffloop.params import BASIS_NAMES
 
 
 def noll_to_nm(j: int) -> tuple[int, int]:

@@ -3,15 +3,17 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import time
+from types import MappingProxyType
 
 import pytest
 import zmq
 from daemon_helpers import Subscriber
 from polling import wait_until
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.atomicfile import write_atomic
 from ffloop.client import Client, CommandError
 from ffloop.command_server import CommandServer, Dispatcher
@@ -179,6 +181,37 @@ def test_set_routes_the_frame_rate_to_the_camera_and_the_rest_to_the_worker(cont
     assert reply["effective_iteration"] == 5 and reply["camera"]["frame_rate_hz"] == 50.0
     assert control["nodes"]["worker"].calls[-1] == ("set", {"gain": 0.3})
     assert control["nodes"]["camera"].calls[-1] == ("set", {"frame_rate_hz": 50.0})
+
+
+@pytest.fixture
+def n_stack_on_the_camera(monkeypatch):
+    """The parameter table with ``n_stack`` owned by the camera node: routing must follow it."""
+    table = dict(params.PARAMETERS)
+    table["n_stack"] = dataclasses.replace(table["n_stack"], owner="camera")
+    monkeypatch.setattr(params, "PARAMETERS", MappingProxyType(table))
+
+
+def test_set_and_get_go_to_the_node_the_parameter_table_names(tmp_path, n_stack_on_the_camera):
+    with control_node(tmp_path, state_file=tmp_path / "state.json") as control:
+        worker, camera = control["nodes"]["worker"], control["nodes"]["camera"]
+        camera.answers["get"] = {"frame_rate_hz": 100.0, "n_stack": 4}
+        reply = control["client"].set(gain=0.3, n_stack=4)
+        assert _sets(camera) == [{"n_stack": 4}] and _sets(worker) == [{"gain": 0.3}]
+        assert reply["camera"] == camera.answers["set"] and reply["effective_iteration"] == 5
+        assert control["client"].get()["ff"]["n_stack"] == 4  # the camera's, not the worker's
+
+
+def test_saved_settings_go_back_to_the_node_the_parameter_table_names(
+    tmp_path, n_stack_on_the_camera
+):
+    path = tmp_path / "state.json"
+    write_atomic(
+        path, ControlState({"gain": 0.3, "n_stack": 4}, None, baseline(load_config(None))).encode()
+    )
+    with control_node(tmp_path, state_file=path, node_check_interval_s=0.05) as control:
+        worker, camera = control["nodes"]["worker"], control["nodes"]["camera"]
+        wait_until(lambda: _sets(worker) and _sets(camera), 5.0, "the saved settings to go out")
+        assert _sets(worker) == [{"gain": 0.3}] and _sets(camera) == [{"n_stack": 4}]
 
 
 def test_node_refusals_come_back_with_their_type(control):
