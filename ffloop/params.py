@@ -26,7 +26,6 @@ __all__ = [
     "GLOBAL_TIP_TILT",
     "PARAMETERS",
     "REFERENCE_CARDS",
-    "SETTABLE",
     "SETTABLE_ENGINE_SETTINGS",
     "Parameter",
     "by_owner",
@@ -299,7 +298,6 @@ def settable() -> tuple[Parameter, ...]:
     return tuple(p for p in PARAMETERS.values() if p.runtime)
 
 
-SETTABLE = tuple(p.name for p in settable())
 # What the worker hands the engine's update() as it is, from a `set` or a reference.
 SETTABLE_ENGINE_SETTINGS = tuple(p.name for p in settable() if p.engine)
 # The parameters a reference file keeps, and their FITS cards.
