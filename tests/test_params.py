@@ -127,7 +127,7 @@ def test_a_declaration_that_contradicts_itself_is_refused() -> None:
 
 
 # A parameter added to the table before anything reads it: the configuration, `set`, the
-# routing and the saved baseline must all have it, with its range, without another edit.
+# routing and the state file's baseline must all have it, with its range, without another edit.
 _ADDED = textwrap.dedent(
     """
     import types
@@ -147,7 +147,6 @@ _ADDED = textwrap.dedent(
     from ffloop.command_server import Dispatcher
     from ffloop.config import ConfigError, config_from_data
     from ffloop.daemon.control import NODES
-    from ffloop.daemon.state import baseline
 
     assert config_from_data({}).ff.dither_rad == 0.1
     assert config_from_data({"ff": {"dither_rad": 0.5}}).ff.dither_rad == 0.5
@@ -169,7 +168,7 @@ _ADDED = textwrap.dedent(
 
     routed = params.by_owner({"dither_rad": 0.3, "frame_rate_hz": 50.0}, NODES)
     assert routed == {"camera": {"frame_rate_hz": 50.0}, "worker": {"dither_rad": 0.3}}, routed
-    assert baseline(config_from_data({}))["dither_rad"] == 0.1
+    assert params.configured(config_from_data({}))["dither_rad"] == 0.1  # the state's baseline
     print("derived")
     """
 )
