@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
+from ffloop import params
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.daemon.applied import Pending, refusal
 from ffloop.daemon.loop_state import FramesBack, LoopState, Stalled
@@ -40,7 +41,7 @@ if TYPE_CHECKING:
 __all__ = ["LoopControl"]
 
 # The loop parameters ``set`` and a reference hand to the engine's ``update``.
-_ENGINE_SETTINGS = ("gain", "leak", "epsilon", "filter", "global_tip_tilt")
+_ENGINE_SETTINGS = params.SETTABLE_ENGINE_SETTINGS
 
 T = TypeVar("T")
 
@@ -254,8 +255,10 @@ class LoopControl:
     def set_parameters(self, args: SetArgs) -> dict[str, Any]:
         w = self.worker
         changes = args.changes()
-        if "frame_rate_hz" in changes:
-            raise CommandFailed("frame_rate_hz is set on the camera node", "unsupported")
+        foreign = sorted(set(changes) - set(params.owned_by("worker", changes)))
+        if foreign:
+            owners = ", ".join(f"{k} is set on the {params.PARAMETERS[k].owner} node" for k in foreign)
+            raise CommandFailed(owners, "unsupported")
         engine_changes = {k: v for k, v in changes.items() if k in _ENGINE_SETTINGS}
         settings = self._validated_settings(engine_changes)
         new_engine = None
