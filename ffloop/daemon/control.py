@@ -2,8 +2,9 @@
 
 Clients talk to this node only. Each public command is validated against the closed table
 (``ffloop.commands``) and routed to the node that owns the state, over that node's command
-socket, with the same table and reply shape: loop commands to the worker, ``frame_rate_hz``
-to the camera node, ``flat`` to the actuator node (after opening the loop). ``status``
+socket, with the same table and reply shape: loop commands to the worker, each parameter of a
+``set`` to the node that owns it (``ffloop.params``), ``flat`` to the actuator node (after
+opening the loop). ``status``
 gathers all three; a node that does not answer is reported as such and the others still are.
 
 The telemetry socket republishes, verbatim, every ``telemetry.*`` message the nodes publish,
@@ -14,7 +15,7 @@ anyone; metrics carry ``iteration`` so gaps show) and never slows the loop.
 Process death (``ffloop.daemon.liveness``): the node asks every node for its status each
 ``node_check_interval_s``; one silent for ``node_lost_s`` is reported (event ``node_lost``,
 ``nodes.<name>.alive`` false) and skipped by ``status`` until it answers again (``node_back``).
-Restarts (``ffloop.daemon.state``): run-time ``set`` changes and ``load-reference`` are saved to
+Restarts (``ffloop.daemon.control_state``): run-time ``set`` changes and ``load-reference`` are saved to
 the control state file and sent to the worker and camera nodes at start and whenever one of
 them is back or restarted (a new process has the configured values).
 """
@@ -23,25 +24,26 @@ from __future__ import annotations
 
 import contextlib
 import math
-import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
 import zmq
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.auth import ServerKeys
 from ffloop.client import Client, ClientTimeout, CommandError, ProtocolError
 from ffloop.commands import CommandFailed, Handler, NoArgs, ReferenceArgs, SetArgs
 from ffloop.config import Config
+from ffloop.daemon.control_state import RuntimeStore, baseline
 from ffloop.daemon.liveness import NodeWatch, Transition
 from ffloop.daemon.node import Node
-from ffloop.daemon.state import RuntimeStore, baseline
 
 __all__ = ["STATUS_FIELDS", "ControlNode"]
 
 POLL_MS = 250
+# Also the order a `set` visits them in: a rate the camera cannot do is the likelier refusal,
+# and asked first nothing has changed yet.
 NODES = ("camera", "worker", "actuator")
 
 # Top-level fields of the status reply (docs/protocol.md, section 5).
@@ -287,16 +289,7 @@ class ControlNode(Node):
         """Publish a control event on telemetry (from any thread)."""
 
         def send() -> None:
-            if self._pub is not None:
-                header = {
-                    "kind": bus.KIND_EVENT,
-                    "event": event,
-                    "node": self.name,
-                    "timestamp_ns": time.monotonic_ns(),
-                    **fields,
-                    "seq": self._next_seq(bus.TOPIC_EVENT),
-                }
-                bus.send(self._pub, bus.TOPIC_EVENT, header)
+            self._send_event(self._pub, event, fields)
 
         self.mailbox.post(send)
 
@@ -414,19 +407,15 @@ class ControlNode(Node):
         changes = args.changes()
         result: dict[str, Any] = {"changed": changes}
         with self._recording():
-            # The camera first: a rate it cannot do is the likelier refusal, and nothing changed
-            # yet.
             saved = []
-            if "frame_rate_hz" in changes:
-                rate = changes["frame_rate_hz"]
-                result["camera"] = self._route("camera", "set", frame_rate_hz=rate)
-                saved.append(self._record({"frame_rate_hz": rate}))
-            loop = {k: v for k, v in changes.items() if k != "frame_rate_hz"}
-            if loop:
-                worker = self._route("worker", "set", **loop)
-                saved.append(self._record(loop))
-                result["effective_iteration"] = worker["effective_iteration"]
-                result["frame_number"] = worker["frame_number"]
+            for node, owned in params.by_owner(changes, NODES).items():
+                reply = self._route(node, "set", **owned)
+                saved.append(self._record(owned))
+                if node == "worker":  # the loop's: when the change takes effect
+                    result["effective_iteration"] = reply["effective_iteration"]
+                    result["frame_number"] = reply["frame_number"]
+                else:
+                    result[node] = reply
         return {**result, **self._saved(saved)}
 
     def _saved(self, records: list[str | None]) -> dict[str, Any]:
@@ -451,11 +440,12 @@ class ControlNode(Node):
 
     def _get(self, args: NoArgs) -> dict[str, Any]:
         config = self.cfg.model_dump(mode="json")
-        settings = self._route("worker", "get")
-        for key in ("gain", "leak", "epsilon", "filter", "basis", "n_stack"):
-            config["ff"][key] = settings[key]
-        camera = self._route("camera", "get")
-        config["camera"]["frame_rate_hz"] = camera["frame_rate_hz"]
+        live: dict[str, dict[str, Any]] = {}
+        for p in params.settable():
+            if p.owner not in live:
+                live[p.owner] = self._route(p.owner, "get")
+            if p.name in live[p.owner]:
+                config[p.section][p.name] = live[p.owner][p.name]
         return config
 
     def _flat(self, args: NoArgs) -> dict[str, Any]:

@@ -11,7 +11,8 @@ import pytest
 
 from ffloop.drivers.sim.actuators import SimSaxoActuator
 from ffloop.drivers.sim.ao_loop import SettledShape
-from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.drivers.sim.benchspec import BenchSpec
 from ffloop.drivers.sim.shared import SimulatedBench
 
 N = 48
