@@ -255,7 +255,7 @@ def readout_pass(
     adc_max_adu: float,
     dark_mean_e: float,
 ) -> tuple[bool, int, int]:
-    """:func:`_draw_noise` then :func:`_noise_chain`: one call per frame. Returns (drawn,
+    """:func:`draw_noise` then :func:`_noise_chain`: one call per frame. Returns (drawn,
     full-well and ADC saturated counts)."""
     if not draw_noise(
         signal, scale, dark_mean_e, read_noise_e > 0.0, pointers, table, expected, e, noise
