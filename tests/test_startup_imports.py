@@ -9,6 +9,7 @@ STARTUP_MODULES = (
     "ffloop.ff.engine",
     "ffloop.drivers.sim.shared",
     "ffloop.drivers.sim.cameras",
+    "ffloop.drivers.sim.coolsnap",
     "ffloop.drivers.sim.actuators",
     "ffloop.drivers.sim.correctors",
     "ffloop.drivers.slm",
@@ -30,11 +31,12 @@ def test_the_daemon_and_the_simulated_drivers_do_not_import_scipy_ndimage():
 
 def test_the_configuration_the_parameters_and_the_command_table_load_neither_numpy_nor_zeromq():
     # `ffloop ctl` and the configuration checks read them; the engine and the optics read
-    # ffloop.params, which must not pull pydantic into them either.
+    # ffloop.params, which must not pull pydantic into them either. The driver registry (its
+    # interfaces load numpy and numba) is imported only when a driver section is validated.
     code = (
         "import sys\nimport ffloop.params\nassert 'pydantic' not in sys.modules\n"
-        "import ffloop.config, ffloop.commands\n"
-        "print(sorted(m for m in ('numpy', 'zmq') if m in sys.modules))"
+        "import ffloop.config, ffloop.commands, ffloop.ctl\n"
+        "print(sorted(m for m in ('numpy', 'zmq', 'numba', 'ffloop.drivers.registry') if m in sys.modules))"
     )
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120

@@ -18,7 +18,8 @@ from ffloop.atomicfile import write_atomic
 from ffloop.client import Client, CommandError
 from ffloop.command_server import CommandServer, Dispatcher
 from ffloop.commands import CommandFailed
-from ffloop.config import NodeEndpoints, load_config
+from ffloop.config import load_config
+from ffloop.config_sections import NodeEndpoints
 from ffloop.daemon.control import ControlNode
 from ffloop.daemon.control_state import ControlState, baseline
 
