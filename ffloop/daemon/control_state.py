@@ -34,7 +34,6 @@ __all__ = ["CONTROL_FORMAT", "ControlState", "RuntimeStore", "baseline"]
 CONTROL_FORMAT = "ffloop-control-state"
 
 
-
 def _reference_name(name: str) -> str:
     """A name ``load-reference`` could have been given: relative, inside the reference
     directory (no ``..``), no NUL. The directory itself is checked when the name is used."""

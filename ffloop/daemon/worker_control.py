@@ -257,7 +257,9 @@ class LoopControl:
         changes = args.changes()
         foreign = sorted(set(changes) - set(params.owned_by("worker", changes)))
         if foreign:
-            owners = ", ".join(f"{k} is set on the {params.PARAMETERS[k].owner} node" for k in foreign)
+            owners = ", ".join(
+                f"{k} is set on the {params.PARAMETERS[k].owner} node" for k in foreign
+            )
             raise CommandFailed(owners, "unsupported")
         engine_changes = {k: v for k, v in changes.items() if k in _ENGINE_SETTINGS}
         settings = self._validated_settings(engine_changes)
