@@ -26,7 +26,7 @@ from web_helpers import (
 from ffloop import bus
 from ffloop.command_server import CommandServer, Dispatcher
 from ffloop.config import load_config
-from ffloop.web import server as web_server
+from ffloop.web import httpd
 from ffloop.web.server import WebView, start_for_daemon
 
 
@@ -212,7 +212,7 @@ def test_the_event_stream_sends_the_history_once_then_news(live):
 
 def test_event_streams_are_capped(live, monkeypatch):
     view, _ = live
-    monkeypatch.setattr(web_server, "MAX_STREAMS", 2)
+    monkeypatch.setattr(httpd, "MAX_STREAMS", 2)
     opened = [_open_stream(view) for _ in range(2)]
     try:
         for _, response in opened:
@@ -266,8 +266,8 @@ def _trickle(sock: socket.socket, stop: threading.Event, every_s: float) -> None
 
 
 def test_clients_trickling_headers_lock_nobody_out(ctx, tmp_path, monkeypatch):
-    monkeypatch.setattr(web_server, "MAX_CONNECTIONS", 8)
-    monkeypatch.setattr(web_server._Handler, "timeout", 60.0)  # per receive: never reached
+    monkeypatch.setattr(httpd, "MAX_CONNECTIONS", 8)
+    monkeypatch.setattr(httpd.Handler, "timeout", 60.0)  # per receive: never reached
     publisher = Publisher(ctx, f"ipc://{tmp_path}/tlm")
     view = WebView(publisher.endpoint, port=0, ctx=ctx)
     view.start()
@@ -297,8 +297,8 @@ def test_clients_trickling_headers_lock_nobody_out(ctx, tmp_path, monkeypatch):
 
 def test_a_request_head_has_a_deadline_however_it_trickles(live, monkeypatch):
     view, _ = live
-    monkeypatch.setattr(web_server, "HEAD_DEADLINE_S", 1.0)
-    monkeypatch.setattr(web_server._Handler, "timeout", 60.0)
+    monkeypatch.setattr(httpd, "HEAD_DEADLINE_S", 1.0)
+    monkeypatch.setattr(httpd.Handler, "timeout", 60.0)
     stop = threading.Event()
     sock = socket.create_connection(("127.0.0.1", view.port), timeout=30)
     thread = threading.Thread(target=_trickle, args=(sock, stop, 0.05))
@@ -333,8 +333,8 @@ def _status_and_json(answer: bytes) -> tuple[int, dict]:
 
 def test_http_0_9_gets_an_immediate_answer(live, monkeypatch):
     view, _ = live
-    monkeypatch.setattr(web_server, "HEAD_DEADLINE_S", 60.0)
-    monkeypatch.setattr(web_server._Handler, "timeout", 60.0)
+    monkeypatch.setattr(httpd, "HEAD_DEADLINE_S", 60.0)
+    monkeypatch.setattr(httpd.Handler, "timeout", 60.0)
     with socket.create_connection(("127.0.0.1", view.port), timeout=5) as sock:
         sock.sendall(b"GET /\r\n")
         chunks = []
