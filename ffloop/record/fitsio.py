@@ -21,6 +21,9 @@ flattened into ``latencies_us.<name>`` columns (listed in ``MAPn`` keywords); an
 (listed in ``JSONn``), an empty cell meaning absent. Arrays keep their dtype, except that
 booleans are stored as ``uint8``, complex numbers as a trailing axis of (real, imaginary) and
 ``float16`` as ``float32``; ``ORIGTYPE`` names the original and the reader restores it.
+
+The writer and the reader stay in one module (a little over 600 lines): each layout rule above
+is written and read back side by side, so the format is declared in one place.
 """
 
 from __future__ import annotations
