@@ -645,6 +645,25 @@ class FastAndFurious:
         filtered: np.ndarray = self.a2 + w * (p - self.a2)
         return filtered
 
+    def filtered_image(self, image_out: np.ndarray, window_out: np.ndarray) -> None:
+        """:attr:`image` and the filter's window of the last step (ones with no filter)
+        into the given (fov, fov) float arrays, without allocating."""
+        if self._image_scale is None:  # normalise() alone: no step has filtered it
+            np.copyto(image_out, self.image)
+            window_out[...] = 1.0
+            return
+        kernels.filtered_image(
+            self._fstate[0],
+            self._orient_idx,
+            self._image_scale,
+            self.filter.table,
+            self.filter.radius_class.ravel(),
+            self.a2.ravel(),
+            self._image_filtered,
+            image_out.ravel(),
+            window_out.ravel(),
+        )
+
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         """One F&F iteration.
 

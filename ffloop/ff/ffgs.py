@@ -38,7 +38,7 @@ import numpy as np
 
 from ffloop.ff import gs_kernels, kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
-from ffloop.optics.fourier import mft_matrix
+from ffloop.optics.fourier import focal_coordinates
 
 __all__ = ["FFGS", "GSSettings"]
 
@@ -140,17 +140,18 @@ class FFGS:
         self._support = (self.pupil > 0).astype(float)
 
         # Transforms: F = M E M^T / a0 is the focal field in units of the reference's
-        # (a(0) = 1); E += a0 N dF N^T corrects the pupil field by a focal-plane change.
+        # (a(0) = 1); E += a0 N dF N^T corrects the pupil field by a focal-plane change
+        # (M, N: ffloop.optics.fourier.mft_matrix, forward and inverse). They run folded
+        # by parity (gs_kernels), in single precision: GS corrects F&F's estimate by a
+        # fraction of a radian, far above float32's resolution.
         q = geometry.sampling_px_per_lod
         self._a0 = ff.a0
-        # Single precision: GS corrects F&F's estimate by a fraction of a radian, far
-        # above float32's resolution, and its transforms then cost half.
-        single = np.complex64
-        self._m = np.ascontiguousarray(mft_matrix(n, fov, q) / np.sqrt(ff.a0), dtype=single)
-        self._m_t = np.ascontiguousarray(self._m.T)
-        inv = mft_matrix(n, fov, q, inverse=True) * np.sqrt(ff.a0)
-        self._inv = np.ascontiguousarray(inv, dtype=single)
-        self._inv_t = np.ascontiguousarray(self._inv.T)
+        self._mats, self._mats_t = self._folded_matrices(n, fov, q, ff.a0)
+        nh, na = self._mats.shape[2], self._mats.shape[1]
+        self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, nh, focal=False)
+        self._pupil_weight = pupil_weight.astype(np.float32)
+        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, na, focal=True)
+        self._focal_weight = focal_weight.astype(np.float32)
 
         # The estimate: F&F's modes, projected in the pupil-weighted metric and smoothed
         # as F&F smooths its synthesis; with no basis, the zonal map smoothed alike.
@@ -168,8 +169,6 @@ class FFGS:
             self.coefficients = np.zeros(len(b))
             free_q, _ = ff._global_tip_tilt_modes(self.basis)  # rows of coefficients, orthonormal
             self._free_q = np.ascontiguousarray(free_q, dtype=np.float32)
-            self._free_c = np.zeros(len(free_q), dtype=np.float32)
-            self._free_tt = np.zeros(len(b), dtype=np.float32)
         else:
             self.coefficients = np.zeros(0)
             self._zonal_tt = ff._zonal_tip_tilt_maps()
@@ -177,10 +176,6 @@ class FFGS:
         self._pupil_w = w / w.sum()
 
         f64 = np.zeros
-
-        def c64(*shape: int) -> np.ndarray:
-            return np.zeros(shape, dtype=np.complex64)
-
         self.amplitude_estimate = f64((n, n))
         self._prev_image = f64((fov, fov))  # [filtered image, window] of the previous step
         self._prev_window = f64((fov, fov))
@@ -191,23 +186,56 @@ class FFGS:
         self._phi_ff = f64((n, n))
         self._zeros = f64((n, n))
         self._set_amplitude_smoothing(self.gs.amplitude_smoothing_px)
-        # Work arrays.
-        self._field, self._start, self._delta = c64(n, n), c64(n, n), c64(n, n)
-        self._rot, self._rot_back = c64(n, n), c64(n, n)  # exp(-i delta), exp(i delta)
-        self._half, self._focal, self._dfocal = c64(fov, n), c64(fov, fov), c64(fov, fov)
-        self._back = c64(n, fov)
-        self._diff, self._complement = f64((fov, fov)), f64((fov, fov))
+
+        # Work arrays: the GS iterations' in quadrant layout (gs_kernels), float32.
+        def f32(*shape: int) -> np.ndarray:
+            return np.zeros(shape, dtype=np.float32)
+
+        self._field, self._start, self._rot = (
+            f32(2, 4, nh, nh),
+            f32(2, 4, nh, nh),
+            f32(2, 4, nh, nh),
+        )
+        self._amp_q, self._sample_q = f32(4, nh, nh), f32(4, nh, nh)
+        self._support_q = f32(4, nh, nh)
+        gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
+        # [image, window, a^2] of the current and of the previous image
+        self._focal = f32(6, 4, na, na)
+        for k in (2, 5):
+            gs_kernels.quadrant_gather(self.a2, self._focal_index, focal_weight, self._focal[k])
+        self._prime_focal = self._focal.copy()
+        self._gs_work = f32(gs_kernels.work_size(nh, na))
+        self._trig = f32(4, n * n)  # cos, sin of phi_ff, then of the diversity
+        self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
         self._coeff = np.zeros(len(self.coefficients), dtype=np.float32)
-        self._amp_scaled, self._amp_sample = f64((n, n)), f64((n, n))
+        self._amp_sample = f64((n, n))
         self._phase32 = np.zeros((n, n), dtype=np.float32)
-        self._support_flat = self._support.ravel() > 0
-        self._ranked = np.zeros(int(self._support_flat.sum()))
+        self._support_idx = np.flatnonzero(self._support.ravel() > 0)
+        self._ranked = np.zeros(self._support_idx.size)
         self._rank_90 = int(0.9 * (self._ranked.size - 1))
         self.reset()
 
     # -- settings ------------------------------------------------------------------
+
+    @staticmethod
+    def _folded_matrices(n: int, fov: int, q: float, a0: float) -> tuple[np.ndarray, np.ndarray]:
+        """The folded transforms' matrices (gs_kernels.retrieve's ``mats``, ``mats_t``).
+
+        Along one axis, the forward transform's entry for focal distance ``+a`` and pupil
+        pixel ``j < n / 2`` is ``exp(-2 pi i u_a x_j) / (n sqrt(a0))`` (A its real part, B
+        its imaginary part); the inverse's is ``exp(+2 pi i u_a x_j) sqrt(a0) / q``.
+        """
+        x = (np.arange((n + 1) // 2) - (n - 1) / 2) / n
+        u = focal_coordinates(fov, q)[fov // 2 :]  # distances 0 .. fov // 2 from the axis
+        if u.size < fov // 2 + 1:  # an even grid: the distance fov / 2 has one pixel, below
+            u = np.append(u, (fov // 2) / q)
+        arg = 2 * np.pi * np.outer(u, x)
+        fwd = np.exp(-1j * arg) / (n * np.sqrt(a0))
+        inv = np.exp(1j * arg) * np.sqrt(a0) / q  # (na, nh): the inverse transposed
+        mats = np.stack([fwd.real, fwd.imag, inv.real, inv.imag]).astype(np.float32)
+        return np.ascontiguousarray(mats), np.ascontiguousarray(mats.transpose(0, 2, 1))
 
     @staticmethod
     def _inner_settings(settings: FFSettings) -> FFSettings:
@@ -276,37 +304,9 @@ class FFGS:
         ff.resync(self._zeros)
         command = ff.step(image, applied)
         np.negative(command, out=self._phi_ff)
-        np.copyto(self._image, ff.image)
-        if self.settings.filter == "adaptive":
-            f = ff.filter
-            np.take(f.table, f.radius_class, out=self._window)
-        else:
-            self._window[...] = 1.0
-
-    def _half_step(
-        self,
-        field: np.ndarray,
-        image: np.ndarray,
-        window: np.ndarray,
-        update: bool,
-        constrain: bool,
-        transformed: bool = False,
-    ) -> float:
-        """Error reduction against one image: the field's misfit of it, and with
-        ``update`` the field moved towards the image's modulus on the pupil's support,
-        then with ``constrain`` onto the pupil constraint (gs_kernels). ``transformed``:
-        ``_focal`` already holds the field's focal field."""
-        if not transformed:
-            np.matmul(self._m, field, out=self._half)
-            np.matmul(self._half, self._m_t, out=self._focal)
-        misfit = gs_kernels.modulus_change(self._focal, image, window, self.a2, self._dfocal)
-        if update:
-            np.matmul(self._inv, self._dfocal, out=self._back)
-            np.matmul(self._back, self._inv_t, out=self._delta)
-            gs_kernels.constrain_pupil(
-                field, self._delta, self._support, self._amp_scaled, self._amp_sample, constrain
-            )
-        return misfit
+        ff.filtered_image(self._image, self._window)
+        for k, arr in enumerate((self._image, self._window)):  # GS reads them folded
+            gs_kernels.quadrant_gather(arr, self._focal_index, self._focal_weight, self._focal[k])
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         """One FF-GS iteration (arguments and result as :meth:`FastAndFurious.step`)."""
@@ -334,6 +334,7 @@ class FFGS:
         self._from_applied = False
         np.copyto(self._prev_image, self._image)
         np.copyto(self._prev_window, self._window)
+        np.copyto(self._focal[3:5], self._focal[0:2])
         self._have_prev = True
         return self._command
 
@@ -344,86 +345,110 @@ class FFGS:
         reach_lod = self._ff.last_cutoff_px / self.geometry.sampling_px_per_lod
         return bool(reach_lod >= self.gs.min_trusted_radius_lod)
 
+    def _gs(
+        self,
+        applied: np.ndarray,
+        image: np.ndarray,
+        window: np.ndarray,
+        prev_image: np.ndarray,
+        prev_window: np.ndarray,
+    ) -> tuple[bool, float, float]:
+        """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
+        (ran, misfit of the start field, misfit of the retrieved one). After a run,
+        :meth:`_retrieved` gives the amplitude sample and the change of phase."""
+        trig, w32 = self._trig, self._phase32.ravel()
+        # start = exp(i phi_ff); rot = exp(-i delta), delta what the corrector changed.
+        # numpy's float32 sin and cos are vectorised, numba's are not.
+        np.copyto(w32, self._phi_ff.ravel(), casting="same_kind")
+        np.cos(w32, out=trig[0])
+        np.sin(w32, out=trig[1])
+        np.subtract(applied.ravel(), self._applied_prev.ravel(), out=w32, casting="same_kind")
+        np.cos(w32, out=trig[2])
+        np.negative(np.sin(w32, out=trig[3]), out=trig[3])
+        gs_kernels.prepare(
+            trig,
+            self.amplitude_estimate,
+            self._pupil_index,
+            self._pupil_weight,
+            self._start,
+            self._rot,
+            self._amp_q,
+        )
+        focal = self._focal
+        if image is not self._image:  # prime(): the previous image in both places
+            focal = self._prime_focal
+            for k in range(2):
+                gs_kernels.quadrant_gather(
+                    (image, window)[k], self._focal_index, self._focal_weight, focal[k]
+                )
+                np.copyto(focal[3 + k], self._focal[3 + k])
+        ran, misfit_start, misfit = gs_kernels.retrieve(
+            self.gs.n_gs_iterations,
+            self._field,
+            self._start,
+            self._rot,
+            self._amp_q,
+            self._sample_q,
+            self._support_q,
+            self._pupil_weight,
+            focal,
+            self._focal_weight,
+            self._mats,
+            self._mats_t,
+            self._gs_work,
+        )
+        return bool(ran), float(misfit_start), float(misfit)
+
+    def _retrieved(self) -> tuple[np.ndarray, np.ndarray]:
+        """After :meth:`_gs`: the retrieved amplitude (natural layout, float64, changed by
+        the caller) and the retrieved change of phase ``arg(E conj(start))`` on the
+        support (float64)."""
+        index, weight = self._pupil_index, self._pupil_weight
+        gs_kernels.quadrant_scatter(self._sample_q, index, weight, self._amp_sample)
+        gs_kernels.phase_change(self._field, self._start, index, weight, self._product)
+        w32 = self._phase32
+        np.arctan2(self._product[1], self._product[0], out=w32.ravel())
+        np.multiply(w32, self._support, out=self._pwork)
+        return self._amp_sample, self._pwork
+
     def _retrieve(
         self, applied: np.ndarray, image: np.ndarray, window: np.ndarray, commit: bool = True
     ) -> None:
         """The GS iterations from F&F's estimate. With ``commit``, a reliable result
         updates the estimate (``_estimate``, from F&F's) and the amplitude estimate."""
-        field, start, rot, rot_back = self._field, self._start, self._rot, self._rot_back
-        work, w32 = self._pwork, self._phase32
-        # start = A exp(i phi_ff); rot = exp(-i delta), delta what the corrector changed.
-        # In float32, where numpy's sin and cos are vectorised.
-        np.copyto(w32, self._phi_ff, casting="same_kind")
-        np.cos(w32, out=start.real)
-        np.sin(w32, out=start.imag)
-        start *= self.amplitude_estimate
-        np.subtract(applied, self._applied_prev, out=w32, casting="same_kind")
-        np.cos(w32, out=rot.real)
-        np.sin(w32, out=rot_back.imag)
-        np.copyto(rot_back.real, rot.real)
-        np.negative(rot_back.imag, out=rot.imag)
-        # The image is normalised to the assumed pupil's flux: scale the model to it.
-        np.matmul(self._m, start, out=self._half)
-        np.matmul(self._half, self._m_t, out=self._focal)
-        model_flux = float(np.vdot(self._focal, self._focal).real)
-        image_flux = float(image.sum())
-        if not (model_flux > 0.0 and image_flux > 0.0):
+        prev_image, prev_window = self._prev_image, self._prev_window
+        ran, misfit_start, misfit = self._gs(applied, image, window, prev_image, prev_window)
+        if not ran or not commit:
             return
-        scale = np.sqrt(image_flux / model_flux)
-        start *= scale
-        self._focal *= scale  # the start's focal field: the first half step's
-        np.abs(start, out=self._amp_scaled)
-        np.copyto(field, start)
-        n_iter = self.gs.n_gs_iterations
-        misfit_start = 0.0
-        for it in range(n_iter + 1):
-            update = it < n_iter  # the last pass only measures the retrieved field
-            # Both images' changes, then the constraint: the amplitude sample carries both.
-            misfit = self._half_step(field, image, window, update, False, transformed=it == 0)
-            field *= rot  # the previous image's pupil field
-            misfit += self._half_step(field, self._prev_image, self._prev_window, update, True)
-            field *= rot_back
-            if it == 0:
-                misfit_start = misfit
-        if not commit:
-            return
-        signal = self._signal(image, window) + self._signal(self._prev_image, self._prev_window)
+        signal = self._misfit_scale()
         self.last_misfit_ff = misfit_start / max(signal, 1e-300)
         self.last_misfit_gs = misfit / max(signal, 1e-300)
         if not misfit <= self.gs.max_misfit_ratio * misfit_start:
             return  # GS explains the images no better than F&F: F&F's estimate stands
         self.last_used_gs = True
-        self._update_amplitude(self._amp_sample)
-        # The retrieved change of phase, arg(E conj(start)), on F&F's modes.
-        field *= np.conjugate(start, out=start)
-        np.arctan2(field.imag, field.real, out=w32)
-        np.multiply(w32, self._support, out=work)
-        self._add_projected(work)
+        sample, change = self._retrieved()
+        self._update_amplitude(sample)
+        self._add_projected(change)
 
-    def _one_minus(self, window: np.ndarray) -> np.ndarray:
-        np.subtract(1.0, window, out=self._complement)
-        return self._complement
-
-    def _signal(self, image: np.ndarray, window: np.ndarray) -> float:
-        """``sum (w I)^2``: the misfit's scale for one image."""
-        np.multiply(self.a2, self._one_minus(window), out=self._diff)
-        np.subtract(image, self._diff, out=self._diff)
-        return float(np.vdot(self._diff, self._diff))
+    def _misfit_scale(self) -> float:
+        """``sum (w I)^2`` over both images: the misfit's scale."""
+        return float(gs_kernels.misfit_scale(self._focal, self._focal_weight))
 
     def _add_projected(self, change: np.ndarray) -> None:
         """Add the smoothed modal (or zonal) synthesis of the phase ``change`` to the
         estimate, global piston and (with global_tip_tilt = "ignore") tip-tilt left out."""
         ignore = self.settings.global_tip_tilt == "ignore"
         if self.basis is not None:
-            c, flat = self._coeff, self._change32
-            np.copyto(flat, change.ravel(), casting="same_kind")
-            np.matmul(self._project, flat, out=c)
-            if ignore:
-                np.matmul(self._free_q, c, out=self._free_c)
-                c -= np.matmul(self._free_c, self._free_q, out=self._free_tt)
-            self.coefficients += c
-            np.matmul(c, self._synth, out=flat)
-            self._estimate += flat.reshape(self._estimate.shape)
+            gs_kernels.add_modal_change(
+                change.ravel(),
+                self._project,
+                self._free_q if ignore else self._free_q[:0],
+                self._synth,
+                self.coefficients,
+                self._estimate.ravel(),
+                self._change32,
+                self._coeff,
+            )
             return
         change -= float(np.vdot(change, self._pupil_w)) * self._support
         np.matmul(self._gauss, change, out=self._pwork2)
@@ -438,21 +463,18 @@ class FFGS:
         that its 90th percentile over the support is 1 (the image gives the shape, not the
         transmission; a percentile, not the peak, so that one bright blur does not dim the
         rest), into the estimate, clipped to [0, 1] on the support."""
-        np.matmul(self._amp_gauss, sample, out=self._pwork2)
-        np.matmul(self._pwork2, self._amp_gauss_t, out=sample)
-        sample *= self._support
-        ranked = self._ranked
-        np.compress(self._support_flat, sample.ravel(), out=ranked)
-        ranked.partition(self._rank_90)
-        peak = float(ranked[self._rank_90])
-        if not peak > 0.0:
-            return
-        w = self.gs.amplitude_weight
-        a = self.amplitude_estimate
-        a *= 1.0 - w
-        sample *= w / peak
-        a += sample
-        np.clip(a, 0.0, 1.0, out=a)
+        gs_kernels.update_amplitude(
+            sample,
+            self._amp_gauss,
+            self._amp_gauss_t,
+            self._support,
+            self._support_idx,
+            self._ranked,
+            self._rank_90,
+            float(self.gs.amplitude_weight),
+            self.amplitude_estimate,
+            self._pwork2,
+        )
 
     def prime(self, applied_rad: np.ndarray) -> None:
         """Warm F&F's step and the GS transforms without changing any state."""

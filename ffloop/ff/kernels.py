@@ -89,6 +89,32 @@ def gather_normalise(
 
 
 @njit(cache=True, nogil=True)
+def filtered_image(
+    camera: np.ndarray,
+    orient: np.ndarray,
+    scale: float,
+    w_table: np.ndarray,
+    radius_class: np.ndarray,
+    a2: np.ndarray,
+    filtered: bool,
+    image_out: np.ndarray,
+    window_out: np.ndarray,
+) -> None:
+    """The step's image in the F&F frame, p = camera[orient] / scale, as the fields saw it:
+    ``a^2 + w (p - a^2)`` and its window ``w = w_table[radius_class]`` when ``filtered``,
+    else p and ones."""
+    for k in range(image_out.size):
+        p = camera[orient[k]] / scale
+        if filtered:
+            w = w_table[radius_class[k]]
+            image_out[k] = a2[k] + w * (p - a2[k])
+            window_out[k] = w
+        else:
+            image_out[k] = p
+            window_out[k] = 1.0
+
+
+@njit(cache=True, nogil=True)
 def cutoff_radius(
     log_level: float, peak_radii: np.ndarray, log_heights: np.ndarray, max_rc: float
 ) -> float:

@@ -17,7 +17,8 @@ import numpy as np
 
 from ffloop.atomicfile import write_atomic
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
-from ffloop.optics.fourier import point_reflect
+from ffloop.ff.ffgs import FFGS, GSSettings
+from ffloop.optics.fourier import mft_matrix, point_reflect
 
 
 class ReferenceFF:
@@ -179,3 +180,80 @@ class FftwReferenceFF(ReferenceFF):
         self._inv_in[...] = x
         out: np.ndarray = self._plan_inv()  # pyFFTW normalises the backward transform by 1/N
         return out
+
+
+class ReferenceFFGS(FFGS):
+    """FF-GS with its GS iterations written the straightforward way: full complex
+    matrix transforms in double precision, one numpy expression per step of the
+    algorithm (the oracle of :mod:`ffloop.ff.gs_kernels`' folded, fused float32 ones)."""
+
+    def __init__(
+        self, geometry: FFGeometry, settings: FFSettings | None = None, gs: GSSettings | None = None
+    ):
+        super().__init__(geometry, settings, gs)
+        n, fov, q = self.n_pupil_px, self.fov_px, geometry.sampling_px_per_lod
+        self._fwd = mft_matrix(n, fov, q) / np.sqrt(self._a0)
+        self._inv_m = mft_matrix(n, fov, q, inverse=True) * np.sqrt(self._a0)
+
+    def _gs(
+        self,
+        applied: np.ndarray,
+        image: np.ndarray,
+        window: np.ndarray,
+        prev_image: np.ndarray,
+        prev_window: np.ndarray,
+    ) -> tuple[bool, float, float]:
+        m, inv, support = self._fwd, self._inv_m, self._support
+
+        def focal(field: np.ndarray) -> np.ndarray:
+            out: np.ndarray = m @ field @ m.T
+            return out
+
+        def modulus_change(
+            f: np.ndarray, img: np.ndarray, w: np.ndarray
+        ) -> tuple[float, np.ndarray]:
+            m2 = np.abs(f) ** 2
+            d = img - (1 - w) * self.a2 - w * m2  # w (I - |F|^2)
+            mod = np.sqrt(m2)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                g = np.where(mod > 1e-12, np.sqrt(np.maximum(m2 + d, 0)) / mod - 1, 0.0)
+            return float((d * d).sum()), f * g
+
+        start = self.amplitude_estimate * np.exp(1j * self._phi_ff)
+        rot = np.exp(-1j * (applied - self._applied_prev))
+        f = focal(start)
+        model_flux, image_flux = float((np.abs(f) ** 2).sum()), float(image.sum())
+        if not (model_flux > 0.0 and image_flux > 0.0):
+            return False, 0.0, 0.0
+        scale = np.sqrt(image_flux / model_flux)
+        start, f = start * scale, f * scale
+        amplitude = np.abs(start)
+        field = start.copy()
+        misfit_start = misfit = 0.0
+        sample = amplitude
+        n_iter = self.gs.n_gs_iterations
+        for it in range(n_iter + 1):
+            update = it < n_iter
+            if it > 0:
+                f = focal(field)
+            misfit, df = modulus_change(f, image, window)
+            if update:
+                field = (field + inv @ df @ inv.T) * support
+            field = field * rot
+            prev_misfit, df = modulus_change(focal(field), prev_image, prev_window)
+            misfit += prev_misfit
+            if update:
+                e = (field + inv @ df @ inv.T) * support
+                sample = np.abs(e)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    field = np.where(sample > 1e-12, e * amplitude / sample, amplitude)
+                field = field * support
+            field = field * np.conj(rot)
+            if it == 0:
+                misfit_start = misfit
+        self._ref_field, self._ref_start, self._ref_sample = field, start, sample
+        return True, misfit_start, misfit
+
+    def _retrieved(self) -> tuple[np.ndarray, np.ndarray]:
+        change = np.angle(self._ref_field * np.conj(self._ref_start)) * self._support
+        return self._ref_sample.copy(), change

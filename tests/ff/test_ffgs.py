@@ -12,6 +12,7 @@ import test_engine_contract as contract
 from ffloop.config import load_config
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.ffgs import FFGS, GSSettings
+from ffloop.ff.reference import ReferenceFFGS
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.pupils import make_pupil
 from ffloop.simulate import ClosedLoop, simulate
@@ -170,3 +171,51 @@ def test_its_settings_are_validated_and_named(images):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ffgs.update(**bad, gain=0.25)
         assert ffgs.settings.gain == 0.5 and ffgs.gs.n_gs_iterations == 3
+
+
+# -- the fast GS iterations against the straightforward ones -----------------------------
+
+
+@pytest.mark.parametrize(
+    ("n", "fov", "basis", "tip_tilt"),
+    [
+        (32, 32, "ptt+zernike", "control"),  # even grids: the focal row without a mirror
+        (32, 31, "zernike", "ignore"),  # an odd focal grid: its centre row is its own mirror
+        (33, 31, "ptt+zernike", "control"),  # an odd pupil grid: so is its centre row
+        (24, 21, "none", "control"),  # the zonal estimate
+    ],
+)
+def test_the_folded_float32_iterations_agree_with_the_plain_ones(n, fov, basis, tip_tilt):
+    """gs_kernels' folded transforms and fused passes against ReferenceFFGS's full complex
+    double-precision products, step by step on the same frames (a quadrant dimmed to 0.7,
+    0.1 rad of phase per pixel).
+
+    Tolerance: the fast path computes in float32 (resolution 6e-8) over sums of ~10^3
+    terms, through two GS iterations; the two agree to ~3e-7 rad on the commands and 3e-8
+    on the amplitude. We allow 1e-5 rad and 1e-6: a wrong sign, mirror or index moves them
+    by the size of the correction (1e-2 rad or more) or of the amplitude change (1e-3)."""
+    pupil = make_pupil("vlt", n)
+    geometry = FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=Q, basis=basis, n_zernike=15)
+    settings = FFSettings(global_tip_tilt=tip_tilt)
+    fast = FFGS(geometry, settings)
+    plain = ReferenceFFGS(geometry, FFSettings(**settings.__dict__))
+    mft = mft_matrix(n, fov, Q)
+    y, x = np.mgrid[:n, :n] / n - 0.5
+    amplitude = pupil * np.where((x > 0) & (y > 0), 0.7, 1.0)
+    rng = np.random.default_rng(5)
+    applied = np.zeros((n, n))
+    used = []
+    for _ in range(6):
+        phase = rng.normal(0, 0.1, (n, n)) * (pupil > 0)
+        image = np.abs(mft @ (amplitude * np.exp(1j * phase)) @ mft.T) ** 2 * 1e5
+        image += rng.normal(0, 1, image.shape)
+        command = fast.step(image, applied).copy()
+        np.testing.assert_allclose(command, plain.step(image, applied), rtol=0, atol=1e-5)
+        np.testing.assert_allclose(fast.amplitude_estimate, plain.amplitude_estimate, atol=1e-6)
+        np.testing.assert_allclose(fast.coefficients, plain.coefficients, rtol=0, atol=1e-5)
+        assert fast.last_used_gs == plain.last_used_gs
+        for name in ("last_misfit_ff", "last_misfit_gs"):
+            np.testing.assert_allclose(getattr(fast, name), getattr(plain, name), rtol=1e-4)
+        used.append(fast.last_used_gs)
+        applied = command
+    assert sum(used) >= 3
