@@ -84,13 +84,13 @@ def time_steps(step, frames, commands, repeats: int) -> np.ndarray:
 def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
     """Median time of each stage kernel of the engine's step, called one by one from Python.
 
-    The step runs them all in one compiled call (kernels.step_modal), so each figure here
+    The step runs them all in one compiled call (modal_kernels.step_modal), so each figure here
     also carries one kernel dispatch (a cost per call and per argument) that the step pays
     once in all.
     """
     from math import log
 
-    from ffloop.ff import kernels
+    from ffloop.ff import kernels, modal_kernels
 
     e = engine
     e.step(frames[0], commands[0])
@@ -138,7 +138,7 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             e._swork,
             e._folded,
         ),
-        "projection + synthesis": lambda k: kernels.modal_correction(
+        "projection + synthesis": lambda k: modal_kernels.modal_correction(
             e._folded,
             n_v,
             e._proj_v,
@@ -152,7 +152,7 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             e._correction,
         ),
         # From the controller's own last command: the loop's steady state.
-        "integrate": lambda k: kernels.integrate(
+        "integrate": lambda k: modal_kernels.integrate(
             applied, e._correction, 1.0, 0.0, False, e._command_flat, e._applied_prev_flat
         ),
     }

@@ -304,9 +304,9 @@ def test_priming_runs_the_step_and_changes_nothing(vlt, monkeypatch):
     primed, plain = make_engine(vlt), make_engine(vlt)
     bench = TinyBench(vlt, lwe_like(vlt, 2.0) + low_order(vlt, 0.3), snr=200)
     calls = []
-    original = engine_module.kernels.step_modal
+    original = engine_module.modal_kernels.step_modal
     monkeypatch.setattr(
-        engine_module.kernels, "step_modal", lambda *a: calls.append(1) or original(*a)
+        engine_module.modal_kernels, "step_modal", lambda *a: calls.append(1) or original(*a)
     )
     cmd = np.zeros((N_PX, N_PX))
     for i in range(4):

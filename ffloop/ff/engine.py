@@ -12,13 +12,23 @@ point reflection through the optical axis, ``y`` the odd field, ``v`` the even f
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-
 import numpy as np
 
-from ffloop.ff import kernels
+from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
-from ffloop.ff.smoothing import gaussian_filter  # scipy.ndimage's, without its import
+from ffloop.ff.frame import SubPixelShift, centroid, focal_slots, orientation_index
+from ffloop.ff.modal_layout import aligned_zeros, pack, parity_factors
+from ffloop.ff.settings import (  # the engine's inputs, importable from here as they were
+    DM_ACTUATORS_ACROSS,
+    FILTER_NAMES,
+    GLOBAL_TIP_TILT,
+    ORIENTATION_OPS,
+    FFGeometry,
+    FFSettings,
+    dm_smoothing_fwhm_px,
+)
+from ffloop.ff.smoothing import gaussian_filter, gaussian_matrix  # scipy.ndimage's numbers
+from ffloop.ff.tiptilt import modal_tip_tilt, zonal_tip_tilt
 from ffloop.optics.fourier import (
     focal_coordinates,
     mft_folded,
@@ -26,14 +36,20 @@ from ffloop.optics.fourier import (
     point_reflect_index,
     shift_matrix,
 )
-from ffloop.optics.modes import BASIS_NAMES, modal_basis
-from ffloop.optics.pupils import make_pupil, pupil_coordinates
+from ffloop.optics.modes import modal_basis
 
-FILTER_NAMES = ("adaptive", "none")
-GLOBAL_TIP_TILT = ("control", "ignore")
-ORIENTATION_OPS = ("flip_x", "flip_y", "transpose")
-DM_ACTUATORS_ACROSS = 40  # 41x41 actuators: 40 pitches across the pupil
-_CACHE_LINE = 64  # bytes
+__all__ = [
+    "DM_ACTUATORS_ACROSS",
+    "FILTER_NAMES",
+    "GLOBAL_TIP_TILT",
+    "MIN_FLUX_SNR",
+    "ORIENTATION_OPS",
+    "FFGeometry",
+    "FFSettings",
+    "FastAndFurious",
+    "dm_smoothing_fwhm_px",
+]
+
 MIN_FLUX_SNR = 3.0  # total image flux over its noise (sigma * sqrt(n_pixels))
 # A frame whose total flux is within a few noise sigmas of zero would set the
 # normalisation, and so the loop gain, at random: it is rejected (the loop holds).
@@ -41,152 +57,6 @@ _REJECTED = {
     kernels.NO_FLUX: "image has no positive flux",
     kernels.LOW_FLUX: "image flux too low for a reliable normalisation",
 }
-
-
-def dm_smoothing_fwhm_px(n_pupil_px: int, actuators_across: int = DM_ACTUATORS_ACROSS) -> float:
-    """Two thirds of the DM actuator pitch, in F&F pupil pixels (paper Sect. 3.1)."""
-    return 2.0 / 3.0 * n_pupil_px / actuators_across
-
-
-@dataclass
-class FFSettings:
-    """Loop parameters that may change at run time (applied between steps)."""
-
-    gain: float = 1.0  # F&F estimates the whole residual; Table 1 and Fig. 5 are met at 1
-    leak: float = 0.0
-    epsilon: float = 1e-3
-    filter: str = "adaptive"
-    snr_threshold: float = 2.5
-    filter_width_px: float = 1.0  # sigmoid scale: w = 1 / (1 + exp((r - r_c) / width))
-    noise_sigma: float | None = None  # image units; None: estimated from the image corners
-    # "ignore": another loop (SPHERE's DTTS) owns global tip-tilt: each image is recentred
-    # on the reference and global tip-tilt is taken out of every correction.
-    global_tip_tilt: str = "control"
-
-    def validate(self) -> None:
-        if not 0.0 < self.gain <= 1.0:
-            raise ValueError(f"gain must be in (0, 1], got {self.gain}")
-        if not 0.0 <= self.leak < 1.0:
-            raise ValueError(f"leak must be in [0, 1), got {self.leak}")
-        if not self.epsilon > 0.0:
-            raise ValueError(f"epsilon must be > 0, got {self.epsilon}")
-        if self.filter not in FILTER_NAMES:
-            raise ValueError(f"filter must be one of {FILTER_NAMES}, got {self.filter!r}")
-        if self.global_tip_tilt not in GLOBAL_TIP_TILT:
-            raise ValueError(
-                f"global_tip_tilt must be one of {GLOBAL_TIP_TILT}, got {self.global_tip_tilt!r}"
-            )
-
-
-@dataclass(frozen=True)
-class FFGeometry:
-    """What F&F knows of the optics: fixed when the engine is built."""
-
-    pupil: np.ndarray  # (n, n) amplitude A assumed by F&F, real and symmetric
-    fov_px: int
-    sampling_px_per_lod: float
-    basis: str = "ptt+zernike"
-    n_zernike: int = 50
-    pupil_rotation_deg: float = 0.0
-    smoothing_fwhm_px: float | None = None  # None: 2/3 of the 41x41 DM pitch; 0: off
-    reference_offset_px: tuple[float, float] = (0.0, 0.0)  # (y, x) sub-pixel zero point
-    orientation: tuple[str, ...] = field(default_factory=tuple)  # camera -> F&F frame
-    # The pupil's name (ffloop.optics.pupils.make_pupil), so that it can follow a rotation
-    # at run time (field tracking turns the spiders); None: a given array, fixed.
-    pupil_kind: str | None = None
-
-    def rotated(self, rotation_deg: float) -> FFGeometry:
-        """The same geometry with the pupil and its segments turned to ``rotation_deg``."""
-        if self.pupil_kind is None:
-            raise ValueError("the pupil was given as an array: it cannot be rotated")
-        pupil = make_pupil(self.pupil_kind, self.pupil.shape[0], rotation_deg)
-        return replace(self, pupil=pupil, pupil_rotation_deg=float(rotation_deg))
-
-    def __post_init__(self) -> None:
-        if self.basis not in BASIS_NAMES:
-            raise ValueError(f"basis must be one of {BASIS_NAMES}, got {self.basis!r}")
-        for op in self.orientation:
-            if op not in ORIENTATION_OPS:
-                raise ValueError(f"orientation ops must be in {ORIENTATION_OPS}, got {op!r}")
-        if self.pupil.ndim != 2 or self.pupil.shape[0] != self.pupil.shape[1]:
-            raise ValueError("pupil must be a square 2-D array")
-
-
-def _low_rank(m: np.ndarray, rtol: float = 1e-7) -> tuple[np.ndarray, np.ndarray]:
-    """``m ~= left @ right`` (truncated SVD; ``left`` orthonormal columns), dropping the
-    singular values below ``rtol`` times the largest: below float32 resolution."""
-    u, s, vt = np.linalg.svd(m, full_matrices=False)
-    rank = max(int(np.count_nonzero(s > rtol * s[0])), 1) if s.size and s[0] > 0 else 1
-    return np.ascontiguousarray(u[:, :rank]), np.ascontiguousarray(s[:rank, None] * vt[:rank])
-
-
-def _aligned_zeros(size: int, dtype: type) -> np.ndarray:
-    """Zeros whose first element starts a cache line."""
-    itemsize = np.dtype(dtype).itemsize
-    raw = np.zeros(size * itemsize + _CACHE_LINE, dtype=np.uint8)
-    start = -raw.ctypes.data % _CACHE_LINE
-    return raw[start : start + size * itemsize].view(dtype)
-
-
-def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
-    """Flat gather index applying flips/transposes in order: ``img.ravel()[idx]``."""
-    idx = np.arange(shape[0] * shape[1]).reshape(shape)
-    for op in ops:
-        idx = {"flip_x": idx[:, ::-1], "flip_y": idx[::-1, :], "transpose": idx.T}[op]
-    return np.ascontiguousarray(idx).ravel()
-
-
-def focal_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
-    """The focal pixels F&F computes its fields on, one slot per point-reflection pair
-    (k < r = reflect[k]) and then one per self-symmetric pixel: (k, r) per slot.
-
-    On an even grid the first row and column have no mirror pixel: their even/odd split
-    is meaningless, so they carry no wavefront information and get no slot.
-    """
-    k = np.arange(fov * fov)
-    informative = np.ones(fov * fov, dtype=bool)
-    if fov % 2 == 0:
-        iy, ix = np.divmod(k, fov)
-        informative = (iy > 0) & (ix > 0)
-    keep = informative & informative[reflect]
-    pairs, selves = keep & (k < reflect), keep & (k == reflect)
-    ks = np.concatenate([k[pairs], k[selves]])
-    return ks, reflect[ks]
-
-
-def _centroid(
-    image: np.ndarray, window: np.ndarray, work: np.ndarray | None = None
-) -> tuple[float, float]:
-    """(y, x) centroid of the positive part of ``image`` inside ``window`` (0/1); ``work``,
-    an array of the image's shape, spares the step an allocation."""
-    w = np.clip(image, 0.0, None, out=work)
-    w *= window
-    total = float(w.sum())
-    if not total > 0.0:
-        return (image.shape[0] // 2, image.shape[1] // 2)
-    iy = np.arange(image.shape[0])
-    return float(iy @ w.sum(axis=1) / total), float(iy @ w.sum(axis=0) / total)
-
-
-class _SubPixelShift:
-    """:func:`ffloop.optics.fourier.shift_matrix` for a new shift each frame, from transforms
-    made once: S(s) = Re(F^-1 diag(exp(-2 pi i k s)) F)."""
-
-    def __init__(self, n: int):
-        eye = np.eye(n)
-        self._forward = np.fft.fft(eye, axis=0)
-        self._inverse = np.fft.ifft(eye, axis=0)
-        self._k = np.fft.fftfreq(n)
-        self._phase = np.empty(n, dtype=complex)
-        self._spectrum = np.empty((n, n), dtype=complex)
-        self._product = np.empty((n, n), dtype=complex)
-
-    def into(self, shift_px: float, out: np.ndarray) -> np.ndarray:
-        np.exp(-2j * np.pi * shift_px * self._k, out=self._phase)
-        np.multiply(self._forward, self._phase[:, None], out=self._spectrum)
-        np.matmul(self._inverse, self._spectrum, out=self._product)
-        np.copyto(out, self._product.real)
-        return out
 
 
 class FastAndFurious:
@@ -225,7 +95,7 @@ class FastAndFurious:
         self.a0 = float(a[fov // 2, fov // 2])
         # The diversity is real: its transform goes by parity blocks through one folded
         # axis (kernels.diversity_transform), the 1/a0 split over both axes. The modal
-        # step does it in float32 (kernels.F32_SLOTS): the diversity only decides the sign
+        # step does it in float32 (modal_kernels.F32_SLOTS): the diversity only decides the sign
         # of v, and float32 halves the transform's data and doubles its SIMD width.
         # Only the distances |u| some slot has: an even grid's unpaired first row and
         # column (|u| = fov / 2) have none, and 16 rows suit the SIMD width better than 17.
@@ -308,9 +178,9 @@ class FastAndFurious:
         self._centroid_window = (self.radius_px <= 0.45 * fov).astype(float)
         ref_cam = np.empty(fov * fov)
         ref_cam[self._orient_idx] = self.a2.ravel()
-        self._reference_centroid = _centroid(ref_cam.reshape(fov, fov), self._centroid_window)
+        self._reference_centroid = centroid(ref_cam.reshape(fov, fov), self._centroid_window)
         self.last_recentre_px = (0.0, 0.0)
-        self._shift = _SubPixelShift(fov)
+        self._shift = SubPixelShift(fov)
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
         self._centroid_work = np.empty((fov, fov))
 
@@ -341,8 +211,12 @@ class FastAndFurious:
             # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
             self._synth = np.ascontiguousarray(smoothed.reshape(n_modes, -1), dtype=np.float32)
             self.coefficients: np.ndarray = np.zeros(n_modes, dtype=np.float32)
-            self._set_modal_factors(proj_v, proj_y, smoothed.reshape(n_modes, -1))
-            self._free_q, self._free_maps = self._global_tip_tilt_modes(self.basis)
+            factors = parity_factors(proj_v, proj_y, smoothed.reshape(n_modes, -1))
+            self._proj_v, self._proj_y, self._lift = factors.proj_v, factors.proj_y, factors.lift
+            self._synth_e, self._synth_o = factors.synth_e, factors.synth_o
+            self._synth_cols = factors.synth_cols
+            self._fwork = np.zeros(factors.work_size(self._folded.size), dtype=np.float32)
+            self._free_q, self._free_maps = modal_tip_tilt(self.basis, self.pupil, self._synth)
         else:
             inv = iy * np.sqrt(inv_scale)  # split the scale over both sides
             self._inv_r, self._inv_i = (
@@ -354,10 +228,10 @@ class FastAndFurious:
             self._map = self._correction.reshape(n, n)
             self._mask = (self.pupil > 0).astype(float)
             self._pupil_sum = float(self.pupil.sum())
-            self._gauss = self._gauss_matrix(n, sigma)
+            self._gauss = gaussian_matrix(n, sigma)
             self._gauss_t = np.ascontiguousarray(self._gauss.T)
             self.coefficients = np.zeros(0)
-            self._zonal_tt = self._zonal_tip_tilt_maps()
+            self._zonal_tt = zonal_tip_tilt(self.pupil)
 
         # Work arrays.
         self._tmp = np.empty((fov, fov))
@@ -373,7 +247,7 @@ class FastAndFurious:
 
     def _pack(self) -> None:
         """Move the modal step's arrays into one aligned buffer per dtype (the slots of
-        kernels.F64_SLOTS, I64_SLOTS and F32_SLOTS; the attributes become views of them):
+        modal_kernels.F64_SLOTS, I64_SLOTS and F32_SLOTS; the attributes become views of them):
         the compiled step then takes six arrays instead of thirty, and a fresh engine's
         arrays sit at the same alignment (bitwise-reproducible vectorised sums). The
         diversity transform's arrays are cast to float32 here."""
@@ -411,28 +285,20 @@ class FastAndFurious:
             "free_q": (self, "_free_q"),
             "free_maps": (self, "_free_maps"),
         }
-        layout = []
-        buffers = []
-        for slots, dtype in [
-            (kernels.F64_SLOTS, np.float64),
-            (kernels.I64_SLOTS, np.int64),
-            (kernels.F32_SLOTS, np.float32),
-        ]:
-            arrays = [np.asarray(getattr(*owners[slot]), dtype=dtype) for slot in slots]
-            per_line = _CACHE_LINE // np.dtype(dtype).itemsize
-            offsets = np.cumsum([0] + [-(-a.size // per_line) * per_line for a in arrays])
-            buf = _aligned_zeros(int(offsets[-1]), dtype)
-            for slot, a, o in zip(slots, arrays, offsets, strict=False):  # offsets[-1]: the end
-                view = buf[o : o + a.size].reshape(a.shape)
-                view[...] = a
-                setattr(*owners[slot], view)
-                layout.append((o, *a.shape, *(1,) * (3 - a.ndim)))
-            buffers.append(buf)
+        dtypes: list[tuple[tuple[str, ...], type]] = [
+            (modal_kernels.F64_SLOTS, np.float64),
+            (modal_kernels.I64_SLOTS, np.int64),
+            (modal_kernels.F32_SLOTS, np.float32),
+        ]
+        groups = [(slots, t, {s: getattr(*owners[s]) for s in slots}) for slots, t in dtypes]
+        buffers, views, layout = pack(groups)
+        for slot, view in views.items():
+            setattr(*owners[slot], view)
         self._f64, self._i64, self._f32 = buffers
         self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
         self._prime_f32: np.ndarray | None = None
         self._prime_image = np.zeros(0)
-        self._layout = np.array(layout, dtype=np.int64)
+        self._layout = layout
 
     def _bind_views(self) -> None:
         """Named views of the packed arrays (rebound after :meth:`_pack`)."""
@@ -443,58 +309,6 @@ class FastAndFurious:
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
         self._pupil_flat = self.pupil.ravel()
-
-    def _set_modal_factors(self, proj_v: np.ndarray, proj_y: np.ndarray, synth: np.ndarray) -> None:
-        """Factor the projection and synthesis matrices by parity, for kernels.modal_correction.
-
-        Each mode is (nearly) even or odd, so the v and y halves of the projection, and
-        the even and odd halves of the synthesis over pupil pixel pairs, have about half
-        the modes' rank each: stored as low-rank factors, the float32 matrices streamed
-        per step are half the size (the whole step's working set then fits in L2).
-        """
-        n_px = synth.shape[1]
-        lv, rv = _low_rank(proj_v)
-        ly, ry = _low_rank(proj_y)
-        # Pupil pixel k and its point reflection n*n - 1 - k (an odd grid's centre: itself).
-        reps = np.arange((n_px + 1) // 2)
-        even = 0.5 * (synth[:, reps] + synth[:, n_px - 1 - reps])
-        odd = 0.5 * (synth[:, reps] - synth[:, n_px - 1 - reps])
-        support = np.any(even != 0.0, axis=0) | np.any(odd != 0.0, axis=0)
-        self._synth_cols = support_cols = np.ascontiguousarray(reps[support])
-        le, re = _low_rank(even[:, support])
-        lo, ro = _low_rank(odd[:, support])
-        self._synth_e = np.ascontiguousarray(re, dtype=np.float32)
-        self._synth_o = np.ascontiguousarray(ro, dtype=np.float32)
-        # c = [lv ly] [rv v; ry y]; the map's even part is (le^T c) re, its odd part
-        # (lo^T c) ro: one small matrix gives c and the synthesis weights t = [le lo]^T c.
-        to_modes = np.hstack([lv, ly])
-        weights = np.hstack([le, lo]).T @ to_modes
-        r_v, r_e = len(rv), len(re)
-        w_ev, w_oy = weights[:r_e, :r_v], weights[r_e:, r_v:]
-        cross = max(
-            np.abs(weights[:r_e, r_v:]).max(initial=0.0),
-            np.abs(weights[r_e:, :r_v]).max(initial=0.0),
-        )
-        if (
-            cross <= 1e-12 * np.abs(weights).max()
-            and w_ev.shape[0] == w_ev.shape[1]
-            and w_oy.shape[0] == w_oy.shape[1]
-            and max(np.linalg.cond(w_ev), np.linalg.cond(w_oy)) < 1e6
-        ):
-            # The mode space is closed under point reflection (every mode even or odd, or
-            # paired with its mirror), so the even weights depend on v only and the odd
-            # ones on y only: fold them into the projections, which then give t directly,
-            # and the small matrix gives c from t alone.
-            rv, ry = w_ev @ rv, w_oy @ ry
-            blocks = np.zeros_like(weights)
-            blocks[:r_e, :r_v], blocks[r_e:, r_v:] = np.linalg.inv(w_ev), np.linalg.inv(w_oy)
-            self._lift = np.ascontiguousarray(to_modes @ blocks)
-        else:
-            self._lift = np.ascontiguousarray(np.vstack([to_modes, weights]))
-        self._proj_v = np.ascontiguousarray(rv, dtype=np.float32)
-        self._proj_y = np.ascontiguousarray(ry, dtype=np.float32)
-        n_work = self._folded.size + len(rv) + len(ry) + len(re) + len(ro) + 2 * len(support_cols)
-        self._fwork = np.zeros(n_work, dtype=np.float32)
 
     @property
     def a2_sum(self) -> float:
@@ -518,12 +332,6 @@ class FastAndFurious:
     def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
         return gaussian_filter(x, sigma, mode="constant") if sigma > 0 else x.copy()
 
-    @staticmethod
-    def _gauss_matrix(n: int, sigma: float) -> np.ndarray:
-        if sigma <= 0:
-            return np.eye(n)
-        return np.stack([gaussian_filter(row, sigma, mode="constant") for row in np.eye(n)]).T
-
     def update(self, **changes: object) -> None:
         """Change run-time settings (gain, leak, epsilon, filter, ...), validated first."""
         trial = FFSettings(**{**self.settings.__dict__, **changes})
@@ -531,33 +339,6 @@ class FastAndFurious:
         self.settings = trial
         if trial.epsilon != self._epsilon:
             self._set_epsilon(trial.epsilon)
-
-    def _global_tip_tilt_modes(self, basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Global tip and tilt over the pupil as orthonormal rows of mode coefficients
-        (the basis is pupil-orthonormal) and their smoothed synthesis maps: (2, n_modes),
-        (2, n*n). Rows the basis cannot make (no component) are zero."""
-        n = self.n_pupil_px
-        y, x = pupil_coordinates(n)
-        w = self.pupil.ravel()
-        rows = []
-        for ramp in (x.ravel(), y.ravel()):
-            ramp = ramp - (ramp @ w) / w.sum()
-            rows.append(basis.reshape(len(basis), -1) @ (w * ramp))
-        q, r = np.linalg.qr(np.array(rows).T)
-        q = q.T * (np.abs(np.diag(r)) > 1e-9 * max(np.abs(r).max(), 1e-300))[:, None]
-        return q, q @ self._synth.astype(float)
-
-    def _zonal_tip_tilt_maps(self) -> np.ndarray:
-        """No basis: pupil-weighted orthonormal global tip and tilt maps, (2, n*n)."""
-        y, x = pupil_coordinates(self.n_pupil_px)
-        w = self.pupil.ravel()
-        maps: np.ndarray = np.array([x.ravel(), y.ravel()]) * (w > 0)
-        maps -= np.outer(maps @ w / w.sum(), w > 0)
-        for j in range(2):
-            for i in range(j):
-                maps[j] -= (maps[j] * w) @ maps[i] * maps[i]
-            maps[j] /= np.sqrt((maps[j] ** 2) @ w)
-        return maps
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
         """Set what the next step integrates from: ``command_rad``, or, by default, the
@@ -596,7 +377,7 @@ class FastAndFurious:
         recentre = self._recentre
         if self.settings.global_tip_tilt == "ignore":
             img = src.reshape(self._tmp.shape)
-            cy, cx = _centroid(img, self._centroid_window, self._centroid_work)
+            cy, cx = centroid(img, self._centroid_window, self._centroid_work)
             ty, tx = self._reference_centroid
             dy, dx = ty - cy, tx - cx
             self.last_recentre_px = (dy, dx)
@@ -734,7 +515,7 @@ class FastAndFurious:
             if s.global_tip_tilt == "ignore":
                 tt = self._zonal_tt
                 correction -= ((tt * self._pupil_flat) @ correction) @ tt
-            kernels.integrate(
+            modal_kernels.integrate(
                 applied,
                 correction,
                 float(s.gain),
@@ -756,10 +537,10 @@ class FastAndFurious:
         have_diversity: bool,
         from_applied: bool,
     ) -> tuple[int, float, float, float, float]:
-        """kernels.step_modal on these float buffers (the engine's, or prime()'s copies)."""
+        """modal_kernels.step_modal on these float buffers (the engine's, or prime()'s copies)."""
         s = self.settings
         noise = -1.0 if s.noise_sigma is None else float(s.noise_sigma)
-        return kernels.step_modal(
+        return modal_kernels.step_modal(
             frame,
             applied,
             f64,
@@ -791,8 +572,8 @@ class FastAndFurious:
         if self.basis is None:
             return
         if self._prime_f64 is None:  # reset by _pack
-            self._prime_f64 = _aligned_zeros(self._f64.size, np.float64)
-            self._prime_f32 = _aligned_zeros(self._f32.size, np.float32)
+            self._prime_f64 = aligned_zeros(self._f64.size, np.float64)
+            self._prime_f32 = aligned_zeros(self._f32.size, np.float32)
             self._prime_image = np.ascontiguousarray(self.a2, dtype=float).ravel() * 1e4
         assert self._prime_f32 is not None
         np.copyto(self._prime_f64, self._f64)  # reads every array the step reads: warm

@@ -36,8 +36,10 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ffloop.ff import gs_kernels, kernels
+from ffloop.ff import gs_kernels, modal_kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
+from ffloop.ff.smoothing import gaussian_matrix
+from ffloop.ff.tiptilt import modal_tip_tilt, zonal_tip_tilt
 from ffloop.optics.fourier import focal_coordinates
 
 __all__ = ["FFGS", "GSSettings"]
@@ -156,7 +158,7 @@ class FFGS:
         # The estimate: F&F's modes, projected in the pupil-weighted metric and smoothed
         # as F&F smooths its synthesis; with no basis, the zonal map smoothed alike.
         sigma = ff.smoothing_fwhm_px / (2 * np.sqrt(2 * np.log(2)))
-        self._gauss = FastAndFurious._gauss_matrix(n, sigma)
+        self._gauss = gaussian_matrix(n, sigma)
         self._gauss_t = np.ascontiguousarray(self._gauss.T)
         w = self.pupil.ravel()
         if self.basis is not None:
@@ -167,11 +169,11 @@ class FFGS:
             smoothed = np.stack([self._gauss @ m @ self._gauss_t for m in self.basis])
             self._synth = np.ascontiguousarray(smoothed.reshape(len(b), -1), dtype=np.float32)
             self.coefficients = np.zeros(len(b))
-            free_q, _ = ff._global_tip_tilt_modes(self.basis)  # rows of coefficients, orthonormal
+            free_q, _ = modal_tip_tilt(self.basis, self.pupil, self._synth)
             self._free_q = np.ascontiguousarray(free_q, dtype=np.float32)
         else:
             self.coefficients = np.zeros(0)
-            self._zonal_tt = ff._zonal_tip_tilt_maps()
+            self._zonal_tt = zonal_tip_tilt(self.pupil)
             self._zonal_tt_w = self._zonal_tt * self.pupil.ravel()
         self._pupil_w = w / w.sum()
 
@@ -179,7 +181,8 @@ class FFGS:
         self.amplitude_estimate = f64((n, n))
         self._prev_image = f64((fov, fov))  # [filtered image, window] of the previous step
         self._prev_window = f64((fov, fov))
-        self._image, self._window = f64((fov, fov)), f64((fov, fov))
+        self._filtered = f64((2, fov, fov))  # [filtered image, window] of this step
+        self._image, self._window = self._filtered
         self._applied_prev = f64((n, n))
         self._command = f64((n, n))
         self._estimate = f64((n, n))
@@ -255,7 +258,7 @@ class FFGS:
         self._set_amplitude_smoothing(trial_gs.amplitude_smoothing_px)
 
     def _set_amplitude_smoothing(self, sigma_px: float) -> None:
-        self._amp_gauss = FastAndFurious._gauss_matrix(self.n_pupil_px, sigma_px)
+        self._amp_gauss = gaussian_matrix(self.n_pupil_px, sigma_px)
         self._amp_gauss_t = np.ascontiguousarray(self._amp_gauss.T)
 
     # -- the Engine's read-outs, F&F's -----------------------------------------------
@@ -305,8 +308,10 @@ class FFGS:
         command = ff.step(image, applied)
         np.negative(command, out=self._phi_ff)
         ff.filtered_image(self._image, self._window)
-        for k, arr in enumerate((self._image, self._window)):  # GS reads them folded
-            gs_kernels.quadrant_gather(arr, self._focal_index, self._focal_weight, self._focal[k])
+        # GS reads them in quadrant layout
+        gs_kernels.quadrant_gather(
+            self._filtered, self._focal_index, self._focal_weight, self._focal[:2]
+        )
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         """One FF-GS iteration (arguments and result as :meth:`FastAndFurious.step`)."""
@@ -322,7 +327,7 @@ class FFGS:
         if self._have_prev and self.gs.n_gs_iterations > 0 and self._trusted_far_enough():
             self._retrieve(applied, self._image, self._window)
         # F&F's control law, the one kernel (it also keeps ``applied`` for the diversity).
-        kernels.integrate(
+        modal_kernels.integrate(
             applied.ravel(),
             self._estimate.ravel(),
             float(s.gain),
@@ -352,9 +357,9 @@ class FFGS:
         window: np.ndarray,
         prev_image: np.ndarray,
         prev_window: np.ndarray,
-    ) -> tuple[bool, float, float]:
+    ) -> tuple[bool, float, float, float]:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
-        (ran, misfit of the start field, misfit of the retrieved one). After a run,
+        (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
         :meth:`_retrieved` gives the amplitude sample and the change of phase."""
         trig, w32 = self._trig, self._phase32.ravel()
         # start = exp(i phi_ff); rot = exp(-i delta), delta what the corrector changed.
@@ -377,12 +382,9 @@ class FFGS:
         focal = self._focal
         if image is not self._image:  # prime(): the previous image in both places
             focal = self._prime_focal
-            for k in range(2):
-                gs_kernels.quadrant_gather(
-                    (image, window)[k], self._focal_index, self._focal_weight, focal[k]
-                )
-                np.copyto(focal[3 + k], self._focal[3 + k])
-        ran, misfit_start, misfit = gs_kernels.retrieve(
+            np.copyto(focal[0:2], self._focal[3:5])
+            np.copyto(focal[3:5], self._focal[3:5])
+        ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
             self._field,
             self._start,
@@ -397,15 +399,22 @@ class FFGS:
             self._mats_t,
             self._gs_work,
         )
-        return bool(ran), float(misfit_start), float(misfit)
+        return bool(ran), float(misfit_start), float(misfit), float(scale)
 
     def _retrieved(self) -> tuple[np.ndarray, np.ndarray]:
         """After :meth:`_gs`: the retrieved amplitude (natural layout, float64, changed by
         the caller) and the retrieved change of phase ``arg(E conj(start))`` on the
         support (float64)."""
         index, weight = self._pupil_index, self._pupil_weight
-        gs_kernels.quadrant_scatter(self._sample_q, index, weight, self._amp_sample)
-        gs_kernels.phase_change(self._field, self._start, index, weight, self._product)
+        gs_kernels.unfold_result(
+            self._field,
+            self._start,
+            self._sample_q,
+            index,
+            weight,
+            self._product,
+            self._amp_sample,
+        )
         w32 = self._phase32
         np.arctan2(self._product[1], self._product[0], out=w32.ravel())
         np.multiply(w32, self._support, out=self._pwork)
@@ -417,10 +426,11 @@ class FFGS:
         """The GS iterations from F&F's estimate. With ``commit``, a reliable result
         updates the estimate (``_estimate``, from F&F's) and the amplitude estimate."""
         prev_image, prev_window = self._prev_image, self._prev_window
-        ran, misfit_start, misfit = self._gs(applied, image, window, prev_image, prev_window)
+        ran, misfit_start, misfit, signal = self._gs(
+            applied, image, window, prev_image, prev_window
+        )
         if not ran or not commit:
             return
-        signal = self._misfit_scale()
         self.last_misfit_ff = misfit_start / max(signal, 1e-300)
         self.last_misfit_gs = misfit / max(signal, 1e-300)
         if not misfit <= self.gs.max_misfit_ratio * misfit_start:
@@ -429,10 +439,6 @@ class FFGS:
         sample, change = self._retrieved()
         self._update_amplitude(sample)
         self._add_projected(change)
-
-    def _misfit_scale(self) -> float:
-        """``sum (w I)^2`` over both images: the misfit's scale."""
-        return float(gs_kernels.misfit_scale(self._focal, self._focal_weight))
 
     def _add_projected(self, change: np.ndarray) -> None:
         """Add the smoothed modal (or zonal) synthesis of the phase ``change`` to the

@@ -24,8 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ffloop.ff.kernels import _rows_combine as rows_combine
-from ffloop.ff.kernels import _rows_dot as rows_dot
+from ffloop.ff.modal_kernels import rows_combine, rows_dot
 
 __all__ = [
     "SX",
@@ -33,12 +32,11 @@ __all__ = [
     "add_modal_change",
     "folded_transform",
     "misfit_scale",
-    "phase_change",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
-    "quadrant_scatter",
     "retrieve",
+    "unfold_result",
     "update_amplitude",
     "work_size",
 ]
@@ -82,21 +80,14 @@ def quadrant_index(size: int, half: int, focal: bool) -> tuple[np.ndarray, np.nd
 def quadrant_gather(
     src: np.ndarray, index: np.ndarray, weight: np.ndarray, out: np.ndarray
 ) -> None:
-    """out = src.ravel()[index] * weight (natural -> quadrant layout)."""
-    s, ix, w, o = src.ravel(), index.ravel(), weight.ravel(), out.ravel()
-    for k in range(o.size):
-        o[k] = s[ix[k]] * w[k]
-
-
-@njit(cache=True, nogil=True)
-def quadrant_scatter(
-    src: np.ndarray, index: np.ndarray, weight: np.ndarray, out: np.ndarray
-) -> None:
-    """out.ravel()[index] = src where weight is 1 (quadrant -> natural layout)."""
-    s, ix, w, o = src.ravel(), index.ravel(), weight.ravel(), out.ravel()
-    for k in range(s.size):
-        if w[k] != 0.0:
-            o[ix[k]] = s[k]
+    """out = src.ravel()[index] * weight (natural -> quadrant layout); ``src`` and ``out``
+    may hold several arrays along a leading axis, gathered alike."""
+    ix, w = index.ravel(), weight.ravel()
+    m = out.size // ix.size
+    s, o = src.reshape((m, src.size // m)), out.reshape((m, ix.size))
+    for a in range(m):
+        for k in range(ix.size):
+            o[a, k] = s[a, ix[k]] * w[k]
 
 
 @njit(cache=True, nogil=True)
@@ -301,6 +292,12 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
     return flux
 
 
+def work_size(n_half_pupil: int, n_half_focal: int) -> int:
+    """Floats of work space :func:`retrieve` needs."""
+    nh, na = n_half_pupil, n_half_focal
+    return 16 * nh * nh + 24 * na * na + 16 * na * nh
+
+
 @njit(cache=True, nogil=True)
 def retrieve(
     n_iter: int,
@@ -316,9 +313,10 @@ def retrieve(
     mats: np.ndarray,
     mats_t: np.ndarray,
     work: np.ndarray,
-) -> tuple[bool, float, float]:
+) -> tuple[bool, float, float, float]:
     """The GS iterations from ``start`` (the pupil field ``A exp(i phi_ff)``); returns
-    (ran, misfit of the start field, misfit of the retrieved one) over both images.
+    (ran, misfit of the start field, misfit of the retrieved one, the misfits' scale
+    :func:`misfit_scale`) over both images.
 
     Each iteration corrects the field against the current image, then, through
     ``rot = exp(-i delta)`` (the known diversity), against the previous one, keeping it on
@@ -367,7 +365,7 @@ def retrieve(
     for k in range(f4):
         image_flux += im_flat[k]
     if not (model_flux > 0.0 and image_flux > 0.0):
-        return False, 0.0, 0.0
+        return False, 0.0, 0.0, 0.0
     # The image is normalised to the assumed pupil's flux: scale the model to it.
     scale = math.sqrt(image_flux / model_flux)
     fl = field.reshape((2, p4))
@@ -404,28 +402,32 @@ def retrieve(
             _fold(field, pupil_weight, px_ey, px_oy)
         if it == 0:
             misfit_start = misfit
-    return True, misfit_start, misfit
+    return True, misfit_start, misfit, misfit_scale(focal, focal_weight)
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def phase_change(
-    field: np.ndarray, start: np.ndarray, index: np.ndarray, weight: np.ndarray, out: np.ndarray
+def unfold_result(
+    field: np.ndarray,
+    start: np.ndarray,
+    sample: np.ndarray,
+    index: np.ndarray,
+    weight: np.ndarray,
+    product: np.ndarray,
+    amplitude: np.ndarray,
 ) -> None:
-    """``E conj(start)`` (quadrant layout, (2, 4, nh, nh)) into ``out`` (2, n*n): its real
-    and imaginary parts in natural layout, for the retrieved change of phase."""
-    f, s = field.reshape((2, -1)), start.reshape((2, -1))
+    """:func:`retrieve`'s results in natural layout: ``E conj(start)`` into ``product``
+    (2, n*n), real and imaginary parts (for the retrieved change of phase), and the
+    amplitude ``sample`` into ``amplitude`` (n, n)."""
     ix, w = index.ravel(), weight.ravel()
+    f, s = field.reshape((2, ix.size)), start.reshape((2, ix.size))
+    smp, amp = sample.ravel(), amplitude.ravel()
     for k in range(ix.size):
         if w[k] != 0.0:
             fr, fi, sr, si = f[0, k], f[1, k], s[0, k], s[1, k]
-            out[0, ix[k]] = fr * sr + fi * si
-            out[1, ix[k]] = fi * sr - fr * si
-
-
-def work_size(n_half_pupil: int, n_half_focal: int) -> int:
-    """Floats of work space :func:`retrieve` needs."""
-    nh, na = n_half_pupil, n_half_focal
-    return 16 * nh * nh + 24 * na * na + 16 * na * nh
+            p = ix[k]
+            product[0, p] = fr * sr + fi * si
+            product[1, p] = fi * sr - fr * si
+            amp[p] = smp[k]
 
 
 @njit(cache=True, nogil=True)

@@ -202,7 +202,7 @@ class ReferenceFFGS(FFGS):
         window: np.ndarray,
         prev_image: np.ndarray,
         prev_window: np.ndarray,
-    ) -> tuple[bool, float, float]:
+    ) -> tuple[bool, float, float, float]:
         m, inv, support = self._fwd, self._inv_m, self._support
 
         def focal(field: np.ndarray) -> np.ndarray:
@@ -224,7 +224,7 @@ class ReferenceFFGS(FFGS):
         f = focal(start)
         model_flux, image_flux = float((np.abs(f) ** 2).sum()), float(image.sum())
         if not (model_flux > 0.0 and image_flux > 0.0):
-            return False, 0.0, 0.0
+            return False, 0.0, 0.0, 0.0
         scale = np.sqrt(image_flux / model_flux)
         start, f = start * scale, f * scale
         amplitude = np.abs(start)
@@ -252,7 +252,11 @@ class ReferenceFFGS(FFGS):
             if it == 0:
                 misfit_start = misfit
         self._ref_field, self._ref_start, self._ref_sample = field, start, sample
-        return True, misfit_start, misfit
+        scale = sum(
+            float(((img - (1 - w) * self.a2) ** 2).sum())  # sum (w I)^2
+            for img, w in ((image, window), (prev_image, prev_window))
+        )
+        return True, misfit_start, misfit, scale
 
     def _retrieved(self) -> tuple[np.ndarray, np.ndarray]:
         change = np.angle(self._ref_field * np.conj(self._ref_start)) * self._support

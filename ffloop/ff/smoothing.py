@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["gaussian_filter", "gaussian_kernel"]
+__all__ = ["gaussian_filter", "gaussian_kernel", "gaussian_matrix"]
 
 
 def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
@@ -74,3 +74,11 @@ def _correlate_symmetric(a: np.ndarray, weights: np.ndarray, radius: int, axis: 
         above = padded[..., radius + k : radius + k + n]
         out += (below + above) * weights[radius + k]
     return np.moveaxis(out, -1, axis)
+
+
+def gaussian_matrix(n: int, sigma: float) -> np.ndarray:
+    """G such that ``G x`` is ``gaussian_filter`` of ``x`` along its first axis (``n``
+    samples; the identity for ``sigma <= 0``): ``G X G^T`` smooths an (n, n) map."""
+    if sigma <= 0:
+        return np.eye(n)
+    return np.stack([gaussian_filter(row, sigma, mode="constant") for row in np.eye(n)]).T

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from ffloop.ff import kernels
+from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.engine import MIN_FLUX_SNR, FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
 from ffloop.optics.fourier import focal_coordinates, mft_folded, mft_matrix, point_reflect_index
@@ -177,7 +177,7 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
     n_v = folded.size - e._n_pairs
     coefficients = np.zeros(e.basis.shape[0], dtype=np.float32)
     correction = np.zeros(40 * 40)
-    kernels.modal_correction(
+    modal_kernels.modal_correction(
         folded,
         n_v,
         e._proj_v,
@@ -208,7 +208,7 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
     if e._lift.shape[0] == n_modes:
         general = np.vstack([e._lift, np.eye(e._lift.shape[1])])
         again = np.zeros_like(correction)
-        kernels.modal_correction(
+        modal_kernels.modal_correction(
             folded,
             n_v,
             e._proj_v,

@@ -18,7 +18,7 @@ def test_matches_scipy_on_odd_and_even_shapes(shape, sigma):
 
 
 def test_matches_scipy_on_unit_impulses_as_the_engine_smooths_them():
-    # _gauss_matrix filters the rows of an identity: edges and the kernel's tails matter.
+    # gaussian_matrix filters the rows of an identity: edges and the kernel's tails matter.
     sigma = 1.9
     eye = np.eye(40)
     got = np.stack([gaussian_filter(row, sigma) for row in eye])

@@ -1,0 +1,72 @@
+"""The camera image in F&F's frame: orientation, the pixel pairs the fields use, recentring.
+
+Made once per engine from the geometry; the per-frame parts (:class:`SubPixelShift`,
+:func:`centroid`) write into buffers they are handed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SubPixelShift", "centroid", "focal_slots", "orientation_index"]
+
+
+def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
+    """Flat gather index applying flips/transposes in order: ``img.ravel()[idx]``."""
+    idx = np.arange(shape[0] * shape[1]).reshape(shape)
+    for op in ops:
+        idx = {"flip_x": idx[:, ::-1], "flip_y": idx[::-1, :], "transpose": idx.T}[op]
+    return np.ascontiguousarray(idx).ravel()
+
+
+def focal_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
+    """The focal pixels F&F computes its fields on, one slot per point-reflection pair
+    (k < r = reflect[k]) and then one per self-symmetric pixel: (k, r) per slot.
+
+    On an even grid the first row and column have no mirror pixel: their even/odd split
+    is meaningless, so they carry no wavefront information and get no slot.
+    """
+    k = np.arange(fov * fov)
+    informative = np.ones(fov * fov, dtype=bool)
+    if fov % 2 == 0:
+        iy, ix = np.divmod(k, fov)
+        informative = (iy > 0) & (ix > 0)
+    keep = informative & informative[reflect]
+    pairs, selves = keep & (k < reflect), keep & (k == reflect)
+    ks = np.concatenate([k[pairs], k[selves]])
+    return ks, reflect[ks]
+
+
+def centroid(
+    image: np.ndarray, window: np.ndarray, work: np.ndarray | None = None
+) -> tuple[float, float]:
+    """(y, x) centroid of the positive part of ``image`` inside ``window`` (0/1); ``work``,
+    an array of the image's shape, spares the step an allocation."""
+    w = np.clip(image, 0.0, None, out=work)
+    w *= window
+    total = float(w.sum())
+    if not total > 0.0:
+        return (image.shape[0] // 2, image.shape[1] // 2)
+    iy = np.arange(image.shape[0])
+    return float(iy @ w.sum(axis=1) / total), float(iy @ w.sum(axis=0) / total)
+
+
+class SubPixelShift:
+    """:func:`ffloop.optics.fourier.shift_matrix` for a new shift each frame, from transforms
+    made once: S(s) = Re(F^-1 diag(exp(-2 pi i k s)) F)."""
+
+    def __init__(self, n: int):
+        eye = np.eye(n)
+        self._forward = np.fft.fft(eye, axis=0)
+        self._inverse = np.fft.ifft(eye, axis=0)
+        self._k = np.fft.fftfreq(n)
+        self._phase = np.empty(n, dtype=complex)
+        self._spectrum = np.empty((n, n), dtype=complex)
+        self._product = np.empty((n, n), dtype=complex)
+
+    def into(self, shift_px: float, out: np.ndarray) -> np.ndarray:
+        np.exp(-2j * np.pi * shift_px * self._k, out=self._phase)
+        np.multiply(self._forward, self._phase[:, None], out=self._spectrum)
+        np.matmul(self._inverse, self._spectrum, out=self._product)
+        np.copyto(out, self._product.real)
+        return out
