@@ -208,7 +208,8 @@ class FFGS:
             gs_kernels.quadrant_gather(self.a2, self._focal_index, focal_weight, self._focal[k])
         self._prime_focal = self._focal.copy()
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f32(4, n * n)  # cos, sin of phi_ff, then of the diversity
+        self._angles = f32(2 * n * n)  # [phi_ff, the diversity]
+        self._trig = f32(2, 2 * n * n)  # their cos and sin
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -361,15 +362,16 @@ class FFGS:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
         (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
         :meth:`_retrieved` gives the amplitude sample and the change of phase."""
-        trig, w32 = self._trig, self._phase32.ravel()
+        n_px = self.n_pupil_px**2
+        angles, trig = self._angles, self._trig
         # start = exp(i phi_ff); rot = exp(-i delta), delta what the corrector changed.
         # numpy's float32 sin and cos are vectorised, numba's are not.
-        np.copyto(w32, self._phi_ff.ravel(), casting="same_kind")
-        np.cos(w32, out=trig[0])
-        np.sin(w32, out=trig[1])
-        np.subtract(applied.ravel(), self._applied_prev.ravel(), out=w32, casting="same_kind")
-        np.cos(w32, out=trig[2])
-        np.negative(np.sin(w32, out=trig[3]), out=trig[3])
+        np.copyto(angles[:n_px], self._phi_ff.ravel(), casting="same_kind")
+        np.subtract(
+            applied.ravel(), self._applied_prev.ravel(), out=angles[n_px:], casting="same_kind"
+        )
+        np.cos(angles, out=trig[0])
+        np.sin(angles, out=trig[1])
         gs_kernels.prepare(
             trig,
             self.amplitude_estimate,

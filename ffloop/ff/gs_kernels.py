@@ -440,17 +440,19 @@ def prepare(
     rot: np.ndarray,
     amplitude: np.ndarray,
 ) -> None:
-    """The pupil inputs of :func:`retrieve` in quadrant layout: ``start`` = [cos, sin] of
-    phi_ff (``trig[0:2]``), ``rot`` = ``trig[2:4]``, ``amplitude`` the estimate."""
+    """The pupil inputs of :func:`retrieve` in quadrant layout, from ``trig`` = [cos, sin]
+    of [phi_ff, delta] ((2, 2 n*n)): ``start`` = exp(i phi_ff), ``rot`` = exp(-i delta),
+    ``amplitude`` the estimate."""
     ix, w = index.ravel(), weight.ravel()
     st, rt, am = start.reshape((2, ix.size)), rot.reshape((2, ix.size)), amplitude.ravel()
     est = amplitude_estimate.ravel()
+    n_px = est.size
     for k in range(ix.size):
         p, wk = ix[k], w[k]
         st[0, k] = trig[0, p] * wk
         st[1, k] = trig[1, p] * wk
-        rt[0, k] = trig[2, p] * wk
-        rt[1, k] = trig[3, p] * wk
+        rt[0, k] = trig[0, n_px + p] * wk
+        rt[1, k] = -trig[1, n_px + p] * wk
         am[k] = est[p] * wk
 
 
