@@ -469,6 +469,20 @@ LOOP_BOUNDS: dict[str, LoopBound] = {
 }
 
 
+class GSConfig(Strict):
+    """``[ff.gs]``: FF-GS's own parameters (``ff.algorithm = "ff-gs"``; F&F ignores them).
+
+    What each does: ``ffloop.ff.ffgs.GSSettings`` and docs/control.md. The bounds are the
+    engine's own (``GSSettings.validate``), so a configuration that loads builds an engine.
+    """
+
+    n_gs_iterations: int = Field(2, ge=0, le=50)
+    amplitude_weight: float = Field(0.1, gt=0, le=1)
+    amplitude_smoothing_px: float = Field(1.0, ge=0, le=10)
+    max_misfit_ratio: float = Field(1.0, gt=0, le=1)
+    min_trusted_radius_lod: float = Field(1.22, ge=0, le=100)
+
+
 class FFConfig(Strict):
     """The F&F engine (geometry fixed at start; the rest can change at run time)."""
 
@@ -494,6 +508,7 @@ class FFConfig(Strict):
     # "ignore": global tip-tilt belongs to another loop (SPHERE's DTTS): F&F recentres
     # each image and never corrects it (docs/control.md).
     global_tip_tilt: Literal["control", "ignore"] = "control"
+    gs: GSConfig = Field(default_factory=GSConfig)
 
 
 class SimulationConfig(Strict):

@@ -409,7 +409,7 @@ class Daemon:
                 **common,
             )
         if name == "worker":
-            from ffloop.ff.configure import ff_geometry, ff_settings
+            from ffloop.ff.configure import ff_engine, ff_geometry, ff_settings
 
             w = cfg.worker
             fov_px, sampling = ff_frame(cfg)
@@ -435,6 +435,7 @@ class Daemon:
                 open_on_refusal=w.open_on_refusal,
                 watchdog=WatchdogSettings(**w.watchdog.model_dump()),
                 algorithm=cfg.ff.algorithm,
+                engine=ff_engine(cfg, fov_px, sampling),  # with its [ff.gs] settings
                 commands_endpoint=ep["worker"].commands,
                 reference_dir=refs,
                 **common,

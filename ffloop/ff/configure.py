@@ -1,4 +1,4 @@
-"""What the F&F engine is told, from the configuration: its geometry and its settings.
+"""What the engine is told, from the configuration: its geometry and its settings.
 
 The daemon's worker, ``ffloop simulate`` and replay build their engines from these, so the
 core derives the F&F geometry without the simulator (``ffloop.simulate`` re-exports both).
@@ -9,9 +9,10 @@ from __future__ import annotations
 from ffloop.config import Config, ConfigError, SimCoolsnapCameraConfig, SimHawaiiCameraConfig
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
+from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.optics.pupils import make_pupil
 
-__all__ = ["ff_engine", "ff_geometry", "ff_settings"]
+__all__ = ["configured", "ff_engine", "ff_geometry", "ff_settings", "gs_settings"]
 
 
 def ff_settings(cfg: Config) -> FFSettings:
@@ -27,6 +28,19 @@ def ff_settings(cfg: Config) -> FFSettings:
         noise_sigma=f.noise_sigma,
         global_tip_tilt=f.global_tip_tilt,
     )
+
+
+def gs_settings(cfg: Config) -> GSSettings:
+    """FF-GS's own settings from ``[ff.gs]``."""
+    return GSSettings(**cfg.ff.gs.model_dump())
+
+
+def configured(engine: Engine, cfg: Config) -> Engine:
+    """``engine`` with the settings of its own that the configuration gives (``[ff.gs]``
+    for FF-GS; F&F has none beyond ``[ff]``)."""
+    if isinstance(engine, FFGS):
+        engine.update(**gs_settings(cfg).__dict__)
+    return engine
 
 
 def ff_geometry(
@@ -66,7 +80,7 @@ def ff_geometry(
 def ff_engine(
     cfg: Config, fov_px: int | None = None, sampling_px_per_lod: float | None = None
 ) -> Engine:
-    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`."""
-    return build_engine(
-        cfg.ff.algorithm, ff_geometry(cfg, fov_px, sampling_px_per_lod), ff_settings(cfg)
-    )
+    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`
+    (and :func:`configured`)."""
+    geometry = ff_geometry(cfg, fov_px, sampling_px_per_lod)
+    return configured(build_engine(cfg.ff.algorithm, geometry, ff_settings(cfg)), cfg)

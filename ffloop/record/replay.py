@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ffloop.config import Config
-from ffloop.ff.configure import ff_geometry, ff_settings
+from ffloop.ff.configure import configured, ff_geometry, ff_settings
 from ffloop.ff.engine import FFGeometry
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.metrics import residual_rms
@@ -179,7 +179,8 @@ def recorded_geometry(cfg: Config, fov_px: int) -> FFGeometry:
 
 
 def _engine(cfg: Config, fov_px: int) -> Engine:
-    return build_engine(cfg.ff.algorithm, recorded_geometry(cfg, fov_px), ff_settings(cfg))
+    engine = build_engine(cfg.ff.algorithm, recorded_geometry(cfg, fov_px), ff_settings(cfg))
+    return configured(engine, cfg)
 
 
 def _engine_inputs(cfg: Config) -> tuple[Any, ...]:
