@@ -1,18 +1,25 @@
-"""Reproduce Table 1 (rows 1, 2, 7, 9, 10, 13) and Fig. 5 of Wilby et al. 2018.
+"""Table 1 (rows 1, 2, 7, 9, 10, 13) and Fig. 5 of Wilby et al. 2018, and the rows where F&F's
+assumptions bend (issue 17), for F&F and FF-GS side by side.
 
-Usage: python benchmarks/paper_table.py [--seeds 0-9] [--noise-seeds 5] [--rows 1,9,10]
-       [--no-fig5] [--iterations 25] [--jobs 2] [--json] [--set KEY=VALUE ...]
+Usage: python benchmarks/paper_table.py [--seeds 0-9] [--few-seeds 0-2] [--noise-seeds 5]
+       [--rows 1,9,xlwe] [--no-fig5] [--engines ff,ff-gs] [--iterations 25]
+       [--bend-iterations 30] [--jobs 2] [--json] [--set KEY=VALUE ...]
 
-Each case runs the closed loop on the simulated MITHIC bench (677 nm, clear pupil, SLM,
-CoolSnap binned to 3.3 px per lambda/D) from configs/mithic-sim.toml with the row's
-changes, two ways:
+The paper's rows run the closed loop on the simulated MITHIC bench (677 nm, clear pupil, SLM,
+CoolSnap binned to 3.3 px per lambda/D) from configs/mithic-sim.toml with the row's changes;
+the bending rows (:data:`BEND_ROWS`) on the SPHERE or MITHIC bench with theirs. Each engine
+(``ff.algorithm``) runs every case:
 
-- the paper's protocol: one aberration (the configuration's ``bench.seed``), averaged over
-  ``--noise-seeds`` pixel-noise draws, as the paper's ten simulations of Fig. 4 were;
-- over aberration draws: one run per ``bench.seed`` of ``--seeds``, each with its own noise
-  draw, reported as mean, 16-84 % range and worst. A case whose aberration has no random
-  term (the paper's fixed LWE pattern with no low-order error) gives the same start for
-  every seed: those draws differ in noise only, and the table says so.
+- the paper's protocol (paper rows and Fig. 5 only): one aberration (the configuration's
+  ``bench.seed``), averaged over ``--noise-seeds`` pixel-noise draws, as the paper's ten
+  simulations of Fig. 4 were;
+- over aberration draws: one run per ``bench.seed`` of ``--seeds`` (``--few-seeds`` for the
+  slow cases, :data:`SLOW_ROWS`), each with its own noise draw, reported as mean, 16-84 %
+  range, worst and the lowest Strehl of the run, beside the fitting limit
+  (``OpticalBench.fitting_limit_strehl``: the best the corrector can make of that draw). A
+  case whose aberration has no random term (the paper's fixed LWE pattern with no low-order
+  error) gives the same start for every seed: those draws differ in noise only, and the table
+  says so.
 
 Prints ours beside the paper's figures; the results and how to read them: docs/paper-results.md.
 """
@@ -28,9 +35,12 @@ from pathlib import Path
 import numpy as np
 
 from ffloop.config import load_config
-from ffloop.simulate import simulate
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.ff.engines import ALGORITHMS
+from ffloop.simulate import STREHL_TARGET, ClosedLoop
 
-CONFIG = Path(__file__).resolve().parent.parent / "configs" / "mithic-sim.toml"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIG = CONFIGS / "mithic-sim.toml"
 FINAL_FRAMES = 5  # the paper quotes the last five frames
 NOISE_SEED_BASE = 1000  # noise seeds of the paper's protocol: 1000, 1001, ...
 
@@ -109,6 +119,48 @@ TABLE_ROWS = {
         "22.3 ± 0.7",
     ),
 }
+LOW_ORDER_1_RAD_NM = 677.0 / (2 * np.pi)  # 1 rad RMS at the MITHIC wavelength
+
+
+def dim_quadrant(bench: OpticalBench, reflectivity: float = 0.7) -> None:
+    """One pupil quadrant reflects ``reflectivity`` of the light (amplitude its root)."""
+    n = bench.n_px
+    y, x = np.mgrid[:n, :n] / n - 0.5
+    bench.set_apodisation(np.where((x > 0) & (y > 0), np.sqrt(reflectivity), 1.0))
+
+
+# Where F&F's assumptions (small phase, real even pupil) bend, issue 17:
+# name: (configuration, overrides, bench change before the run or None, what it is)
+BEND_ROWS: dict[str, tuple[str, list[str], Callable[[OpticalBench], None] | None, str]] = {
+    "xlwe": (
+        "sphere-dtts-sim",
+        ['bench.lwe_pattern="extreme"', "bench.lwe_pv_nm=600", "bench.snr=500"],
+        None,
+        "extreme LWE: 600 nm piston on two opposite quadrants, SPHERE at 1536 nm, S/N 500",
+    ),
+    "vignetted": (
+        "mithic-sim",
+        ['bench.apodiser="off-axis"', "bench.lwe_pv_nm=600"],
+        None,
+        "strong off-axis vignetting apodiser + 600 nm PV LWE, MITHIC 677 nm, S/N 445",
+    ),
+    "quadrant": (
+        "sphere-dtts-sim",
+        [],
+        dim_quadrant,
+        "VLT pupil, one quadrant's reflectivity 30 % lower, SPHERE, S/N 50",
+    ),
+    "low-order": (
+        "mithic-sim",
+        [f"bench.low_order_rms_nm={LOW_ORDER_1_RAD_NM:.1f}", "bench.lwe_pv_nm=0"],
+        None,
+        "1 rad RMS of low-order aberration at 677 nm, MITHIC, S/N 445",
+    ),
+}
+# The cases that take longest (100-pixel frames, the 240-pixel SPHERE bench): --few-seeds.
+SLOW_ROWS = frozenset({"10", "13", "xlwe", "quadrant"})
+BEND_ITERATIONS = 30
+
 FIG5_SNR = (5, 10, 20, 50, 100, 500)
 FIG5_FILTERS = ("adaptive", "none")
 FIG5_BASE = [
@@ -125,32 +177,44 @@ def fig5_overrides(filt: str, snr: float) -> list[str]:
 
 
 def run_one(
-    overrides: list[str], iterations: int, bench_seed: int | None, noise_seed: int | None
+    config: Path,
+    overrides: list[str],
+    iterations: int,
+    bench_seed: int | None,
+    noise_seed: int | None,
+    change: Callable[[OpticalBench], None] | None = None,
 ) -> dict:
-    """One closed-loop run: its start and its last-five-frames figures.
+    """One closed-loop run: its start, its last-five-frames figures, its lowest Strehl and
+    the fitting limit of its aberration.
 
     ``bench_seed`` None keeps the configuration's aberration; ``noise_seed`` None draws the
     pixel noise from ``bench.seed`` (each aberration draw with its own noise draw).
     """
     seed_override = [] if bench_seed is None else [f"bench.seed={bench_seed}"]
-    cfg = load_config(CONFIG, overrides + seed_override)
-    records, summary = simulate(cfg, iterations, seed=noise_seed)
+    cfg = load_config(config, overrides + seed_override)
+    loop = ClosedLoop(cfg, noise_seed)
+    if change is not None:
+        change(loop.bench)
+    fitting_limit = loop.bench.fitting_limit_strehl()
+    records = list(loop.run(iterations))
     tail = records[-FINAL_FRAMES:]
     strehl = np.array([r.strehl for r in tail])
+    reached = [r.iteration for r in records if r.strehl >= STREHL_TARGET]
     return {
         "bench_seed": cfg.bench.seed,
         "noise_seed": noise_seed,
-        "initial_strehl": summary["initial_strehl"],
+        "fitting_limit": float(fitting_limit),
+        "initial_strehl": records[0].strehl,
         "final_strehl": float(strehl.mean()),
+        "lowest_strehl": float(min(r.strehl for r in records[1:])),
         "tail_jitter": float(strehl.std()),
         "final_rms_nm": float(np.mean([r.rms_nm for r in tail])),
-        "iterations_to_90": summary["iterations_to_90"],
+        "iterations_to_90": reached[0] if reached else None,
     }
 
 
 def protocol_summary(runs: Sequence[dict]) -> dict:
-    """The paper's protocol: one aberration, mean and std over noise draws (the keys this
-    script has always printed and written)."""
+    """The paper's protocol: one aberration, mean and std over noise draws."""
     finals = np.array([r["final_strehl"] for r in runs])
     initials = np.array([r["initial_strehl"] for r in runs])
     to90 = [r["iterations_to_90"] for r in runs]
@@ -177,7 +241,8 @@ def _spread(values: np.ndarray) -> dict:
 
 
 def draws_summary(runs: Sequence[dict]) -> dict:
-    """Statistics over aberration draws: mean, spread (std, 16-84 %) and the worst draw."""
+    """Statistics over aberration draws: mean, spread (std, 16-84 %), the worst draw, the
+    lowest Strehl any draw passed through and the fitting limit."""
     finals = np.array([r["final_strehl"] for r in runs])
     initials = np.array([r["initial_strehl"] for r in runs])
     rms = np.array([r["final_rms_nm"] for r in runs])
@@ -188,6 +253,7 @@ def draws_summary(runs: Sequence[dict]) -> dict:
         "seeds": [r["bench_seed"] for r in runs],
         # the start does not move with the seed: the aberration has no random term
         "noise_only": len(runs) > 1 and bool(np.ptp(initials) < 1e-9),
+        "fitting_limit": _spread(np.array([r["fitting_limit"] for r in runs])),
         "initial_strehl": _spread(initials),
         "final_strehl": _spread(finals),
         "final_rms_nm": _spread(rms),
@@ -195,24 +261,45 @@ def draws_summary(runs: Sequence[dict]) -> dict:
         "worst_seed": runs[worst]["bench_seed"],
         "worst_final_rms_nm": float(rms.max()),
         "min_final_minus_initial": float(np.min(finals - initials)),
+        "min_lowest_minus_initial": float(
+            np.min([r["lowest_strehl"] - r["initial_strehl"] for r in runs])
+        ),
         "never_reached_90": sum(t is None for t in to90),
         "runs": list(runs),
     }
 
 
-def cases(rows: Sequence[int], fig5_snr: Sequence[float]) -> dict[tuple[str, str], list[str]]:
-    """(table, key) -> the case's overrides, in print order."""
-    out: dict[tuple[str, str], list[str]] = {}
+Case = tuple[Path, list[str], Callable[[OpticalBench], None] | None, int]
+
+
+def cases(
+    rows: Sequence[str],
+    fig5_snr: Sequence[float],
+    iterations: int,
+    bend_iterations: int = BEND_ITERATIONS,
+) -> dict[tuple[str, str], Case]:
+    """(table, key) -> (configuration, overrides, bench change, iterations), in print order.
+
+    Tables: "table1" (the paper's rows), "bend" (:data:`BEND_ROWS`), "fig5"."""
+    out: dict[tuple[str, str], Case] = {}
     for row in rows:
-        out[("table1", str(row))] = TABLE_ROWS[row][0]
+        if row in BEND_ROWS:
+            config, ov, change, _ = BEND_ROWS[row]
+            # they start far from the goal: give them time
+            out[("bend", row)] = (CONFIGS / f"{config}.toml", ov, change, bend_iterations)
+        else:
+            out[("table1", row)] = (CONFIG, TABLE_ROWS[int(row)][0], None, iterations)
     for filt in FIG5_FILTERS:
         for snr in fig5_snr:
-            out[("fig5", f"{filt}/{snr}")] = fig5_overrides(filt, snr)
+            out[("fig5", f"{filt}/{snr}")] = (CONFIG, fig5_overrides(filt, snr), None, iterations)
     return out
 
 
+ALL_ROWS = [*map(str, TABLE_ROWS), *BEND_ROWS]
+
+
 def run_tables(
-    rows: Sequence[int] = tuple(TABLE_ROWS),
+    rows: Sequence[int | str] = tuple(ALL_ROWS),
     fig5_snr: Sequence[float] = FIG5_SNR,
     seeds: Sequence[int] = tuple(range(10)),
     noise_seeds: int = 5,
@@ -220,28 +307,44 @@ def run_tables(
     overrides: Sequence[str] = (),
     jobs: int = 2,
     on_run: Callable[[], None] | None = None,
+    engines: Sequence[str] = ALGORITHMS,
+    few_seeds: Sequence[int] | None = None,
+    bend_iterations: int = BEND_ITERATIONS,
 ) -> dict:
-    """Run every case both ways and return the results.
+    """Run every case with every engine, both ways, and return the results.
 
-    Returns ``{"table1": {row: protocol}, "fig5": {"filter/snr": protocol},
-    "draws": {"table1": {row: draws}, "fig5": {...}}}``: ``protocol`` is
-    :func:`protocol_summary` over ``noise_seeds`` noise draws of the configuration's
-    aberration (0 skips it), ``draws`` is :func:`draws_summary` over one run per
-    ``bench.seed`` in ``seeds`` (empty skips it). ``jobs`` > 1 runs cases in that many
-    processes; ``on_run`` is called after each run (a progress bar).
+    Returns ``{engine: {"table1": {row: protocol}, "fig5": {"filter/snr": protocol},
+    "draws": {"table1": {row: draws}, "bend": {name: draws}, "fig5": {...}}}}``:
+    ``protocol`` is :func:`protocol_summary` over ``noise_seeds`` noise draws of the
+    configuration's aberration (0 skips it; the bending rows have no protocol), ``draws`` is
+    :func:`draws_summary` over one run per ``bench.seed`` in ``seeds`` (``few_seeds`` for
+    :data:`SLOW_ROWS`, default ``seeds``; empty skips it). ``jobs`` > 1 runs cases in that
+    many processes; ``on_run`` is called after each run (a progress bar). The bending rows
+    run ``bend_iterations`` iterations, the others ``iterations``.
     """
-    unknown = sorted(set(rows) - set(TABLE_ROWS))
+    keys = [str(r) for r in rows]
+    unknown = sorted(set(keys) - set(ALL_ROWS))
     if unknown:
-        raise ValueError(f"rows {unknown} are not reproduced; known rows: {sorted(TABLE_ROWS)}")
+        raise ValueError(f"rows {unknown} are not reproduced; known rows: {ALL_ROWS}")
+    bad_engines = sorted(set(engines) - set(ALGORITHMS))
+    if bad_engines:
+        raise ValueError(f"engines {bad_engines} unknown; known: {list(ALGORITHMS)}")
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    few = list(seeds) if few_seeds is None else list(few_seeds)
     planned = []
-    for key, ov in cases(rows, fig5_snr).items():
-        ov = list(ov) + list(overrides)
-        for k in range(noise_seeds):
-            planned.append((key, "protocol", (ov, iterations, None, NOISE_SEED_BASE + k)))
-        for seed in seeds:
-            planned.append((key, "draws", (ov, iterations, seed, None)))
+    for engine in engines:
+        algorithm = [f'ff.algorithm="{engine}"']
+        for key, (config, ov, change, its) in cases(
+            keys, fig5_snr, iterations, bend_iterations
+        ).items():
+            ov = list(ov) + list(overrides) + algorithm
+            if key[0] != "bend":
+                for k in range(noise_seeds):
+                    args = (config, ov, its, None, NOISE_SEED_BASE + k, change)
+                    planned.append((engine, key, "protocol", args))
+            for seed in few if key[1] in SLOW_ROWS else seeds:
+                planned.append((engine, key, "draws", (config, ov, its, seed, None, change)))
 
     results: list[dict] = []
     if jobs == 1:
@@ -257,15 +360,18 @@ def run_tables(
                 if on_run is not None:
                     on_run()
 
-    grouped: dict[tuple[str, tuple[str, str]], list[dict]] = {}
-    for (key, way, _), result in zip(planned, results, strict=True):
-        grouped.setdefault((way, key), []).append(result)
-    out: dict = {"table1": {}, "fig5": {}, "draws": {"table1": {}, "fig5": {}}}
-    for (way, (table, name)), runs in grouped.items():
+    grouped: dict[tuple[str, str, tuple[str, str]], list[dict]] = {}
+    for (engine, key, way, _), result in zip(planned, results, strict=True):
+        grouped.setdefault((engine, way, key), []).append(result)
+    out: dict = {
+        engine: {"table1": {}, "fig5": {}, "draws": {"table1": {}, "bend": {}, "fig5": {}}}
+        for engine in engines
+    }
+    for (engine, way, (table, name)), runs in grouped.items():
         if way == "protocol":
-            out[table][name] = protocol_summary(runs)
+            out[engine][table][name] = protocol_summary(runs)
         else:
-            out["draws"][table][name] = draws_summary(runs)
+            out[engine]["draws"][table][name] = draws_summary(runs)
     return out
 
 
@@ -285,66 +391,94 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def parse_rows(text: str) -> list[int]:
-    if text == "all":
-        return list(TABLE_ROWS)
-    if text == "none":
-        return []
-    try:
-        rows = [int(p) for p in text.split(",") if p.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"not a row list: {text!r} (e.g. 1,9,10, all, none)"
-        ) from None
-    unknown = sorted(set(rows) - set(TABLE_ROWS))
+def parse_rows(text: str) -> list[str]:
+    """``1,9,xlwe``, ``paper`` (Table 1's rows), ``bend`` (:data:`BEND_ROWS`), ``all`` or
+    ``none``."""
+    groups = {"all": ALL_ROWS, "paper": list(map(str, TABLE_ROWS)), "bend": list(BEND_ROWS)}
+    rows: list[str] = []
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        if part == "none":
+            continue
+        rows.extend(groups.get(part, [part]))
+    unknown = sorted(set(rows) - set(ALL_ROWS))
     if unknown:
         raise argparse.ArgumentTypeError(
-            f"rows {unknown} not reproduced; known: {sorted(TABLE_ROWS)}"
+            f"rows {unknown} not reproduced; known: {', '.join(ALL_ROWS)}, paper, bend, all, none"
         )
     return rows
 
 
+def parse_engines(text: str) -> list[str]:
+    engines = [p.strip() for p in text.split(",") if p.strip()]
+    unknown = sorted(set(engines) - set(ALGORITHMS))
+    if unknown or not engines:
+        raise argparse.ArgumentTypeError(
+            f"not an engine list: {text!r}; known: {', '.join(ALGORITHMS)}"
+        )
+    return engines
+
+
+ENGINE_NAMES = {"ff": "F&F", "ff-gs": "FF-GS"}
+
+
 def _pct(x: float) -> str:
-    return f"{100 * x:5.1f}"
+    return f"{100 * x:.1f}"
+
+
+def _row_label(table: str, key: str) -> str:
+    if table == "bend":
+        return key
+    kv = dict(o.split("=", 1) for o in TABLE_ROWS[int(key)][0])
+    basis = kv["ff.basis"].strip('"')
+    return f"{key} ({basis}, {kv['camera.fov_px']} px, S/N {kv['bench.snr']})"
 
 
 def print_protocol(out: dict, noise_seeds: int, iterations: int) -> None:
-    if out["table1"]:
+    engines = list(out)
+    first = out[engines[0]]
+    if first["table1"]:
         print(
-            f"Table 1 (simulated MITHIC bench, {noise_seeds} noise seeds, {iterations} iterations; "
-            f"final = mean of the last {FINAL_FRAMES} iterations)"
+            f"Table 1, the paper's protocol (bench seed 1, {noise_seeds} noise seeds, "
+            f"{iterations} iterations; SR = mean of the last {FINAL_FRAMES} iterations, %)\n"
         )
-        print(
-            f"{'row':>4} {'basis':>12} {'FOV':>4} {'S/N':>5} | {'paper SR0':>9} {'ours SR0':>8} | "
-            f"{'paper SR':>10} {'ours SR':>12} | {'paper RMS':>10} {'ours RMS':>8} | {'it->90%':>7}"
-        )
-    for row_key, r in out["table1"].items():
-        ov, p0, psr, prms = TABLE_ROWS[int(row_key)]
-        kv = dict(o.split("=", 1) for o in ov)
-        it90 = "never" if r["iterations_to_90"] is None else f"{r['iterations_to_90']:.0f}"
-        print(
-            f"{row_key:>4} {kv['ff.basis'].strip(chr(34)):>12} {kv['camera.fov_px']:>4} {kv['bench.snr']:>5} | "
-            f"{p0:>8}% {100 * r['initial_strehl']:7.1f}% | {psr:>9}% "
-            f"{100 * r['final_strehl']:6.1f} ± {100 * r['final_strehl_std']:3.1f}% | "
-            f"{prms:>10} {r['final_rms_nm']:8.1f} | {it90:>7}"
-        )
-    snrs = sorted({float(k.split("/")[1]) for k in out["fig5"]})
-    if not snrs:
+        cells = " | ".join(f"{ENGINE_NAMES[e]} SR | RMS nm | it. to 90" for e in engines)
+        print(f"| row | paper SR0 | ours SR0 | paper SR | {cells} | paper RMS nm |")
+        print("| --- " * (5 + 3 * len(engines)) + "|")
+        for key in first["table1"]:
+            _, p0, psr, prms = TABLE_ROWS[int(key)]
+            cells = []
+            for e in engines:
+                r = out[e]["table1"][key]
+                it90 = "never" if r["iterations_to_90"] is None else f"{r['iterations_to_90']:.0f}"
+                cells.append(
+                    f"{_pct(r['final_strehl'])} ± {100 * r['final_strehl_std']:.1f} | "
+                    f"{r['final_rms_nm']:.1f} | {it90}"
+                )
+            r0 = first["table1"][key]["initial_strehl"]
+            print(
+                f"| {_row_label('table1', key)} | {p0} | {_pct(r0)} | {psr} | "
+                f"{' | '.join(cells)} | {prms} |"
+            )
+    if not first["fig5"]:
         return
     print(
-        "\nFig. 5 (319 nm PV LWE at 677 nm, PTT basis, 32x32; paper: start 74% / 59 nm, stable at all"
-        " S/N with the filter, > 95% for S/N > 100, diverges below S/N 20 without it)"
+        "\nFig. 5, the paper's protocol (319 nm PV LWE at 677 nm, PTT basis, 32x32; paper: start"
+        " 74 % / 59 nm, stable at all S/N with the filter, > 95 % for S/N > 100, diverges below"
+        " S/N 20 without it). SR %, RMS nm, worst final minus start\n"
     )
-    print(
-        f"{'S/N':>5} | {'filter SR':>10} {'RMS nm':>7} {'worst d':>8} | {'no filter SR':>12} {'RMS nm':>7} {'worst d':>8}"
-    )
-    for key in _fig5_keys(out["fig5"]):
-        a, n = out["fig5"][f"adaptive/{key}"], out["fig5"][f"none/{key}"]
-        print(
-            f"{key:>5} | {100 * a['final_strehl']:9.1f}% {a['final_rms_nm']:7.1f} "
-            f"{100 * a['min_final_minus_initial']:+7.1f}% | {100 * n['final_strehl']:11.1f}% "
-            f"{n['final_rms_nm']:7.1f} {100 * n['min_final_minus_initial']:+7.1f}%"
-        )
+    cells = " | ".join(f"{ENGINE_NAMES[e]} {f}" for f in FIG5_FILTERS for e in engines)
+    print(f"| S/N | {cells} |")
+    print("| --- " * (1 + len(engines) * len(FIG5_FILTERS)) + "|")
+    for snr in _fig5_keys(first["fig5"]):
+        cells = []
+        for f in FIG5_FILTERS:
+            for e in engines:
+                r = out[e]["fig5"][f"{f}/{snr}"]
+                cells.append(
+                    f"{_pct(r['final_strehl'])}, {r['final_rms_nm']:.1f}, "
+                    f"{100 * r['min_final_minus_initial']:+.1f}"
+                )
+        print(f"| {snr} | {' | '.join(cells)} |")
 
 
 def _fig5_keys(fig5: dict) -> list[str]:
@@ -352,44 +486,51 @@ def _fig5_keys(fig5: dict) -> list[str]:
 
 
 def _draw_cells(d: dict) -> str:
-    s, f, r = d["initial_strehl"], d["final_strehl"], d["final_rms_nm"]
-    flag = " noise only" if d["noise_only"] else ""
+    f = d["final_strehl"]
     return (
-        f"{_pct(s['mean'])} [{_pct(s['p16'])}-{_pct(s['p84'])}] | "
-        f"{_pct(f['mean'])} ± {100 * f['std']:3.1f} [{_pct(f['p16'])}-{_pct(f['p84'])}] "
-        f"{_pct(d['worst_final_strehl'])} (seed {d['worst_seed']}) | "
-        f"{r['mean']:5.1f} {d['worst_final_rms_nm']:5.1f} | {d['never_reached_90']:>4}{flag}"
+        f"{_pct(f['mean'])} ± {100 * f['std']:.1f} [{_pct(f['p16'])}-{_pct(f['p84'])}] | "
+        f"{_pct(d['worst_final_strehl'])} (s{d['worst_seed']}) | "
+        f"{100 * d['min_lowest_minus_initial']:+.1f} | {d['never_reached_90']}"
     )
 
 
-def print_draws(out: dict, iterations: int) -> None:
-    draws = out["draws"]
-    if not draws["table1"] and not draws["fig5"]:
+def _start_cells(d: dict) -> str:
+    s, lim = d["initial_strehl"], d["fitting_limit"]
+    start = f"{_pct(s['mean'])} [{_pct(s['p16'])}-{_pct(s['p84'])}]"
+    if d["noise_only"]:
+        start = f"{_pct(s['mean'])} (noise only)"
+    return f"{d['n_draws']} | {_pct(lim['mean'])} | {start}"
+
+
+def print_draws(out: dict) -> None:
+    engines = list(out)
+    first = out[engines[0]]["draws"]
+    if not any(first.values()):
         return
-    first = next(iter({**draws["table1"], **draws["fig5"]}.values()))
     print(
-        f"\nOver aberration draws (bench.seed {_seed_text(first['seeds'])}, each with its own noise "
-        f"draw, {iterations} iterations): mean [16-84 %], worst; SR in %"
+        "\nOver aberration draws (each bench.seed with its own noise draw): fitting limit and "
+        "start (mean [16-84 %]), then per engine the final SR (mean of the last "
+        f"{FINAL_FRAMES}) mean ± std [16-84 %], the worst draw (seed), the largest dip below "
+        "the start in any iteration (min over draws of lowest - start, points), and the "
+        "draws that never reached 90 %. SR in %.\n"
     )
-    head = (
-        f"{'SR0 mean [16-84]':>19} | {'SR mean ± std [16-84]':>25} {'worst (seed)':>14} | "
-        f"{'RMS':>5} {'worst':>5} | {'<90%':>4}"
-    )
-    if draws["table1"]:
-        print(f"{'row':>4} {'paper SR':>11} | {head}")
-        for row_key, d in draws["table1"].items():
-            print(f"{row_key:>4} {TABLE_ROWS[int(row_key)][2]:>10}% | {_draw_cells(d)}")
-    if draws["fig5"]:
-        print(f"\n{'Fig. 5 S/N':>16} | {head}")
-        for key in _fig5_keys(draws["fig5"]):
-            for filt in FIG5_FILTERS:
-                print(f"{key:>5} {filt:>10} | {_draw_cells(draws['fig5'][f'{filt}/{key}'])}")
-
-
-def _seed_text(seeds: Sequence[int]) -> str:
-    if list(seeds) == list(range(seeds[0], seeds[0] + len(seeds))):
-        return f"{seeds[0]}-{seeds[-1]}"
-    return ",".join(map(str, seeds))
+    cells = " | ".join(f"{ENGINE_NAMES[e]} SR | worst | dip | <90" for e in engines)
+    print(f"| case | draws | fitting limit | start | {cells} |")
+    print("| --- " * (4 + 4 * len(engines)) + "|")
+    for table in ("table1", "bend"):
+        for key, d in first[table].items():
+            cells = " | ".join(_draw_cells(out[e]["draws"][table][key]) for e in engines)
+            print(f"| {_row_label(table, key)} | {_start_cells(d)} | {cells} |")
+    for snr in _fig5_keys(first["fig5"]):
+        for f in FIG5_FILTERS:
+            d = first["fig5"][f"{f}/{snr}"]
+            cells = " | ".join(_draw_cells(out[e]["draws"]["fig5"][f"{f}/{snr}"]) for e in engines)
+            print(f"| Fig. 5 S/N {snr}, {f} | {_start_cells(d)} | {cells} |")
+    bends = first["bend"]
+    if bends:
+        print()
+        for key in bends:
+            print(f"- {key}: {BEND_ROWS[key][3]}")
 
 
 def main() -> None:
@@ -402,6 +543,13 @@ def main() -> None:
         help="aberration draws (bench.seed), e.g. 0-9 or 0,3,5 (default 0-9)",
     )
     parser.add_argument(
+        "--few-seeds",
+        type=parse_seeds,
+        default=None,
+        metavar="LIST",
+        help=f"the draws of the slow cases ({', '.join(sorted(SLOW_ROWS))}; default --seeds)",
+    )
+    parser.add_argument(
         "--noise-seeds",
         type=int,
         default=5,
@@ -412,8 +560,8 @@ def main() -> None:
     parser.add_argument(
         "--rows",
         type=parse_rows,
-        default=list(TABLE_ROWS),
-        help=f"Table 1 rows, e.g. 9,10 (default all: {','.join(map(str, TABLE_ROWS))}; none)",
+        default=ALL_ROWS,
+        help=f"rows, e.g. 9,10,xlwe (default all: {','.join(ALL_ROWS)}; paper, bend, none)",
     )
     parser.add_argument(
         "--fig5",
@@ -421,7 +569,19 @@ def main() -> None:
         default=True,
         help="the Fig. 5 S/N sweep (default on)",
     )
-    parser.add_argument("--iterations", type=int, default=25)
+    parser.add_argument(
+        "--engines",
+        type=parse_engines,
+        default=list(ALGORITHMS),
+        help=f"ff.algorithm values, side by side (default {','.join(ALGORITHMS)})",
+    )
+    parser.add_argument("--iterations", type=int, default=25, help="iterations (default 25)")
+    parser.add_argument(
+        "--bend-iterations",
+        type=int,
+        default=BEND_ITERATIONS,
+        help=f"iterations of the bending rows (default {BEND_ITERATIONS})",
+    )
     parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
     parser.add_argument("--json", action="store_true")
     parser.add_argument(
@@ -433,11 +593,16 @@ def main() -> None:
         help="extra configuration override for every case",
     )
     args = parser.parse_args()
-    if args.noise_seeds < 0 or args.jobs < 1 or args.iterations < 1:
-        parser.error("--noise-seeds must be >= 0, --jobs and --iterations >= 1")
+    if args.noise_seeds < 0 or min(args.jobs, args.iterations, args.bend_iterations) < 1:
+        parser.error("--noise-seeds must be >= 0, --jobs and the iterations >= 1")
     seeds = [] if args.no_draws else args.seeds
+    few = None if args.few_seeds is None or args.no_draws else args.few_seeds
     fig5_snr = FIG5_SNR if args.fig5 else ()
-    n_runs = len(cases(args.rows, fig5_snr)) * (args.noise_seeds + len(seeds))
+    n_runs = 0
+    for table, key in cases(args.rows, fig5_snr, args.iterations, args.bend_iterations):
+        draws = len(seeds if few is None or key not in SLOW_ROWS else few)
+        n_runs += draws + (args.noise_seeds if table != "bend" else 0)
+    n_runs *= len(args.engines)
 
     from rich.progress import Progress
 
@@ -452,12 +617,15 @@ def main() -> None:
             args.overrides,
             args.jobs,
             on_run=lambda: progress.advance(task),
+            engines=args.engines,
+            few_seeds=few,
+            bend_iterations=args.bend_iterations,
         )
     if args.json:
         print(json.dumps(out, indent=2))
         return
     print_protocol(out, args.noise_seeds, args.iterations)
-    print_draws(out, args.iterations)
+    print_draws(out)
 
 
 if __name__ == "__main__":
