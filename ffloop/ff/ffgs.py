@@ -27,7 +27,8 @@ step after a reset); the adaptive filter trusts the image less far than the firs
 (``min_trusted_radius_lod``: low S/N, the core alone); or the GS field explains the two
 images no better than F&F's start field did (relative misfit
 ``sum (w (I - |F|^2))^2 / sum (w I)^2`` over both images, ``w`` the filter's window, not
-below ``max_misfit_ratio`` times the start's).
+below ``max_misfit_ratio`` times the start's); or the diversity has too little even part to
+tell GS's even change from its twin (``min_even_diversity_ratio``).
 """
 
 from __future__ import annotations
@@ -67,6 +68,12 @@ class GSSettings:
         GS runs only when F&F's adaptive filter trusts the image out to this radius
         (lambda/D; the default, 1.22, is the first dark ring): with the core alone the two
         images hold too little to retrieve a field, and GS would fit the noise.
+    min_even_diversity_ratio : float
+        The GS result is used only when the diversity's even part (pupil-weighted RMS) is at
+        least this fraction of the even part of the change GS makes to F&F's estimate. An
+        image pair tells an even phase from its twin (its opposite) only through the
+        diversity's even part: with too little of it, GS grows the even part in whichever
+        direction F&F's start had it (docs/paper-results.md). 0 turns the rule off.
     """
 
     n_gs_iterations: int = 2
@@ -74,6 +81,7 @@ class GSSettings:
     amplitude_smoothing_px: float = 1.0
     max_misfit_ratio: float = 1.0
     min_trusted_radius_lod: float = 1.22
+    min_even_diversity_ratio: float = 0.3
 
     def validate(self) -> None:
         if not (isinstance(self.n_gs_iterations, int) and 0 <= self.n_gs_iterations <= 50):
@@ -91,6 +99,10 @@ class GSSettings:
         if not 0.0 <= self.min_trusted_radius_lod <= 100.0:
             raise ValueError(
                 f"min_trusted_radius_lod must be in [0, 100], got {self.min_trusted_radius_lod}"
+            )
+        if not 0.0 <= self.min_even_diversity_ratio <= 10.0:
+            raise ValueError(
+                f"min_even_diversity_ratio must be in [0, 10], got {self.min_even_diversity_ratio}"
             )
 
 
@@ -392,13 +404,31 @@ class FFGS:
         self.last_misfit_gs = misfit / max(signal, 1e-300)
         if not misfit <= self.gs.max_misfit_ratio * misfit_start:
             return  # GS explains the images no better than F&F: F&F's estimate stands
-        self.last_used_gs = True
-        self._update_amplitude(self._amp_sample)
         # The retrieved change of phase, arg(E conj(start)), on F&F's modes.
         field *= np.conjugate(start, out=start)
         np.arctan2(field.imag, field.real, out=w32)
         np.multiply(w32, self._support, out=work)
         self._add_projected(work)
+        diversity_even = self._even_rms(np.subtract(applied, self._applied_prev, out=work))
+        change_even = self._even_rms(np.subtract(self._estimate, self._phi_ff, out=work))
+        if diversity_even < self.gs.min_even_diversity_ratio * change_even:
+            # the pair cannot tell GS's even change from its twin: F&F's estimate stands
+            np.copyto(self._estimate, self._phi_ff)
+            self.coefficients[:] = self._ff.coefficients
+            return
+        self.last_used_gs = True
+        self._update_amplitude(self._amp_sample)
+
+    def _even_rms(self, phase: np.ndarray) -> float:
+        """Pupil-weighted RMS of the even part of ``phase`` (piston removed); uses
+        ``_pwork2``."""
+        even = self._pwork2
+        np.add(phase, phase[::-1, ::-1], out=even)
+        even *= 0.5
+        w = self._pupil_w.reshape(even.shape)
+        mean = float(np.vdot(even, w))
+        np.square(even, out=even)
+        return float(np.sqrt(max(float(np.vdot(even, w)) - mean * mean, 0.0)))
 
     def _one_minus(self, window: np.ndarray) -> np.ndarray:
         np.subtract(1.0, window, out=self._complement)

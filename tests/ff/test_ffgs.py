@@ -110,6 +110,31 @@ def test_at_low_s_n_it_leaves_the_estimate_to_ff():
     assert not any(used)
 
 
+@pytest.mark.parametrize(
+    "ratio, dips", [(GSSettings().min_even_diversity_ratio, False), (0.0, True)]
+)
+def test_a_pair_with_too_little_even_diversity_leaves_the_step_to_ff(ratio, dips):
+    """Fig. 5 at S/N 100 (PTT basis, 32 px: the filter trusts 1.5 lambda/D), bench seed 3. The
+    first pair's diversity (F&F's first correction) has an even part of 0.03 rad against an even
+    GS change of 0.18 rad: GS cannot tell that change from its twin and, used, takes the loop
+    from 0.79 to 0.68, below its start of 0.75; refused, the loop never falls below its start.
+    The rule removes this dip on 5 of 7 seeds, not all (docs/paper-results.md)."""
+    cfg = load_config(
+        CONFIGS / "mithic-sim.toml",
+        [
+            'ff.algorithm="ff-gs"',
+            "bench.seed=3",
+            "bench.snr=100",
+            "bench.low_order_rms_nm=0",
+            'bench.apodiser="none"',
+            'ff.basis="ptt"',
+            f"ff.gs.min_even_diversity_ratio={ratio}",
+        ],
+    )
+    strehl = [r.strehl for r in ClosedLoop(cfg).run(4)]
+    assert (min(strehl[1:]) < strehl[0] - 0.03) == dips
+
+
 @pytest.mark.parametrize("config", ["sphere-dtts-sim", "mithic-sim"])
 def test_the_closed_loop_converges_with_ff_gs(config):
     cfg = load_config(CONFIGS / f"{config}.toml", ['ff.algorithm="ff-gs"'])
@@ -135,7 +160,9 @@ def run(engine, images) -> np.ndarray:
     return applied
 
 
-@pytest.mark.parametrize("gs", [{"n_gs_iterations": 0}, {"max_misfit_ratio": 1e-9}])
+@pytest.mark.parametrize(
+    "gs", [{"n_gs_iterations": 0}, {"max_misfit_ratio": 1e-9}, {"min_even_diversity_ratio": 10.0}]
+)
 def test_without_a_reliable_gs_result_it_is_ff(images, gs):
     """No GS step, or a GS result that never explains the images well enough: F&F's own
     estimate, integrated the same way."""
