@@ -187,6 +187,21 @@ else:
     LoopParameters = _loop_parameters()
 
 
+class GSConfig(Strict):
+    """``[ff.gs]``: FF-GS's own parameters (``ff.algorithm = "ff-gs"``; F&F ignores them).
+
+    What each does: ``ffloop.ff.ffgs.GSSettings`` and docs/control.md. The bounds are the
+    engine's own (``GSSettings.validate``), so a configuration that loads builds an engine.
+    """
+
+    n_gs_iterations: int = Field(2, ge=0, le=50)
+    amplitude_weight: float = Field(0.1, gt=0, le=1)
+    amplitude_smoothing_px: float = Field(1.0, ge=0, le=10)
+    max_misfit_ratio: float = Field(1.0, gt=0, le=1)
+    min_trusted_radius_lod: float = Field(1.22, ge=0, le=100)
+    min_even_diversity_ratio: float = Field(0.3, ge=0, le=10)
+
+
 class FFConfig(LoopParameters):
     """The F&F engine: the loop parameters (``ffloop.params``: their ranges, defaults and
     which change at run time) and the geometry, fixed at start."""
@@ -198,6 +213,7 @@ class FFConfig(LoopParameters):
     smoothing_fwhm_px: float | None = Field(None, ge=0)
     reference_offset_px: tuple[float, float] = (0.0, 0.0)
     orientation: tuple[Literal["flip_x", "flip_y", "transpose"], ...] = ()
+    gs: GSConfig = Field(default_factory=GSConfig)
 
 
 class Config(Strict):

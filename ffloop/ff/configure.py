@@ -1,4 +1,4 @@
-"""What the F&F engine is told, from the configuration: its geometry and its settings.
+"""What the engine is told, from the configuration: its geometry and its settings.
 
 The daemon's worker, ``ffloop simulate`` and replay build their engines from these, so the
 core derives the F&F geometry without the simulator (``ffloop.simulate`` re-exports both).
@@ -9,15 +9,29 @@ from __future__ import annotations
 from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
+from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
 
-__all__ = ["ff_engine", "ff_geometry", "ff_settings"]
+__all__ = ["configured", "ff_engine", "ff_geometry", "ff_settings", "gs_settings"]
 
 
 def ff_settings(cfg: Config) -> FFSettings:
     """The step's settings from ``[ff]``: the engine settings of ``ffloop.params``."""
     return FFSettings(**engine_values(cfg.ff))
+
+
+def gs_settings(cfg: Config) -> GSSettings:
+    """FF-GS's own settings from ``[ff.gs]``."""
+    return GSSettings(**cfg.ff.gs.model_dump())
+
+
+def configured(engine: Engine, cfg: Config) -> Engine:
+    """``engine`` with the settings of its own that the configuration gives (``[ff.gs]``
+    for FF-GS; F&F has none beyond ``[ff]``)."""
+    if isinstance(engine, FFGS):
+        engine.update(**gs_settings(cfg).__dict__)
+    return engine
 
 
 def ff_geometry(
@@ -58,7 +72,7 @@ def ff_geometry(
 def ff_engine(
     cfg: Config, fov_px: int | None = None, sampling_px_per_lod: float | None = None
 ) -> Engine:
-    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`."""
-    return build_engine(
-        cfg.ff.algorithm, ff_geometry(cfg, fov_px, sampling_px_per_lod), ff_settings(cfg)
-    )
+    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`
+    (and :func:`configured`)."""
+    geometry = ff_geometry(cfg, fov_px, sampling_px_per_lod)
+    return configured(build_engine(cfg.ff.algorithm, geometry, ff_settings(cfg)), cfg)
