@@ -410,7 +410,7 @@ class Daemon:
                 **common,
             )
         if name == "worker":
-            from ffloop.ff.configure import ff_engine, ff_geometry, ff_settings
+            from ffloop.ff.configure import engine_factory, ff_geometry, ff_settings
 
             w = cfg.worker
             fov_px, sampling = ff_frame(cfg)
@@ -436,7 +436,7 @@ class Daemon:
                 open_on_refusal=w.open_on_refusal,
                 watchdog=WatchdogSettings(**w.watchdog.model_dump()),
                 algorithm=cfg.ff.algorithm,
-                engine=ff_engine(cfg, fov_px, sampling),  # with its [ff.gs] settings
+                engine_factory=engine_factory(cfg),  # every engine with its [ff.gs]
                 commands_endpoint=ep["worker"].commands,
                 reference_dir=refs,
                 **common,

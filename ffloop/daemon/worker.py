@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -116,6 +116,10 @@ class Worker(Node):
         The engine (``ff.algorithm``, a key of :data:`ffloop.ff.engines.ENGINES`).
     engine : Engine, optional
         An engine to use instead of building one (tests).
+    engine_factory : callable, optional
+        Builds every engine the loop needs, ``(algorithm, geometry, settings) -> Engine``
+        (``ffloop.ff.configure.engine_factory``: with the configuration's engine settings);
+        default :func:`~ffloop.ff.engines.build_engine`.
     binner : FrameBinner, optional
         Bins native frames to the F&F frame as they are stacked (``None``: they are it).
     **kwargs
@@ -148,13 +152,17 @@ class Worker(Node):
         watchdog: WatchdogSettings | None = None,
         algorithm: str = "ff",
         engine: Engine | None = None,
+        engine_factory: Callable[[str, FFGeometry, FFSettings], Engine] = build_engine,
         binner: FrameBinner | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(ctx, **kwargs)
         self.geometry = geometry
         self.algorithm = algorithm
-        self.engine = engine if engine is not None else build_engine(algorithm, geometry, settings)
+        self.engine_factory = engine_factory
+        self.engine = (
+            engine if engine is not None else engine_factory(algorithm, geometry, settings)
+        )
         self.n_stack = int(n_stack)
         self.topic = bus.frames_topic(camera_name)
         self.frames_endpoint = frames

@@ -32,7 +32,6 @@ from ffloop.daemon.references import (
 from ffloop.daemon.watchdog import Divergence
 from ffloop.daemon.worker_status import loop_settings, worker_status
 from ffloop.ff.engine import FFSettings
-from ffloop.ff.engines import build_engine
 from ffloop.optics.modes import in_basis
 
 if TYPE_CHECKING:
@@ -277,7 +276,7 @@ class LoopControl:
         algorithm = changes.get("algorithm", w.algorithm)
         if geometry is not w.geometry or algorithm != w.algorithm:
             # Built here, off the loop thread: only the swap happens at the frame boundary.
-            new_engine = (geometry, build_engine(algorithm, geometry, settings))
+            new_engine = (geometry, w.engine_factory(algorithm, geometry, settings))
 
         def apply() -> dict[str, Any]:
             if new_engine is not None:
@@ -364,7 +363,7 @@ class LoopControl:
         basis = state.settings["basis"]
         geometry = replace(w.geometry, basis=basis)
         engine = (
-            build_engine(w.algorithm, geometry, settings) if basis != w.geometry.basis else None
+            w.engine_factory(w.algorithm, geometry, settings) if basis != w.geometry.basis else None
         )
 
         def apply() -> dict[str, Any]:

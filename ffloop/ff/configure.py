@@ -6,6 +6,8 @@ core derives the F&F geometry without the simulator (``ffloop.simulate`` re-expo
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
@@ -32,6 +34,17 @@ def configured(engine: Engine, cfg: Config) -> Engine:
     if isinstance(engine, FFGS):
         engine.update(**gs_settings(cfg).__dict__)
     return engine
+
+
+def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engine]:
+    """``build_engine`` with the configuration's own settings of each engine (``[ff.gs]``),
+    for every engine a loop builds: the first, and those ``set algorithm`` or a rotation
+    builds later."""
+
+    def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
+        return configured(build_engine(algorithm, geometry, settings), cfg)
+
+    return build
 
 
 def ff_geometry(

@@ -53,3 +53,20 @@ def test_set_algorithm_goes_on_from_the_old_engines_command(loop):
     assert np.abs(second - requested).max() < 0.1 * scale
     with pytest.raises(ValueError, match="'ff' or 'ff-gs'"):
         SetArgs.model_validate({"algorithm": "gerchberg"})
+
+
+def test_an_engine_set_at_run_time_gets_the_configurations_own_settings(tmp_path):
+    """``[ff.gs]`` reaches an FF-GS engine built by ``set algorithm``, not only the first
+    engine: the worker builds every engine through the configuration's factory."""
+    from ffloop.config import Config
+    from ffloop.ff.configure import engine_factory
+
+    cfg = Config.model_validate({"ff": {"gs": {"n_gs_iterations": 5, "amplitude_weight": 0.2}}})
+    harness = Loop(tmp_path, engine_factory=engine_factory(cfg))
+    try:
+        harness.call("set", algorithm="ff-gs")
+        wait_until(lambda: isinstance(harness.worker.engine, FFGS), 5.0, "the new engine")
+        gs = harness.worker.engine.gs
+        assert (gs.n_gs_iterations, gs.amplitude_weight) == (5, 0.2)
+    finally:
+        harness.close()
