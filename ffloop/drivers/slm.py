@@ -6,7 +6,10 @@
 1. resamples the map onto the panel pixels inside the pupil's bounding box
    (``scipy.ndimage.map_coordinates``, order 1 or 3, edge values extended by half an F&F pixel so
    the pupil spans its full diameter; zero outside the pupil square),
-2. adds the bench flat/calibration map (panel-sized, radians),
+2. adds the bench flat/calibration map (panel-sized, radians) and ``phase_offset_rad``, a
+   piston (the images do not see it) that puts a zero command at mid-range: a command within
+   +-pi of zero then never wraps, so a grey-to-phase calibration a few per cent off scales it
+   instead of cutting a step into it along every zero crossing (docs/bench.md),
 3. wraps modulo 2 pi and converts to grey levels, either linearly (``grey_2pi``: the grey level
    giving 2 pi at the working wavelength, phase = 2 pi g / grey_2pi) or through a measured LUT of
    256 phases (grey level g gives ``lut_rad[g]``; the nearest reachable phase is chosen),
@@ -49,6 +52,7 @@ SLM_DISPLAY_EXTRA_MESSAGE = (
     "slm display sink needs the 'slm-display' extra: pip install 'ffloop[slm-display]'"
 )
 TWO_PI = 2.0 * math.pi
+MID_RANGE_RAD = math.pi  # the default phase_offset_rad: zero command at the middle of a wave
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -93,6 +97,8 @@ class SlmMapping:
         Grey level giving 2 pi at the working wavelength (linear mode), 2..256.
     lut_rad : array of 256 floats, optional
         Phase (rad) produced by each grey level, non-decreasing; replaces ``grey_2pi``.
+    phase_offset_rad : float
+        Constant phase added to every command with the flat (module docstring, step 2).
     """
 
     def __init__(
@@ -109,7 +115,9 @@ class SlmMapping:
         flat_rad: np.ndarray | None = None,
         grey_2pi: int = 213,
         lut_rad: Sequence[float] | np.ndarray | None = None,
+        phase_offset_rad: float = MID_RANGE_RAD,
     ) -> None:
+        self.phase_offset_rad = as_real("phase_offset_rad", phase_offset_rad)
         self.n_pupil = as_int("n_pupil", n_pupil, minimum=2)
         if len(panel_shape) != 2:
             raise ValueError(f"panel_shape must be (rows, cols), got {panel_shape!r}")
@@ -224,6 +232,7 @@ class SlmMapping:
                 raise ValueError(
                     f"flat_rad must be a finite {self.panel_shape} array, got {flat.shape}"
                 )
+        flat = flat + self.phase_offset_rad
         background = np.empty(self.panel_shape, dtype=np.uint8)
         if self.grey_2pi is not None:
             levels = self.grey_2pi
@@ -353,7 +362,7 @@ class SlmActuator(Actuator):
     n_pupil, stroke_rad, max_step_rad, limit_policy, settle_time_s
         See :class:`~ffloop.drivers.actuator.Actuator`. The LCOS response time sets ``settle_time_s``.
     panel_shape, pupil_diameter_px, pupil_center_xy_px, rotation_deg, flip_x, flip_y,
-    interpolation_order, grey_2pi
+    interpolation_order, grey_2pi, phase_offset_rad
         See :class:`SlmMapping`.
     flat_path : path, optional
         Panel-sized bench flat/calibration map (``.npy``, ``.fits``, text).
@@ -394,6 +403,7 @@ class SlmActuator(Actuator):
         flat_path: str | os.PathLike[str] | None = None,
         flat_units: Literal["rad", "grey"] = "rad",
         grey_2pi: int = 213,
+        phase_offset_rad: float = MID_RANGE_RAD,
         lut_path: str | os.PathLike[str] | None = None,
         sink: Literal["file", "display"] = "file",
         sink_dir: str | os.PathLike[str] | None = None,
@@ -436,6 +446,7 @@ class SlmActuator(Actuator):
             flat_rad=flat,
             grey_2pi=grey_2pi,
             lut_rad=lut,
+            phase_offset_rad=phase_offset_rad,
         )
         if sink not in ("file", "display"):
             raise ValueError(f"sink must be 'file' or 'display', got {sink!r}")

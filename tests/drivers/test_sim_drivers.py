@@ -592,7 +592,8 @@ def test_a_misregistered_sim_slm_puts_the_command_in_the_wrong_place() -> None:
         with actuator:
             actuator.apply(command, 1)
             sim.settle()
-            surface = sim.bench.corrector.surface_unwrapped_rad
+            # less the flat the actuator adds (its mid-range offset), the command as intended
+            surface = sim.bench.corrector.surface_unwrapped_rad - good.mapping.flat_rad[good._beam]
             residuals.append(np.abs(surface - good._up @ command @ good._up_t).max())
     assert residuals[0] < 0.05
     assert residuals[1] > 0.5

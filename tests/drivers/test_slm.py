@@ -27,7 +27,12 @@ def grid() -> tuple[np.ndarray, np.ndarray]:
 
 
 def small_mapping(**kwargs: object) -> SlmMapping:
-    params: dict[str, object] = {"panel_shape": (200, 240), "pupil_diameter_px": 96.0}
+    """A small panel; no mid-range offset, so that grey levels read as the command's phase."""
+    params: dict[str, object] = {
+        "panel_shape": (200, 240),
+        "pupil_diameter_px": 96.0,
+        "phase_offset_rad": 0.0,
+    }
     params.update(kwargs)
     return SlmMapping(**params)  # type: ignore[arg-type]
 
@@ -102,6 +107,20 @@ def test_flat_is_held_in_whole_grey_levels() -> None:
     assert set(np.unique(grey)) == {0, round(1.0 * LEVELS / TWO_PI)}
 
 
+def test_the_default_offset_keeps_a_command_within_half_a_wave_from_wrapping() -> None:
+    """Zero sits at mid-range: a ramp from -3 to +3 rad is one run of grey levels; with no
+    offset it wraps where it crosses zero. Either way the panel makes the same command."""
+    x, _ = grid()
+    ramp = 3.0 * x / np.abs(x).max()
+    centred, uncentred = small_mapping(phase_offset_rad=math.pi), small_mapping()
+    r, c = centre_pixel(centred)
+    for mapping, wraps in ((centred, 0), (uncentred, 1)):
+        row = mapping.map(ramp).grey[r, c - 45 : c + 46].astype(int)
+        assert (np.diff(row) < -LEVELS // 2).sum() == wraps
+    np.testing.assert_array_equal(centred.quantise(ramp), uncentred.quantise(ramp))
+    assert SlmMapping().phase_offset_rad == math.pi
+
+
 # ---------------------------------------------------------------------- registration
 def tip_slope_on_panel(mapping: SlmMapping) -> tuple[float, float]:
     """Unwrapped panel phase gradient (per panel pixel) of a pure +x tip, at the pupil centre."""
@@ -174,7 +193,7 @@ def test_panel_coordinates_of_samples() -> None:
 
 
 def test_the_pupil_lands_at_its_centre() -> None:
-    mapping = SlmMapping(pupil_center_xy_px=(400.0, 600.0))
+    mapping = SlmMapping(pupil_center_xy_px=(400.0, 600.0), phase_offset_rad=0.0)
     command = np.zeros((N, N))
     command[N // 2 - 1 : N // 2 + 1, N // 2 - 1 : N // 2 + 1] = 1.0  # bump at the centre
     grey = mapping.map(command).grey
@@ -294,6 +313,7 @@ def test_flat_and_lut_files_are_loaded(tmp_path: Path) -> None:
         flat_path=tmp_path / "flat.npy",
         flat_units="grey",
         lut_path=tmp_path / "lut.txt",
+        phase_offset_rad=0.0,  # the flat's own levels
     ) as slm:
         assert set(np.unique(slm.grey_image)) == {0, 50}
         assert slm.mapping.lut_rad is not None

@@ -52,7 +52,7 @@ def test_slm_applies_within_half_a_grey_level_and_wraps():
     np.testing.assert_allclose(s, slm.grey * (2 * np.pi / 256))
     # The surface is the resampled command modulo 2 pi, quantised.
     up = interpolation_matrix(M, N, 1)
-    requested = up @ cmd @ up.T
+    requested = up @ cmd @ up.T + slm.phase_offset_rad
     assert np.abs(wrap(s - requested)).max() <= slm.grey_step_rad / 2 + 1e-9
     np.testing.assert_allclose(wrap(slm.surface_unwrapped_rad - s), 0.0, atol=1e-9)
     assert np.abs(slm.surface_unwrapped_rad - requested).max() <= slm.grey_step_rad / 2 + 1e-9
@@ -66,7 +66,7 @@ def test_slm_levels_and_flat_are_configurable():
     assert np.abs(applied - cmd).max() <= np.pi / 16 + 1e-12
     assert slm.grey.max() < 16
     slm.reset()
-    assert np.abs(wrap(slm.surface_rad - flat)).max() <= np.pi / 16 + 1e-9
+    assert np.abs(wrap(slm.surface_rad - flat - slm.phase_offset_rad)).max() <= np.pi / 16 + 1e-9
 
 
 def test_adding_two_pi_changes_neither_the_slm_nor_the_image():

@@ -8,7 +8,7 @@ import pytest
 
 from ffloop import metrics
 from ffloop.drivers.sim.bench import BenchSpec, OpticalBench
-from ffloop.drivers.sim.correctors import DmCorrector, SlmCorrector
+from ffloop.drivers.sim.correctors import DmCorrector, SlmCorrector, interpolation_matrix
 from ffloop.drivers.sim.registration import Registration
 from ffloop.drivers.sim.rotation import pupil_rotation_step_deg, turned_pupil
 from ffloop.optics.modes import zernike
@@ -135,8 +135,8 @@ def test_slm_registration_shifts_the_panel_under_the_pupil():
 
 
 def test_slm_lut_gain_scales_the_phase_it_makes():
-    slm = SlmCorrector(N, M, lut_gain=0.9)
-    ref = SlmCorrector(N, M)
+    slm = SlmCorrector(N, M, lut_gain=0.9, phase_offset_rad=0.0)
+    ref = SlmCorrector(N, M, phase_offset_rad=0.0)
     cmd = np.full((M, M), 2.0)  # within one wave: no wrap
     ref.apply(cmd)
     applied = slm.apply(cmd)
@@ -145,6 +145,23 @@ def test_slm_lut_gain_scales_the_phase_it_makes():
     # a wrap steps by lut_gain * 2 pi: the unwrapped truth keeps the LUT's error
     slm.apply(np.full((M, M), 2 * np.pi + 1.0))
     assert np.abs(slm.surface_unwrapped_rad - (2 * np.pi + 0.9)).max() < slm.grey_step_rad
+
+
+def test_with_the_mid_range_offset_a_lut_gain_scales_a_command_and_cuts_no_step():
+    """A command crossing zero within half a wave: with the default offset the LUT's error
+    is a gain (and a piston) the loop integrates away; with none, each zero crossing is a
+    wrap, which steps by (1 - lut_gain) 2 pi."""
+    cmd = 1.5 * zernike(7, M) / np.abs(zernike(7, M)).max()  # -1.5..1.5 rad
+    up = interpolation_matrix(M, N, 1)
+    requested = up @ cmd @ up.T
+    inside = make_pupil("clear", N) > 0
+    for offset, step in ((None, 0.0), (0.0, 0.2 * np.pi)):
+        kwargs = {} if offset is None else {"phase_offset_rad": offset}
+        slm = SlmCorrector(N, M, lut_gain=0.9, **kwargs)
+        slm.apply(cmd)
+        error = slm.surface_unwrapped_rad - 0.9 * requested
+        error -= error[inside].mean()
+        assert np.ptp(error[inside]) == pytest.approx(step, abs=3 * slm.grey_step_rad)
 
 
 def test_a_knob_of_the_other_corrector_is_refused():

@@ -53,7 +53,7 @@ from ffloop.drivers.sim.correctors import (
 )
 from ffloop.drivers.sim.opcache import load_or_build
 from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
-from ffloop.drivers.slm import SlmMapping
+from ffloop.drivers.slm import MID_RANGE_RAD, SlmMapping
 
 __all__ = ["SimSaxoActuator", "SimSlmActuator"]
 
@@ -175,7 +175,7 @@ class SimSlmActuator(_SimActuator):
     block_until_settled : bool
         ``apply`` returns only once the command is on the bench.
     panel_shape, pupil_diameter_px, pupil_center_xy_px, rotation_deg, flip_x, flip_y,
-    interpolation_order, grey_2pi
+    interpolation_order, grey_2pi, phase_offset_rad
         See :class:`~ffloop.drivers.slm.SlmMapping`; ``pupil_diameter_px`` and
         ``pupil_center_xy_px`` default to where the bench's beam really is.
     flat_path, flat_units
@@ -204,6 +204,7 @@ class SimSlmActuator(_SimActuator):
         flat_path: str | os.PathLike[str] | None = None,
         flat_units: Literal["rad", "grey"] = "rad",
         grey_2pi: int = 213,
+        phase_offset_rad: float = MID_RANGE_RAD,
         fail_every_n: int | None = None,
         fail_after_n: int | None = None,
     ) -> None:
@@ -258,6 +259,7 @@ class SimSlmActuator(_SimActuator):
             order=interpolation_order,
             flat_rad=flat,
             grey_2pi=grey_2pi,
+            phase_offset_rad=phase_offset_rad,
         )
         self._slm = corrector
         self._levels = grey_2pi

@@ -23,6 +23,7 @@ import scipy.sparse as sp
 
 from ffloop.drivers.sim.opcache import load_or_build
 from ffloop.drivers.sim.registration import Registration, nearest_pixel_index, registered_influence
+from ffloop.drivers.slm import MID_RANGE_RAD
 from ffloop.optics.fourier import rebin_matrix
 from ffloop.optics.pupils import clear_pupil, pupil_coordinates
 
@@ -69,7 +70,8 @@ class SlmCorrector:
     """Phase-wrapping liquid-crystal SLM (the MITHIC Hamamatsu LCOS) on the bench grid.
 
     ``apply``: the F&F command is resampled to the bench grid (spline of ``order``, 1 =
-    bilinear, 3 = cubic), the optional ``flat_rad`` map is added, the phase is wrapped
+    bilinear, 3 = cubic), the optional ``flat_rad`` map and ``phase_offset_rad`` are added
+    (the driver's mid-range offset, :class:`ffloop.drivers.slm.SlmMapping`), the phase is wrapped
     modulo 2 pi and quantised to ``levels`` grey levels per 2 pi; the panel's phase is
     ``lut_gain * grey * 2 pi / levels`` (``lut_gain`` != 1: a grey-to-phase calibration
     error, so a request within one wave is made ``lut_gain`` times and a wrap steps by
@@ -85,6 +87,7 @@ class SlmCorrector:
     order : spline order of the command resampling
     registration : where the panel sits on the pupil (default: exactly as assumed)
     lut_gain : phase made per phase asked of a grey level (1: a calibrated LUT)
+    phase_offset_rad : piston added to every command before wrapping (mid-range by default)
     """
 
     def __init__(
@@ -96,6 +99,7 @@ class SlmCorrector:
         order: int = 1,
         registration: Registration | None = None,
         lut_gain: float = 1.0,
+        phase_offset_rad: float = MID_RANGE_RAD,
     ):
         if not 2 <= levels <= 65536:
             raise ValueError(f"levels must be in [2, 65536], got {levels}")
@@ -112,6 +116,10 @@ class SlmCorrector:
         )
         if self.flat_rad.shape != (n_px, n_px):
             raise ValueError(f"flat_rad must have shape {(n_px, n_px)}")
+        if not np.isfinite(phase_offset_rad):
+            raise ValueError(f"phase_offset_rad must be finite, got {phase_offset_rad}")
+        self.phase_offset_rad = float(phase_offset_rad)
+        self._flat_and_offset = self.flat_rad + self.phase_offset_rad
         self._up = interpolation_matrix(ff_px, n_px, order)  # (n, m)
         self._up_t = self._up.T.copy()
         # Bench -> F&F: flux-conserving area binning (each F&F pixel = mean of its area).
@@ -213,7 +221,7 @@ class SlmCorrector:
         cmd = _check_command(cmd_rad, self.ff_px)
         np.matmul(self._up, cmd, out=self._tmp_nm)
         np.matmul(self._tmp_nm, self._up_t, out=self._requested)
-        self._requested += self.flat_rad
+        self._requested += self._flat_and_offset
         self._set_from_requested()
         # seen - (resampled command + the flat the pupil sees)
         np.subtract(self._unwrapped, self._requested, out=self._err)
@@ -281,8 +289,8 @@ class SlmCorrector:
         return np.bincount(self._seen_index, weights=x.ravel(), minlength=x.size).reshape(x.shape)
 
     def reset(self) -> None:
-        """Zero command: only the flat map (quantised) on the SLM."""
-        np.copyto(self._requested, self.flat_rad)
+        """Zero command: only the flat map and the offset (quantised) on the SLM."""
+        np.copyto(self._requested, self._flat_and_offset)
         self._set_from_requested()
 
 

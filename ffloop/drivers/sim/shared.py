@@ -295,5 +295,6 @@ def _build_bench(setup: BenchSetup) -> OpticalBench:
             flat_rad=corrector.flat_rad,
             registration=corrector.registration,
             lut_gain=corrector.lut_gain,
+            phase_offset_rad=corrector.phase_offset_rad,
         )
     return bench
