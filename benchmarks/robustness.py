@@ -1,7 +1,7 @@
 """Does the closed loop stay converged on a real instrument? (issue 14)
 
-Usage: python benchmarks/robustness.py [--iterations 2000] [--seeds 3] [--cases a,b]
-       [--bench sphere|mithic] [--jobs 2] [--json]
+Usage: python benchmarks/robustness.py [--iterations 1000] [--seeds 5] [--cases a,b]
+       [--bench sphere|mithic] [--jobs 2] [--runs FILE] [--json]
 (also ``ffloop bench robustness ...``)
 
 Each case is the SPHERE (configs/sphere-dtts-sim.toml) or MITHIC (configs/mithic-sim.toml)
@@ -11,8 +11,11 @@ at iteration 25, its minimum from iteration 25 on, the mean of the last 100 iter
 residual to the target (nm, last 100), the fitting limit (the best Strehl the corrector can
 reach on the initial aberration), the last-100 mean as a fraction of it, and the Strehl's
 trend (a line fitted from iteration 500, or a quarter of the run if shorter). The table gives
-the mean, spread (standard deviation) and worst over the seeds. The values and why they were
-chosen are in docs/robustness.md.
+the mean, spread (standard deviation) and worst over the seeds. The issue's criteria are read on
+the cases run twice as long (``length=2``: 2000 iterations at the default). ``--runs FILE``
+keeps every finished run in FILE (one JSON line each) and skips those already there, so a table
+interrupted on a busy machine goes on where it stopped. The values and why they were chosen
+are in docs/robustness.md.
 """
 
 from __future__ import annotations
@@ -63,13 +66,14 @@ class Case:
     in_all: bool = False  # one of the imperfections of the "all" case of its benches
     combined: bool = False  # the in_all cases of the bench together, then these overrides
     length: float = 1.0  # iterations, as a multiple of --iterations
+    on_request: bool = False  # only when named in --cases (long runs, comparisons)
 
 
 CASES = (
-    Case("ideal", BOTH),
+    Case("ideal", BOTH, length=2),
     Case("dm-gain-0.05", SPHERE, ("bench.actuator_gain_error_rms=0.05",), in_all=True),
     Case("dm-gain-0.10", SPHERE, ("bench.actuator_gain_error_rms=0.10",)),
-    Case("dm-gain-0.20", SPHERE, ("bench.actuator_gain_error_rms=0.20",)),
+    Case("dm-gain-0.20", SPHERE, ("bench.actuator_gain_error_rms=0.20",), length=2),
     Case(
         "registration",
         BOTH,
@@ -84,25 +88,40 @@ CASES = (
     Case("dtts-tip-tilt", SPHERE, (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"'), in_all=True),
     Case("rotation", BOTH, ("bench.pupil_rotation_rate_deg_s=0.1",), in_all=True),
     Case(
-        "rotation-frozen", BOTH, ("bench.pupil_rotation_rate_deg_s=0.1", "ff.pupil_rotation_deg=0")
+        "rotation-frozen",
+        BOTH,
+        ("bench.pupil_rotation_rate_deg_s=0.1", "ff.pupil_rotation_deg=0"),
+        on_request=True,
     ),
-    Case("all", BOTH, combined=True),
-    Case("all-leak-0.01", BOTH, ("ff.leak=0.01",), combined=True),
-    Case("dtts-tip-tilt-long", SPHERE, (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"'), length=2.5),
+    Case("all", BOTH, combined=True, length=2),
+    # at S/N 50 the adaptive filter at 4 sigma instead of 2.5 (docs/robustness.md)
+    Case("all-filter-4", SPHERE, ("ff.snr_threshold=4",), combined=True, length=2, on_request=True),
+    # SPHERE's configuration has leak 0.01 already: there this is "all"
+    Case("all-leak-0.01", MITHIC, ("ff.leak=0.01",), combined=True, length=2),
+    Case(
+        "dtts-tip-tilt-long",
+        SPHERE,
+        (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"'),
+        length=5,
+        on_request=True,
+    ),
     Case(
         "dtts-tip-tilt-long-control",
         SPHERE,
         (*DTTS_TIP_TILT, 'ff.global_tip_tilt="control"'),
-        length=2.5,
+        length=5,
+        on_request=True,
     ),
     Case(
         "dtts-tip-tilt-long-leak-0.01",
         SPHERE,
         (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"', "ff.leak=0.01"),
-        length=2.5,
+        length=5,
+        on_request=True,
     ),
 )
 CASE_NAMES = tuple(c.name for c in CASES)
+DEFAULT_CASES = tuple(c.name for c in CASES if not c.on_request)
 
 
 def case_overrides(case: Case, bench: str) -> list[str]:
@@ -162,6 +181,7 @@ def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
         "case": case_name,
         "seed": seed,
         "iterations": n,
+        "requested": iterations,  # --iterations, which the case's length multiplies
         "initial_strehl": float(strehl[0]),
         "strehl_25": float(strehl[min(EARLY_ITERATION, n)]),
         "min_after_25": float(strehl[min(EARLY_ITERATION, n) :].min()),
@@ -278,9 +298,11 @@ def run_cases(
     iterations: int,
     jobs: int = 1,
     on_run: Callable[[dict], None] | None = None,
+    done: Iterable[dict] = (),
 ) -> list[dict]:
     """Every run of ``cases`` (names) on ``benches`` over ``seeds`` aberration draws, in
-    ``jobs`` processes (1: in this one). Cases not run on a bench are skipped."""
+    ``jobs`` processes (1: in this one), but those in ``done`` (runs of an earlier call, which
+    are returned with the new ones). Cases not run on a bench are skipped."""
     unknown = sorted(set(cases) - set(CASE_NAMES))
     if unknown:
         raise ValueError(f"unknown cases {unknown}; known: {', '.join(CASE_NAMES)}")
@@ -291,9 +313,12 @@ def run_cases(
         if c.name in cases and bench in c.benches
         for seed in range(seeds)
     ]
+    kept = [r for r in done if (r["bench"], r["case"], r["seed"], r["requested"]) in tasks]
+    finished = {(r["bench"], r["case"], r["seed"], r["requested"]) for r in kept}
+    tasks = [t for t in tasks if t not in finished]
     # the longest first, so that the last process is not left alone with a long run
     tasks.sort(key=lambda t: -case_iterations(CASES[CASE_NAMES.index(t[1])], t[3]))
-    runs = []
+    runs = list(kept)
     if jobs <= 1:
         for task in tasks:
             runs.append(run_one(*task))
@@ -308,14 +333,36 @@ def run_cases(
     return runs
 
 
+def read_runs(path: Path) -> list[dict]:
+    """The runs kept in ``path`` (one JSON object a line; a line cut off by an interrupted
+    write is skipped)."""
+    runs = []
+    for line in path.read_text().splitlines():
+        try:
+            run = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(run, dict) and {"bench", "case", "seed", "requested"} <= run.keys():
+            runs.append(run)
+    return runs
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--iterations", type=int, default=2000)
-    parser.add_argument("--seeds", type=int, default=3, help="aberration draws: bench.seed 0..N-1")
+    parser.add_argument(
+        "--iterations", type=int, default=1000, help="per case, times its length (1 or 2)"
+    )
+    parser.add_argument("--seeds", type=int, default=5, help="aberration draws: bench.seed 0..N-1")
     parser.add_argument(
         "--cases",
-        default=",".join(CASE_NAMES),
-        help=f"comma-separated, of: {', '.join(CASE_NAMES)}",
+        default=",".join(DEFAULT_CASES),
+        help=f"comma-separated, of: {', '.join(CASE_NAMES)} (default: all but "
+        f"{', '.join(c for c in CASE_NAMES if c not in DEFAULT_CASES)})",
+    )
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        help="keep each finished run in this file (JSON lines) and skip the runs it holds",
     )
     parser.add_argument("--bench", choices=(*CONFIGS, "both"), default="both")
     parser.add_argument(
@@ -330,14 +377,18 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations, --seeds and --jobs must be >= 1")
     benches = list(CONFIGS) if args.bench == "both" else [args.bench]
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    done = read_runs(args.runs) if args.runs is not None and args.runs.exists() else []
+
+    def finished(run: dict) -> None:
+        line = json.dumps(run)
+        print(line, file=sys.stderr, flush=True)
+        if args.runs is not None:
+            with args.runs.open("a") as out:
+                out.write(line + "\n")
+
     try:
         runs = run_cases(
-            benches,
-            cases,
-            args.seeds,
-            args.iterations,
-            args.jobs,
-            on_run=lambda r: print(json.dumps(r), file=sys.stderr, flush=True),
+            benches, cases, args.seeds, args.iterations, args.jobs, on_run=finished, done=done
         )
     except ValueError as exc:
         parser.error(str(exc))
