@@ -1,6 +1,6 @@
 """Does the closed loop stay converged on a real instrument? (issue 14)
 
-Usage: python benchmarks/robustness.py [--iterations 1000] [--seeds 5] [--cases a,b]
+Usage: python benchmarks/robustness.py [--iterations 500] [--seeds 5] [--cases a,b]
        [--bench sphere|mithic] [--jobs 2] [--runs FILE] [--json]
 (also ``ffloop bench robustness ...``)
 
@@ -12,7 +12,7 @@ residual to the target (nm, last 100), the fitting limit (the best Strehl the co
 reach on the initial aberration), the last-100 mean as a fraction of it, and the Strehl's
 trend (a line fitted from iteration 500, or a quarter of the run if shorter). The table gives
 the mean, spread (standard deviation) and worst over the seeds. The issue's criteria are read on
-the cases run twice as long (``length=2``: 2000 iterations at the default). ``--runs FILE``
+the cases run four times as long (``length=4``: 2000 iterations at the default). ``--runs FILE``
 keeps every finished run in FILE (one JSON line each) and skips those already there, so a table
 interrupted on a busy machine goes on where it stopped. The values and why they were chosen
 are in docs/robustness.md.
@@ -70,10 +70,10 @@ class Case:
 
 
 CASES = (
-    Case("ideal", BOTH, length=2),
+    Case("ideal", BOTH, length=4),
     Case("dm-gain-0.05", SPHERE, ("bench.actuator_gain_error_rms=0.05",), in_all=True),
     Case("dm-gain-0.10", SPHERE, ("bench.actuator_gain_error_rms=0.10",)),
-    Case("dm-gain-0.20", SPHERE, ("bench.actuator_gain_error_rms=0.20",), length=2),
+    Case("dm-gain-0.20", SPHERE, ("bench.actuator_gain_error_rms=0.20",), length=4),
     Case(
         "registration",
         BOTH,
@@ -93,30 +93,30 @@ CASES = (
         ("bench.pupil_rotation_rate_deg_s=0.1", "ff.pupil_rotation_deg=0"),
         on_request=True,
     ),
-    Case("all", BOTH, combined=True, length=2),
+    Case("all", BOTH, combined=True, length=4),
     # at S/N 50 the adaptive filter at 4 sigma instead of 2.5 (docs/robustness.md)
-    Case("all-filter-4", SPHERE, ("ff.snr_threshold=4",), combined=True, length=2, on_request=True),
+    Case("all-filter-4", SPHERE, ("ff.snr_threshold=4",), combined=True, length=4, on_request=True),
     # SPHERE's configuration has leak 0.01 already: there this is "all"
-    Case("all-leak-0.01", MITHIC, ("ff.leak=0.01",), combined=True, length=2),
+    Case("all-leak-0.01", MITHIC, ("ff.leak=0.01",), combined=True, length=4),
     Case(
         "dtts-tip-tilt-long",
         SPHERE,
         (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"'),
-        length=5,
+        length=10,
         on_request=True,
     ),
     Case(
         "dtts-tip-tilt-long-control",
         SPHERE,
         (*DTTS_TIP_TILT, 'ff.global_tip_tilt="control"'),
-        length=5,
+        length=10,
         on_request=True,
     ),
     Case(
         "dtts-tip-tilt-long-leak-0.01",
         SPHERE,
         (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"', "ff.leak=0.01"),
-        length=5,
+        length=10,
         on_request=True,
     ),
 )
@@ -349,9 +349,7 @@ def read_runs(path: Path) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--iterations", type=int, default=1000, help="per case, times its length (1 or 2)"
-    )
+    parser.add_argument("--iterations", type=int, default=500, help="per case, times its length")
     parser.add_argument("--seeds", type=int, default=5, help="aberration draws: bench.seed 0..N-1")
     parser.add_argument(
         "--cases",
