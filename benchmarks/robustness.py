@@ -375,7 +375,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations, --seeds and --jobs must be >= 1")
     benches = list(CONFIGS) if args.bench == "both" else [args.bench]
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
-    done = read_runs(args.runs) if args.runs is not None and args.runs.exists() else []
+    done = []
+    if args.runs is not None and args.runs.exists():
+        done = read_runs(args.runs)
+        text = args.runs.read_text()
+        if text and not text.endswith("\n"):  # cut off mid-line: the next run on its own line
+            with args.runs.open("a") as out:
+                out.write("\n")
 
     def finished(run: dict) -> None:
         line = json.dumps(run)

@@ -10,6 +10,7 @@ import pytest
 
 from ffloop.cli import main as ffloop_main
 from ffloop.config import load_config
+from ffloop.simulate import ClosedLoop
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 try:
@@ -86,3 +87,43 @@ def test_ffloop_bench_robustness_runs_the_script(capfd):
     assert ffloop_main(["bench", "robustness", "--help"]) == 0
     out = capfd.readouterr().out
     assert "--seeds" in out and "--cases" in out and "dtts-tip-tilt-long" in out
+
+
+@pytest.mark.parametrize(
+    "bench, hold",
+    # Measured at the configurations' seeds (80 iterations, mean of the last 30): MITHIC 0.96
+    # of the limit (0.87 with the SLM wrapping at each zero crossing of the command, no
+    # mid-range offset), SPHERE 0.81 (still converging; 0.90-0.91 at seeds 0 and 1, and the
+    # old law integrating the applied command fell below its start within 100 iterations).
+    [("mithic", 0.9), ("sphere", 0.75)],
+)
+def test_the_combined_case_holds_a_share_of_the_fitting_limit_on_a_short_run(bench, hold):
+    combined = next(c for c in robustness.CASES if c.name == "all")
+    loop = ClosedLoop(
+        load_config(robustness.CONFIGS[bench], robustness.case_overrides(combined, bench))
+    )
+    strehl = np.array([r.strehl for r in loop.run(80)])
+    limit = loop.reach()["fitting_limit_strehl"]
+    assert strehl[25:].min() > strehl[0]  # no dip below the uncorrected start
+    assert strehl[-30:].mean() >= hold * limit
+
+
+def test_runs_kept_in_a_file_are_not_run_again(tmp_path, monkeypatch, capsys):
+    runs = tmp_path / "runs.jsonl"
+    args = ["--iterations", "2", "--seeds", "1", "--bench", "mithic", "--jobs", "1"]
+    assert robustness.main([*args, "--cases", "ideal", "--runs", str(runs)]) == 0
+    capsys.readouterr()
+    kept = robustness.read_runs(runs)
+    assert [(r["case"], r["iterations"]) for r in kept] == [("ideal", 8)]  # length 4
+    with runs.open("a") as out:
+        out.write('{"bench": "mithic", "case": "ide')  # a line cut off by an interrupted run
+    ran = []
+    real_run_one = robustness.run_one
+    monkeypatch.setattr(
+        robustness, "run_one", lambda *task: ran.append(task[1]) or real_run_one(*task)
+    )
+    assert robustness.main([*args, "--cases", "ideal,band-0.03", "--runs", str(runs)]) == 0
+    assert ran == ["band-0.03"]
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| mithic |")]
+    assert [ln.split("|")[2].strip() for ln in rows] == ["ideal", "band-0.03"]
+    assert len(robustness.read_runs(runs)) == 2
