@@ -23,7 +23,6 @@ from pydantic import (
     model_validator,
 )
 
-from ffloop.drivers.slm import MID_RANGE_RAD
 from ffloop.endpoints import is_loopback_endpoint, is_loopback_host
 from ffloop.ff.engines import ALGORITHMS
 
@@ -302,8 +301,8 @@ class SlmRegistration(Strict):
     flat_path: str | None = None
     flat_units: Literal["rad", "grey"] = "rad"
     grey_2pi: int = Field(213, ge=2, le=256)
-    # a piston on every command: mid-range keeps a command within +-pi from wrapping
-    phase_offset_rad: float = Field(MID_RANGE_RAD, allow_inf_nan=False)
+    # a piston on every command; None: mid-range, so a command within +-pi does not wrap
+    phase_offset_rad: float | None = Field(None, allow_inf_nan=False)
 
 
 class SlmActuatorConfig(SlmRegistration, ActuatorLimits):

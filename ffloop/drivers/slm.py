@@ -97,8 +97,9 @@ class SlmMapping:
         Grey level giving 2 pi at the working wavelength (linear mode), 2..256.
     lut_rad : array of 256 floats, optional
         Phase (rad) produced by each grey level, non-decreasing; replaces ``grey_2pi``.
-    phase_offset_rad : float
-        Constant phase added to every command with the flat (module docstring, step 2).
+    phase_offset_rad : float, optional
+        Constant phase added to every command with the flat (module docstring, step 2);
+        default :data:`MID_RANGE_RAD`.
     """
 
     def __init__(
@@ -115,9 +116,13 @@ class SlmMapping:
         flat_rad: np.ndarray | None = None,
         grey_2pi: int = 213,
         lut_rad: Sequence[float] | np.ndarray | None = None,
-        phase_offset_rad: float = MID_RANGE_RAD,
+        phase_offset_rad: float | None = None,
     ) -> None:
-        self.phase_offset_rad = as_real("phase_offset_rad", phase_offset_rad)
+        self.phase_offset_rad = (
+            MID_RANGE_RAD
+            if phase_offset_rad is None
+            else as_real("phase_offset_rad", phase_offset_rad)
+        )
         self.n_pupil = as_int("n_pupil", n_pupil, minimum=2)
         if len(panel_shape) != 2:
             raise ValueError(f"panel_shape must be (rows, cols), got {panel_shape!r}")
@@ -403,7 +408,7 @@ class SlmActuator(Actuator):
         flat_path: str | os.PathLike[str] | None = None,
         flat_units: Literal["rad", "grey"] = "rad",
         grey_2pi: int = 213,
-        phase_offset_rad: float = MID_RANGE_RAD,
+        phase_offset_rad: float | None = None,
         lut_path: str | os.PathLike[str] | None = None,
         sink: Literal["file", "display"] = "file",
         sink_dir: str | os.PathLike[str] | None = None,

@@ -53,7 +53,7 @@ from ffloop.drivers.sim.correctors import (
 )
 from ffloop.drivers.sim.opcache import load_or_build
 from ffloop.drivers.sim.shared import OnSharedBench, SimulatedBench
-from ffloop.drivers.slm import MID_RANGE_RAD, SlmMapping
+from ffloop.drivers.slm import SlmMapping
 
 __all__ = ["SimSaxoActuator", "SimSlmActuator"]
 
@@ -204,7 +204,7 @@ class SimSlmActuator(_SimActuator):
         flat_path: str | os.PathLike[str] | None = None,
         flat_units: Literal["rad", "grey"] = "rad",
         grey_2pi: int = 213,
-        phase_offset_rad: float = MID_RANGE_RAD,
+        phase_offset_rad: float | None = None,
         fail_every_n: int | None = None,
         fail_after_n: int | None = None,
     ) -> None:
