@@ -101,14 +101,14 @@ CASES = (
     Case(
         "dtts-tip-tilt-long",
         SPHERE,
-        (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"'),
+        (*DTTS_TIP_TILT, 'ff.global_tip_tilt="ignore"', "ff.leak=0"),
         length=10,
         on_request=True,
     ),
     Case(
         "dtts-tip-tilt-long-control",
         SPHERE,
-        (*DTTS_TIP_TILT, 'ff.global_tip_tilt="control"'),
+        (*DTTS_TIP_TILT, 'ff.global_tip_tilt="control"', "ff.leak=0"),
         length=10,
         on_request=True,
     ),
