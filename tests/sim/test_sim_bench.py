@@ -78,7 +78,8 @@ def test_paper_lwe_on_the_clear_mithic_pupil():
 
 
 def test_ee_strehl_of_a_perfect_psf_is_one(mithic_bench):
-    assert mithic_bench.ee_strehl(mithic_bench.noiseless_image()) == pytest.approx(1.0, abs=1e-12)
+    # 1e-9, not 1e-12: the SLM's mid-range piston (a global phase) moves only the FFT's rounding
+    assert mithic_bench.ee_strehl(mithic_bench.noiseless_image()) == pytest.approx(1.0, abs=1e-9)
     bench = OpticalBench.from_spec(BenchSpec.mithic(lwe_pv_nm=0.0, snr=2000.0))
     frames = [bench.ee_strehl(bench.expose()) for _ in range(5)]
     assert np.mean(frames) == pytest.approx(1.0, abs=0.02)
