@@ -494,6 +494,10 @@ class FFConfig(Strict):
     # "ignore": global tip-tilt belongs to another loop (SPHERE's DTTS): F&F recentres
     # each image and never corrects it (docs/control.md).
     global_tip_tilt: Literal["control", "ignore"] = "control"
+    # A non-flat target (docs/control.md): Noll index -> nm RMS (Noll-normalised Zernike,
+    # RMS 1 on the full disc), plus an optional map (FITS or .npz, rad or nm; ffloop.ff.target).
+    target_modes_nm: dict[Annotated[int, Field(ge=2, le=300)], Finite] = Field(default_factory=dict)
+    target_file: str | None = Field(None, min_length=1)
 
 
 class SimulationConfig(Strict):

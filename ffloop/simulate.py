@@ -10,8 +10,9 @@ import numpy as np
 
 from ffloop.config import SIMULATED_ACTUATORS, SIMULATED_CAMERAS, Config, ConfigError
 from ffloop.drivers.sim.bench import OpticalBench
-from ffloop.ff.configure import ff_engine
+from ffloop.ff.configure import ff_engine, ff_target_rad
 from ffloop.ff.engines import build_engine
+from ffloop.ff.target import with_target
 from ffloop.optics.modes import in_basis
 
 STREHL_TARGET = 0.9
@@ -85,7 +86,8 @@ class ClosedLoop:
     Iteration 0 is the uncorrected state; iteration k follows k corrections.
 
     ``target_rad`` is the phase the residual is measured against (``rms_to_target_nm``): rad
-    at the bench wavelength, on the bench or the F&F grid; None is a flat target.
+    at the bench wavelength, on the bench or the F&F grid; None is a flat target. It is the
+    configured one (``ff.target_modes_nm``, ``ff.target_file``), which the engine holds.
 
     When the bench's pupil turns (``bench.pupil_rotation_rate_deg_s``) and
     ``ff.pupil_rotation_deg`` is unset, F&F's pupil and basis follow it: the engine is rebuilt
@@ -114,7 +116,7 @@ class ClosedLoop:
         )
         self.rotation_step_deg = rotation_follow_step_deg(cfg.ff.pupil_px)
         self.engine_rebuilds = 0
-        self.target_rad: np.ndarray | None = None
+        self.target_rad = ff_target_rad(cfg, self.engine.pupil)
         self._flat_target = np.zeros((self.bench.n_px, self.bench.n_px))
         self._initial_reach = self._reach_now()  # the corrector is flat: nothing corrected yet
 
@@ -179,6 +181,7 @@ class ClosedLoop:
         engine = build_engine(
             self.cfg.ff.algorithm, old.geometry.rotated(angle), replace(old.settings)
         )
+        engine = with_target(engine, self.target_rad)
         engine.resync(in_basis(engine.basis, engine.pupil, self.command))
         self.engine = engine
         self.engine_rebuilds += 1

@@ -409,14 +409,16 @@ class Daemon:
                 **common,
             )
         if name == "worker":
-            from ffloop.ff.configure import ff_geometry, ff_settings
+            from ffloop.ff.configure import ff_geometry, ff_settings, ff_target_rad
 
             w = cfg.worker
             fov_px, sampling = ff_frame(cfg)
+            geometry = ff_geometry(cfg, fov_px, sampling)
             return Worker(
                 self.ctx,
-                ff_geometry(cfg, fov_px, sampling),
+                geometry,
                 ff_settings(cfg),
+                target_rad=ff_target_rad(cfg, geometry.pupil),
                 binner=frame_binner(cfg),
                 frames=ep["camera"].publish,
                 applied=ep["actuator"].publish,

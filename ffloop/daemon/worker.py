@@ -59,6 +59,7 @@ from ffloop.ff.binning import FrameBinner
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.residual import reconstructed_rms
+from ffloop.ff.target import with_target
 from ffloop.lane import LaneReceiver, LaneSender, lane_path, polled
 from ffloop.optics.modes import in_basis
 from ffloop.ringbuffer import RingBuffer
@@ -186,11 +187,13 @@ class Worker(Node):
         algorithm: str = "ff",
         engine: Engine | None = None,
         binner: FrameBinner | None = None,
+        target_rad: np.ndarray | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(ctx, **kwargs)
         self.geometry = geometry
         self.algorithm = algorithm
+        self.target_rad = target_rad  # ff.target_*: every engine built holds it
         self.engine = engine if engine is not None else self._build(geometry, settings)
         self.n_stack = int(n_stack)
         self.topic = bus.frames_topic(camera_name)
@@ -1322,8 +1325,11 @@ class Worker(Node):
             metrics=False,
         )
 
-    def _build(self, geometry: FFGeometry, settings: FFSettings) -> Engine:
-        return build_engine(self.algorithm, geometry, settings)
+    def _build(
+        self, geometry: FFGeometry, settings: FFSettings, algorithm: str | None = None
+    ) -> Engine:
+        engine = build_engine(algorithm or self.algorithm, geometry, settings)
+        return with_target(engine, self.target_rad)
 
     def _set(self, args: SetArgs) -> dict[str, Any]:
         changes = args.changes()
@@ -1345,7 +1351,7 @@ class Worker(Node):
         algorithm = changes.get("algorithm", self.algorithm)
         if geometry is not self.geometry or algorithm != self.algorithm:
             # Built here, off the loop thread: only the swap happens at the frame boundary.
-            new_engine = (geometry, build_engine(algorithm, geometry, settings))
+            new_engine = (geometry, self._build(geometry, settings, algorithm))
 
         def apply() -> dict[str, Any]:
             if new_engine is not None:

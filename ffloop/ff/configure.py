@@ -6,12 +6,15 @@ core derives the F&F geometry without the simulator (``ffloop.simulate`` re-expo
 
 from __future__ import annotations
 
+import numpy as np
+
 from ffloop.config import Config, ConfigError, SimCoolsnapCameraConfig, SimHawaiiCameraConfig
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
+from ffloop.ff.target import target_map_rad, with_target
 from ffloop.optics.pupils import make_pupil
 
-__all__ = ["ff_engine", "ff_geometry", "ff_settings"]
+__all__ = ["ff_engine", "ff_geometry", "ff_settings", "ff_target_rad"]
 
 
 def ff_settings(cfg: Config) -> FFSettings:
@@ -63,10 +66,28 @@ def ff_geometry(
     )
 
 
+def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
+    """``ff.target_modes_nm`` and ``ff.target_file`` on the F&F grid of ``pupil``, rad at
+    the F&F wavelength (the camera's ``wavelength_nm``, else the bench's); None: flat."""
+    f = cfg.ff
+    if not f.target_modes_nm and f.target_file is None:
+        return None
+    wavelength_nm = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
+    try:
+        return target_map_rad(f.target_modes_nm, f.target_file, wavelength_nm, pupil)
+    except ValueError as exc:
+        raise ConfigError(f"ff.target: {exc}") from None
+
+
 def ff_engine(
     cfg: Config, fov_px: int | None = None, sampling_px_per_lod: float | None = None
 ) -> Engine:
-    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`."""
-    return build_engine(
-        cfg.ff.algorithm, ff_geometry(cfg, fov_px, sampling_px_per_lod), ff_settings(cfg)
-    )
+    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`,
+    holding the configured target (:func:`ff_target_rad`)."""
+    geometry = ff_geometry(cfg, fov_px, sampling_px_per_lod)
+    engine = build_engine(cfg.ff.algorithm, geometry, ff_settings(cfg))
+    target = ff_target_rad(cfg, geometry.pupil)
+    try:
+        return with_target(engine, target)
+    except ValueError as exc:
+        raise ConfigError(f"ff.target: {exc}") from None

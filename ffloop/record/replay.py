@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 
 from ffloop.config import Config
-from ffloop.ff.configure import ff_geometry, ff_settings
+from ffloop.ff.configure import ff_geometry, ff_settings, ff_target_rad
 from ffloop.ff.engine import FFGeometry
 from ffloop.ff.engines import Engine, build_engine
+from ffloop.ff.target import with_target
 from ffloop.metrics import residual_rms
 from ffloop.record.recording import Recording
 from ffloop.record.steps import LoopStep, StepData
@@ -179,7 +180,9 @@ def recorded_geometry(cfg: Config, fov_px: int) -> FFGeometry:
 
 
 def _engine(cfg: Config, fov_px: int) -> Engine:
-    return build_engine(cfg.ff.algorithm, recorded_geometry(cfg, fov_px), ff_settings(cfg))
+    geometry = recorded_geometry(cfg, fov_px)
+    engine = build_engine(cfg.ff.algorithm, geometry, ff_settings(cfg))
+    return with_target(engine, ff_target_rad(cfg, geometry.pupil))
 
 
 def _engine_inputs(cfg: Config) -> tuple[Any, ...]:
