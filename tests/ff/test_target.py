@@ -56,15 +56,15 @@ def configured():
 
 def test_the_configured_focus_target_is_reached_and_held(configured):
     """``ff.target_modes_nm.4 = 20`` builds an engine whose loop takes the focus from -15 nm
-    to 20 nm and holds it. Tolerance 3 nm over iterations 100-300: the lock-in's gain falls
-    to its floor (0.002) by then, where the reading's noise leaves u a jitter under 2 nm;
-    the other even modes drift slowly at a non-flat point (docs/control.md) and move the
-    focus by about 2 nm per 100 iterations after that. An engine that ignores the target
-    holds the focus near 0 nm, 20 nm off."""
+    to 20 nm and holds it. Tolerance 4 nm on the mean over iterations 100-300: the means of
+    frame pairs (one + and one - dither) scatter by 1.7 nm there, and the other even modes
+    drift at a non-flat point (docs/control.md), which biases the lock-in by 1-3 nm by
+    iteration 300 (22.2 nm on this seed). An engine that ignores the target holds the focus
+    near 0 nm, 20 nm off: five times the tolerance."""
     engine, pupil = configured
     assert isinstance(engine, TargetedEngine)
     focus = _run(engine, pupil, 300)
-    assert abs(focus[100:].mean() - 20.0) < 3.0
+    assert abs(focus[100:].mean() - 20.0) < 4.0
 
 
 def test_an_engine_ignoring_the_target_fails_the_same_check():
