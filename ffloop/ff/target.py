@@ -1,22 +1,22 @@
-"""A non-flat target for any engine: the loop converges to a chosen wavefront.
+"""A non-flat target for any engine: the loop converges to a chosen even wavefront.
 
-The paper's open problem 2 (Sect. 4; docs/control.md, "A non-flat target"). The target's odd
-part is linear in the image (``p_o = -2 a y``): F&F holds it by integrating its estimate
-minus the target's odd coefficients. Its even part is not: one image reads it from the
-quadratic term, biased low and swamped at S/N 50. So the even part is one direction ``t`` of
-the modes, taken out of what the engine integrates (the engine keeps every other mode flat),
-and held by a lock-in: a known dither ``+d t``, ``-d t`` on alternate frames, and the image
-difference between a ``+d`` and a ``-d`` frame projected on the model's signature of ``t``.
-For ``p(c) = p0 + c^2 q`` (``c`` the residual's coefficient along ``t``), ``p(c+d) -
-p(c-d) = 4 c d q``: the reading is linear in ``c``, odd, zero at a flat ``t`` whatever
-the halo, and its gain comes from the model at the target. The coefficient ``u`` the
+The paper's open problem 2 (Sect. 4; docs/control.md, "A non-flat target"). One image reads an
+even mode from its quadratic term, biased low and swamped at S/N 50, so a setpoint cannot be
+held by subtracting it from the estimate (the paper's Table 1 row 15). The target's even part
+is one direction ``t`` of the modes, taken out of what the engine integrates (the engine keeps
+every other mode flat), and held by a lock-in: a known dither ``+d t``, ``-d t`` on alternate
+frames, and the image difference between a ``+d`` and a ``-d`` frame projected on the model's
+signature of ``t``. For ``p(c) = p0 + c^2 q`` (``c`` the residual's coefficient along ``t``),
+``p(c+d) - p(c-d) = 4 c d q``: the reading is linear in ``c``, odd, zero at a flat ``t``
+whatever the halo, and its gain comes from the model at the target. The coefficient ``u`` the
 wrapper puts on ``t`` integrates slowly toward the target.
 
-The wrapper goes around any :class:`ffloop.ff.engines.Engine` with a modal basis, through
-the protocol only: each step it takes the engine's command, adds back what the engine
-estimated along ``t`` and the target's odd part, and resyncs the engine to that (so the
-engine integrates it); the command it returns adds ``u t`` and the dither. The engine is
-told the applied command, dither included, so its diversity stays right.
+The wrapper goes around any :class:`ffloop.ff.engines.Engine` with a modal basis, through the
+protocol only: each step it takes the engine's command, adds back what the engine estimated
+along ``t`` and resyncs the engine to that; the command it returns adds ``u t`` and the
+dither. The engine is told the applied command, dither included, so its diversity stays
+right. Odd targets are refused: F&F's odd reading levels off below the target, and
+subtracting the target from the estimate ramps (measured in docs/control.md).
 """
 
 from __future__ import annotations
@@ -99,8 +99,8 @@ class TargetedEngine:
     engine : Engine
         Any engine with a modal basis (the target is held in its modes).
     target_rad : (n, n) array
-        The wavefront to converge to, rad at the engine's wavelength, on its command grid.
-        What its modes cannot make is left out (the engine cannot hold it).
+        The wavefront to converge to, rad at the engine's wavelength, on its command grid;
+        even (an odd part is refused). What its modes cannot make is left out.
     settings : TargetSettings, optional
     """
 
@@ -124,8 +124,8 @@ class TargetedEngine:
         # The basis is pupil-orthonormal (sum A b_i b_j = delta_ij): coefficients are
         # projections, and a unit coefficient is 1 / sqrt(sum A) rad RMS.
         self._rms_per_coefficient = 1.0 / np.sqrt(float(pupil.sum()))
-        self.target_odd = basis @ (pupil * odd).ravel()
-        odd_rms = float(np.linalg.norm(self.target_odd)) * self._rms_per_coefficient
+        odd_c = basis @ (pupil * odd).ravel()
+        odd_rms = float(np.linalg.norm(odd_c)) * self._rms_per_coefficient
         if odd_rms > MAX_ODD_RAD:
             # Measured (docs/control.md): F&F reads 15 nm of coma as 0.65 of it, and its
             # reading levels off below the target, so subtracting the target ramps.
@@ -144,11 +144,8 @@ class TargetedEngine:
         fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
         sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
         smooth = (lambda m: gaussian_filter(m, sigma, mode="constant")) if sigma > 0 else np.copy
-        # The engine's synthesis: a coefficient vector to the smoothed command map.
-        self._synth = np.stack([smooth(b) for b in engine.basis]).reshape(len(basis), -1)
         t_map = (self.t @ basis).reshape(n, n) / self._rms_per_coefficient  # RMS 1
-        self._t_synth = (self.t @ self._synth).reshape(n, n) / self._rms_per_coefficient
-        self._odd_synth = (self.target_odd @ self._synth).reshape(n, n)
+        self._t_synth = smooth(t_map)  # as the engine synthesises its modes
         self._mft = mft_matrix(n, engine.fov_px, g.sampling_px_per_lod)
         if self.has_even:
             self._calibrate(t_map)
@@ -243,10 +240,10 @@ class TargetedEngine:
             command = command - (self.u + applied_sign * d) * self._t_synth
             self._first = False
         # The engine integrates minus its estimate: add back its gain times what it
-        # estimated along t (u holds t) and times the target's odd part (held there).
+        # estimated along t (u holds t).
         along_t = float(self.t @ e.coefficients) * self._rms_per_coefficient
         np.copyto(self._engine_command, command)
-        self._engine_command += s.gain * (along_t * self._t_synth + self._odd_synth)
+        self._engine_command += (s.gain * along_t) * self._t_synth
         e.resync(self._engine_command)
         np.copyto(self._command, self._engine_command)
         if self.has_even:
