@@ -36,7 +36,7 @@ from ffloop.config_sections import (
     check_one_socket_per_endpoint,
 )
 from ffloop.drivers.errors import DriverError
-from ffloop.drivers.options import DriverOptions
+from ffloop.drivers.options import DriverOptions, Finite
 from ffloop.params import PARAMETERS
 
 if TYPE_CHECKING:
@@ -214,6 +214,10 @@ class FFConfig(LoopParameters):
     reference_offset_px: tuple[float, float] = (0.0, 0.0)
     orientation: tuple[Literal["flip_x", "flip_y", "transpose"], ...] = ()
     gs: GSConfig = Field(default_factory=GSConfig)
+    # A non-flat target (docs/control.md): Noll index -> nm RMS (Noll-normalised Zernike,
+    # RMS 1 on the full disc), plus an optional map (FITS or .npz, rad or nm; ffloop.ff.target).
+    target_modes_nm: dict[Annotated[int, Field(ge=2, le=300)], Finite] = Field(default_factory=dict)
+    target_file: str | None = Field(None, min_length=1)
 
 
 class Config(Strict):

@@ -10,8 +10,7 @@ import numpy as np
 
 from ffloop.config import Config, ConfigError, simulated_kinds
 from ffloop.drivers.sim.bench import OpticalBench
-from ffloop.ff.configure import ff_engine
-from ffloop.ff.engines import build_engine
+from ffloop.ff.configure import engine_factory, ff_engine, ff_target_rad
 from ffloop.optics.modes import in_basis
 
 STREHL_TARGET = 0.9
@@ -86,7 +85,8 @@ class ClosedLoop:
     Iteration 0 is the uncorrected state; iteration k follows k corrections.
 
     ``target_rad`` is the phase the residual is measured against (``rms_to_target_nm``): rad
-    at the bench wavelength, on the bench or the F&F grid; None is a flat target.
+    at the bench wavelength, on the bench or the F&F grid; None is a flat target. It is the
+    configured one (``ff.target_modes_nm``, ``ff.target_file``), which the engine holds.
 
     When the bench's pupil turns (``bench.pupil_rotation_rate_deg_s``) and
     ``ff.pupil_rotation_deg`` is unset, F&F's pupil and basis follow it: the engine is rebuilt
@@ -101,6 +101,7 @@ class ClosedLoop:
         if seed is not None:
             spec.noise_seed = seed  # same aberrations, new pixel noise
         self.bench = OpticalBench.from_spec(spec)
+        self._build = engine_factory(cfg)  # every engine with [ff.gs] and the target
         self.engine = ff_engine(cfg)
         n = cfg.ff.pupil_px
         self.applied = self.bench.apply(np.zeros((n, n)))
@@ -115,7 +116,7 @@ class ClosedLoop:
         )
         self.rotation_step_deg = rotation_follow_step_deg(cfg.ff.pupil_px)
         self.engine_rebuilds = 0
-        self.target_rad: np.ndarray | None = None
+        self.target_rad = ff_target_rad(cfg, self.engine.pupil)
         self._flat_target = np.zeros((self.bench.n_px, self.bench.n_px))
         self._initial_reach = self._reach_now()  # the corrector is flat: nothing corrected yet
 
@@ -177,7 +178,7 @@ class ClosedLoop:
         old = self.engine
         if abs(angle - old.geometry.pupil_rotation_deg) < self.rotation_step_deg:
             return
-        engine = build_engine(
+        engine = self._build(
             self.cfg.ff.algorithm, old.geometry.rotated(angle), replace(old.settings)
         )
         engine.resync(in_basis(engine.basis, engine.pupil, self.command))

@@ -8,14 +8,25 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
 from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
+from ffloop.ff.target import target_map_rad, with_target
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
 
-__all__ = ["configured", "ff_engine", "ff_geometry", "ff_settings", "gs_settings"]
+__all__ = [
+    "configured",
+    "engine_factory",
+    "ff_engine",
+    "ff_geometry",
+    "ff_settings",
+    "ff_target_rad",
+    "gs_settings",
+]
 
 
 def ff_settings(cfg: Config) -> FFSettings:
@@ -37,12 +48,16 @@ def configured(engine: Engine, cfg: Config) -> Engine:
 
 
 def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engine]:
-    """``build_engine`` with the configuration's own settings of each engine (``[ff.gs]``),
-    for every engine a loop builds: the first, and those ``set algorithm`` or a rotation
-    builds later."""
+    """``build_engine`` with what the configuration adds to every engine a loop builds (the
+    first, and those ``set algorithm`` or a rotation builds later): the engine's own settings
+    (``[ff.gs]``) and the target it holds (:func:`ff_target_rad`)."""
 
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
-        return configured(build_engine(algorithm, geometry, settings), cfg)
+        engine = configured(build_engine(algorithm, geometry, settings), cfg)
+        try:
+            return with_target(engine, ff_target_rad(cfg, geometry.pupil))
+        except ValueError as exc:
+            raise ConfigError(f"ff.target: {exc}") from None
 
     return build
 
@@ -82,10 +97,23 @@ def ff_geometry(
     )
 
 
+def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
+    """``ff.target_modes_nm`` and ``ff.target_file`` on the F&F grid of ``pupil``, rad at
+    the F&F wavelength (the camera's ``wavelength_nm``, else the bench's); None: flat."""
+    f = cfg.ff
+    if not f.target_modes_nm and f.target_file is None:
+        return None
+    wavelength_nm = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
+    try:
+        return target_map_rad(f.target_modes_nm, f.target_file, wavelength_nm, pupil)
+    except ValueError as exc:
+        raise ConfigError(f"ff.target: {exc}") from None
+
+
 def ff_engine(
     cfg: Config, fov_px: int | None = None, sampling_px_per_lod: float | None = None
 ) -> Engine:
-    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`
-    (and :func:`configured`)."""
+    """The engine ``ff.algorithm`` names, on :func:`ff_geometry` with :func:`ff_settings`,
+    built by :func:`engine_factory`."""
     geometry = ff_geometry(cfg, fov_px, sampling_px_per_lod)
-    return configured(build_engine(cfg.ff.algorithm, geometry, ff_settings(cfg)), cfg)
+    return engine_factory(cfg)(cfg.ff.algorithm, geometry, ff_settings(cfg))

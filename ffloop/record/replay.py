@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from ffloop.config import Config
-from ffloop.ff.configure import configured, ff_geometry, ff_settings
+from ffloop.ff.configure import engine_factory, ff_geometry, ff_settings
 from ffloop.ff.engine import FFGeometry
-from ffloop.ff.engines import Engine, build_engine
+from ffloop.ff.engines import Engine
 from ffloop.metrics import residual_rms
 from ffloop.record.recording import Recording
 from ffloop.record.steps import LoopStep, StepData
@@ -179,8 +179,7 @@ def recorded_geometry(cfg: Config, fov_px: int) -> FFGeometry:
 
 
 def _engine(cfg: Config, fov_px: int) -> Engine:
-    engine = build_engine(cfg.ff.algorithm, recorded_geometry(cfg, fov_px), ff_settings(cfg))
-    return configured(engine, cfg)
+    return engine_factory(cfg)(cfg.ff.algorithm, recorded_geometry(cfg, fov_px), ff_settings(cfg))
 
 
 def _engine_inputs(cfg: Config) -> tuple[Any, ...]:
