@@ -97,7 +97,6 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
     e.step(frames[1], commands[1])
     f = e.filter
     applied = commands[1].ravel()
-    n_v = e._folded.size - e._n_pairs
     inv_scale = 1.0 / e._image_scale
     stages = {
         # The flux and the noise; the fields normalise the pixels as they read them.
@@ -138,9 +137,12 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             e._swork,
             e._folded,
         ),
+        "pupil-plane fields (inverse MFT)": lambda k: modal_kernels.pupil_quadrants(
+            e._folded, e._cell_idx, e._cell_coef, e._inv, e._iwork, e._pquad
+        ),
         "projection + synthesis": lambda k: modal_kernels.modal_correction(
-            e._folded,
-            n_v,
+            e._pquad.ravel(),
+            e._pquad.size // 2,
             e._proj_v,
             e._proj_y,
             e._lift,

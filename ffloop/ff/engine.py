@@ -17,7 +17,7 @@ import numpy as np
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
 from ffloop.ff.frame import SubPixelShift, centroid, focal_slots, orientation_index
-from ffloop.ff.modal_layout import aligned_zeros, pack, parity_factors
+from ffloop.ff.modal_layout import aligned_zeros, fold_quadrants, pack, parity_factors
 from ffloop.ff.settings import (  # the engine's inputs, importable from here as they were
     DM_ACTUATORS_ACROSS,
     FILTER_NAMES,
@@ -199,14 +199,20 @@ class FastAndFurious:
         self._correction = np.zeros(n * n)
         if self.basis is not None:
             n_modes = self.basis.shape[0]
-            # c_i = Re(sum G_i (v - i y)), G_i = iy^T (w B_i) iy (w: pupil weight).
-            weighted = self.basis * self.pupil
-            gmat = np.einsum("yk,myx,xl->mkl", iy, weighted, iy, optimize=True) * inv_scale
-            pv, py = gmat.real.reshape(n_modes, -1), gmat.imag.reshape(n_modes, -1)
-            # v is even and y odd: fold each pixel pair onto its slot (kernels.fields).
-            lo, hi = self._pair_lo, self._pair_hi
-            proj_v = np.hstack([pv[:, lo] + pv[:, hi], pv[:, self._self_idx]])
-            proj_y = py[:, lo] - py[:, hi]
+            # c_i = sum (w B_i) Re FT^-1[v - i y] (w: pupil weight), projected in the pupil
+            # plane: the fields' inverse transform by parity blocks
+            # (modal_kernels.pupil_quadrants) is far less data than the focal-plane
+            # projection. Its [T_ee, T_oo] come from v, [T_eo, T_oe] from y.
+            nh = (n + 1) // 2
+            self._inv = np.ascontiguousarray(
+                np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
+            )
+            self._iwork = np.zeros(4 * na * (na + nh), dtype=np.float32)
+            self._pquad = np.zeros((4, nh, nh), dtype=np.float32)
+            self._cell_idx, self._cell_coef = self._cell_tables(na)
+            ee, eo, oe, oo = fold_quadrants(self.basis * self.pupil * inv_scale)
+            proj_v = np.hstack([ee, -oo])
+            proj_y = np.hstack([eo, oe])
             smoothed = np.stack([self._smooth(b, sigma) for b in self.basis])
             # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
             self._synth = np.ascontiguousarray(smoothed.reshape(n_modes, -1), dtype=np.float32)
@@ -215,7 +221,7 @@ class FastAndFurious:
             self._proj_v, self._proj_y, self._lift = factors.proj_v, factors.proj_y, factors.lift
             self._synth_e, self._synth_o = factors.synth_e, factors.synth_o
             self._synth_cols = factors.synth_cols
-            self._fwork = np.zeros(factors.work_size(self._folded.size), dtype=np.float32)
+            self._fwork = np.zeros(factors.work_size(self._pquad.size), dtype=np.float32)
             self._free_q, self._free_maps = modal_tip_tilt(self.basis, self.pupil, self._synth)
         else:
             inv = iy * np.sqrt(inv_scale)  # split the scale over both sides
@@ -247,7 +253,7 @@ class FastAndFurious:
 
     def _pack(self) -> None:
         """Move the modal step's arrays into one aligned buffer per dtype (the slots of
-        modal_kernels.F64_SLOTS, I64_SLOTS and F32_SLOTS; the attributes become views of them):
+        modal_kernels.F64_SLOTS, I32_SLOTS and F32_SLOTS; the attributes become views of them):
         the compiled step then takes six arrays instead of thirty, and a fresh engine's
         arrays sit at the same alignment (bitwise-reproducible vectorised sums). The
         diversity transform's arrays are cast to float32 here."""
@@ -276,6 +282,11 @@ class FastAndFurious:
             "slot_idx": (self, "_slot_idx"),
             "core": (self, "_core"),
             "cols": (self, "_synth_cols"),
+            "cell_idx": (self, "_cell_idx"),
+            "cell_coef": (self, "_cell_coef"),
+            "inv": (self, "_inv"),
+            "iwork": (self, "_iwork"),
+            "pquad": (self, "_pquad"),
             "proj_v": (self, "_proj_v"),
             "proj_y": (self, "_proj_y"),
             "synth_e": (self, "_synth_e"),
@@ -287,18 +298,43 @@ class FastAndFurious:
         }
         dtypes: list[tuple[tuple[str, ...], type]] = [
             (modal_kernels.F64_SLOTS, np.float64),
-            (modal_kernels.I64_SLOTS, np.int64),
+            (modal_kernels.I32_SLOTS, np.int32),
             (modal_kernels.F32_SLOTS, np.float32),
         ]
         groups = [(slots, t, {s: getattr(*owners[s]) for s in slots}) for slots, t in dtypes]
         buffers, views, layout = pack(groups)
         for slot, view in views.items():
             setattr(*owners[slot], view)
-        self._f64, self._i64, self._f32 = buffers
+        self._f64, self._i32, self._f32 = buffers
         self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
         self._prime_f32: np.ndarray | None = None
         self._prime_image = np.zeros(0)
         self._layout = layout
+
+    def _cell_tables(self, na: int) -> tuple[np.ndarray, np.ndarray]:
+        """modal_kernels.pupil_quadrants' gather tables: for each distance cell
+        (|u_y|, |u_x|) its (at most two) slots' places in the folded fields and their
+        weights in the cells' parity blocks [Vee, Voo, Yoe, Yeo]."""
+        qs = self._slot_idx[3]
+        n_v, h = qs.size, self._n_pairs
+        order = np.argsort(qs, kind="stable")
+        cell = qs[order]
+        rank = np.arange(n_v) - np.searchsorted(cell, cell)  # 0 or 1 within its cell
+        if rank.max(initial=0) > 1:
+            raise ValueError("a distance cell holds more than two slots")
+        nb = na * na
+        idx = np.zeros((4, nb), dtype=np.int32)  # a missing slot: place 0, weight 0
+        coef = np.zeros((8, nb), dtype=np.float32)
+        pair = order < h
+        sysx, sx, sy = self._slot_const[3:6, order]
+        idx[rank, cell] = order
+        idx[2 + rank[pair], cell[pair]] = n_v + order[pair]
+        multiplicity = np.where(pair, 2.0, 1.0)  # a pair's two pixels, or one
+        coef[rank, cell] = multiplicity
+        coef[2 + rank, cell] = multiplicity * sysx
+        coef[4 + rank[pair], cell[pair]] = 2.0 * sy[pair]
+        coef[6 + rank[pair], cell[pair]] = 2.0 * sx[pair]
+        return idx, coef
 
     def _bind_views(self) -> None:
         """Named views of the packed arrays (rebound after :meth:`_pack`)."""
@@ -544,7 +580,7 @@ class FastAndFurious:
             frame,
             applied,
             f64,
-            self._i64,
+            self._i32,
             f32,
             self._layout,
             s.filter == "adaptive",

@@ -109,6 +109,57 @@ def modal_correction(
         correction[k] = me[j] + mo[j]  # after the mirror: an odd grid's centre is even
 
 
+@njit(cache=True, nogil=True, fastmath=True)
+def pupil_quadrants(
+    folded: np.ndarray,
+    cell_idx: np.ndarray,
+    cell_coef: np.ndarray,
+    inv: np.ndarray,
+    work: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """Re FT^-1[v - i y] on a quarter of the pupil by parity blocks, from the folded
+    fields (:func:`ffloop.ff.kernels.fields`).
+
+    The modal projection then reads ~n^2 pupil values instead of the ~fov^2 / 2 focal
+    slots: the focal-plane projection matrices were most of the step's memory traffic.
+    Each distance cell (|u_y|, |u_x|) holds at most two slots; the fields are gathered
+    into the cells' parity blocks, v (even) into [Vee, Voo], y (odd) into [Yoe, Yeo]:
+    ``cell_idx`` (4, na*na) int holds each cell's two places in ``folded`` for v, then
+    for y, and ``cell_coef`` (8, na*na) float32 their weights [Vee, Voo, Yoe, Yeo], two
+    rows each (the engine's ``_cell_tables``: a pair counts for two pixels, signed by
+    side; a missing slot weighs 0). A gather, not a scatter into the cells: each cell is
+    written once and the loop vectorises. ``inv`` (2, nh, na) float32 holds the real
+    (even) and imaginary (odd) parts of one inverse MFT axis for the pupil half j < nh
+    and the distances. Writes ``out`` (4, nh, nh) = [T_ee, T_oo (from v), T_eo, T_oe
+    (from y)]; the map at the pupil pixel (sy j, sx i), mirrors counted by sign, is
+    T_ee - sy sx T_oo + sx T_eo + sy T_oe. ``work`` is float32, >= 4 na (na + nh).
+    """
+    na, nh = inv.shape[2], inv.shape[1]
+    nb = na * na
+    if work.size < 4 * na * (na + nh) or cell_idx.shape[1] != nb:
+        raise ValueError("pupil_quadrants: work array too small or cell tables misshapen")
+    # [Vee; Yoe] meet the even part along x, [Voo; Yeo] the odd part.
+    blocks = work[: 4 * nb].reshape((2, 2 * na, na))
+    flat = blocks.ravel()
+    v1, v2, y1, y2 = cell_idx[0], cell_idx[1], cell_idx[2], cell_idx[3]
+    for q in range(nb):
+        a, b = folded[v1[q]], folded[v2[q]]
+        c, d = folded[y1[q]], folded[y2[q]]
+        flat[q] = cell_coef[0, q] * a + cell_coef[1, q] * b  # Vee
+        flat[2 * nb + q] = cell_coef[2, q] * a + cell_coef[3, q] * b  # Voo
+        flat[nb + q] = cell_coef[4, q] * c + cell_coef[5, q] * d  # Yoe
+        flat[3 * nb + q] = cell_coef[6, q] * c + cell_coef[7, q] * d  # Yeo
+    half = work[4 * nb : 4 * nb + 4 * na * nh].reshape((2, 2 * na, nh))
+    re, im = inv[0], inv[1]
+    np.dot(blocks[0], re.T, half[0])
+    np.dot(blocks[1], im.T, half[1])
+    np.dot(re, half[0, :na], out[0])  # T_ee
+    np.dot(im, half[1, :na], out[1])  # T_oo
+    np.dot(re, half[1, na:], out[2])  # T_eo
+    np.dot(im, half[0, na:], out[3])  # T_oe
+
+
 @njit(cache=True, nogil=True)
 def integrate(
     applied: np.ndarray,
@@ -154,7 +205,7 @@ def remove_modes(
 # The modal step's arrays are carved from three buffers, one per dtype, so that the
 # compiled call takes a handful of arguments (numba's dispatch pays for each array argument,
 # docs/performance.md). ``layout[slot]`` = (offset, d0, d1, d2) in that slot's buffer, unused
-# dimensions 1; the engine packs the buffers in this order (F64_SLOTS, then I64_SLOTS,
+# dimensions 1; the engine packs the buffers in this order (F64_SLOTS, then I32_SLOTS,
 # then F32_SLOTS, one layout row each).
 F64_SLOTS = (
     "filt",
@@ -175,11 +226,15 @@ F64_SLOTS = (
     "free_q",
     "free_maps",
 )
-I64_SLOTS = ("corner", "slot_idx", "core", "cols")
+I32_SLOTS = ("corner", "slot_idx", "core", "cols", "cell_idx")
 F32_SLOTS = (
     "fwd",
     "dwork",
     "quad",
+    "cell_coef",
+    "inv",
+    "iwork",
+    "pquad",
     "proj_v",
     "proj_y",
     "synth_e",
@@ -206,10 +261,22 @@ F32_SLOTS = (
     FREE_Q,
     FREE_MAPS,
 ) = range(len(F64_SLOTS))
-CORNER, SLOT_IDX, CORE, COLS = range(len(F64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS))
-FWD, DWORK, QUAD, PROJ_V, PROJ_Y, SYNTH_E, SYNTH_O, FWORK, COEFFICIENTS = range(
-    len(F64_SLOTS) + len(I64_SLOTS), len(F64_SLOTS) + len(I64_SLOTS) + len(F32_SLOTS)
-)
+CORNER, SLOT_IDX, CORE, COLS, CELL_IDX = range(len(F64_SLOTS), len(F64_SLOTS) + len(I32_SLOTS))
+(
+    FWD,
+    DWORK,
+    QUAD,
+    CELL_COEF,
+    INV,
+    IWORK,
+    PQUAD,
+    PROJ_V,
+    PROJ_Y,
+    SYNTH_E,
+    SYNTH_O,
+    FWORK,
+    COEFFICIENTS,
+) = range(len(F64_SLOTS) + len(I32_SLOTS), len(F64_SLOTS) + len(I32_SLOTS) + len(F32_SLOTS))
 # SCALARS holds [a^2 sum, core norm, min flux S/N].
 
 
@@ -234,7 +301,7 @@ def step_modal(
     image: np.ndarray,
     applied: np.ndarray,
     f64: np.ndarray,
-    i64: np.ndarray,
+    i32: np.ndarray,
     f32: np.ndarray,
     layout: np.ndarray,
     adaptive: bool,
@@ -257,7 +324,7 @@ def step_modal(
     status, scale, sigma, rc, strehl = focal_stages(
         image,
         scalars[0],
-        _mat(i64, layout, CORNER),
+        _mat(i32, layout, CORNER),
         scalars[2],
         adaptive,
         noise_sigma,
@@ -273,9 +340,9 @@ def step_modal(
         _cube(f32, layout, FWD),
         _flat(f32, layout, DWORK),
         _cube(f32, layout, QUAD),
-        _mat(i64, layout, SLOT_IDX),
+        _mat(i32, layout, SLOT_IDX),
         _mat(f64, layout, SLOT_CONST),
-        _mat(i64, layout, CORE),
+        _mat(i32, layout, CORE),
         _flat(f64, layout, CORE_REF),
         scalars[1],
         _mat(f64, layout, FSTATE),
@@ -288,15 +355,24 @@ def step_modal(
         return status, scale, sigma, rc, strehl
     correction = _flat(f64, layout, CORRECTION)
     coefficients = _flat(f32, layout, COEFFICIENTS)
-    modal_correction(
+    pquad = _flat(f32, layout, PQUAD)
+    pupil_quadrants(
         folded,
-        layout[SLOT_IDX, 2],
+        _mat(i32, layout, CELL_IDX),
+        _mat(f32, layout, CELL_COEF),
+        _cube(f32, layout, INV),
+        _flat(f32, layout, IWORK),
+        pquad.reshape((4, layout[PQUAD, 2], layout[PQUAD, 3])),
+    )
+    modal_correction(
+        pquad,
+        pquad.size // 2,
         _mat(f32, layout, PROJ_V),
         _mat(f32, layout, PROJ_Y),
         _mat(f64, layout, LIFT),
         _mat(f32, layout, SYNTH_E),
         _mat(f32, layout, SYNTH_O),
-        _flat(i64, layout, COLS),
+        _flat(i32, layout, COLS),
         _flat(f32, layout, FWORK),
         coefficients,
         correction,

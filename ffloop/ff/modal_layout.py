@@ -9,7 +9,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CACHE_LINE", "ModalFactors", "aligned_zeros", "low_rank", "pack", "parity_factors"]
+__all__ = [
+    "CACHE_LINE",
+    "ModalFactors",
+    "aligned_zeros",
+    "fold_quadrants",
+    "low_rank",
+    "pack",
+    "parity_factors",
+]
 
 CACHE_LINE = 64  # bytes
 
@@ -45,6 +53,28 @@ def aligned_zeros(size: int, dtype: type) -> np.ndarray:
     raw = np.zeros(size * itemsize + CACHE_LINE, dtype=np.uint8)
     start = -raw.ctypes.data % CACHE_LINE
     return raw[start : start + size * itemsize].view(dtype)
+
+
+def fold_quadrants(maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Pupil maps (m, n, n) folded onto a quarter by parity, flat (m, nh * nh) each:
+    (ee, eo, oe, oo), e.g. eo[j, i] = sum of the four mirror pixels of (j, i), signed by
+    their side along x (even along y, odd along x). An odd grid's centre row and column
+    are their own mirrors and count once. Against the quarter maps
+    modal_kernels.pupil_quadrants writes, the sum over the pupil is then one dot product
+    per block."""
+    n = maps.shape[-1]
+    nh = (n + 1) // 2
+    lo = np.arange(nh)
+    own = (n - 1 - lo == lo)[:, None]  # 1 on an odd grid's centre
+    rows, mirror = maps[:, lo], maps[:, n - 1 - lo]
+    even_y, odd_y = rows + np.where(own, 0.0, mirror), rows - mirror
+    folds = []
+    for part in (even_y, odd_y):
+        cols, mirror_cols = part[..., lo], part[..., n - 1 - lo]
+        folds.append((cols + np.where(own.T, 0.0, mirror_cols), cols - mirror_cols))
+    (ee, eo), (oe, oo) = folds
+    m = maps.shape[0]
+    return tuple(np.ascontiguousarray(b.reshape(m, -1)) for b in (ee, eo, oe, oo))  # type: ignore[return-value]
 
 
 def parity_factors(proj_v: np.ndarray, proj_y: np.ndarray, synth: np.ndarray) -> ModalFactors:

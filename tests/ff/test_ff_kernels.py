@@ -169,17 +169,19 @@ def test_window_table_is_the_sigmoid_of_each_radius():
 
 @pytest.mark.parametrize("basis", ["ptt+zernike", "zernike", "ptt"])
 def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
-    """The low-rank parity factors reproduce proj @ folded and c @ synth (float64)."""
+    """The pupil-plane projection by parity blocks and the low-rank factors reproduce the
+    focal-plane projection proj @ folded and c @ synth (float64)."""
     pupil = vlt_pupil(40)
     e = FastAndFurious(FFGeometry(pupil=pupil, fov_px=32, sampling_px_per_lod=3.5, basis=basis))
     rng = np.random.default_rng(2)
     folded = rng.standard_normal(e._folded.size)
-    n_v = folded.size - e._n_pairs
     coefficients = np.zeros(e.basis.shape[0], dtype=np.float32)
     correction = np.zeros(40 * 40)
+    pq = e._pquad
+    modal_kernels.pupil_quadrants(folded, e._cell_idx, e._cell_coef, e._inv, e._iwork, pq)
     modal_kernels.modal_correction(
-        folded,
-        n_v,
+        pq.ravel(),
+        pq.size // 2,
         e._proj_v,
         e._proj_y,
         e._lift,
@@ -209,8 +211,8 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
         general = np.vstack([e._lift, np.eye(e._lift.shape[1])])
         again = np.zeros_like(correction)
         modal_kernels.modal_correction(
-            folded,
-            n_v,
+            pq.ravel(),
+            pq.size // 2,
             e._proj_v,
             e._proj_y,
             general,
