@@ -137,12 +137,16 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             e._swork,
             e._folded,
         ),
-        "pupil-plane fields (inverse MFT)": lambda k: modal_kernels.pupil_quadrants(
-            e._folded, e._cell_idx, e._cell_coef, e._inv, e._iwork, e._pquad
-        ),
-        "projection + synthesis": lambda k: modal_kernels.modal_correction(
-            e._pquad.ravel(),
-            e._pquad.size // 2,
+        # The projection in the pupil plane (a field wider than the pupil grid) includes
+        # the fields' inverse transform.
+        "projection + synthesis": lambda k: modal_kernels.fields_to_modes(
+            e._folded,
+            e._folded.size - e._n_pairs,
+            e._cell_idx,
+            e._cell_coef,
+            e._inv,
+            e._iwork,
+            e._pquad,
             e._proj_v,
             e._proj_y,
             e._lift,

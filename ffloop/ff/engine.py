@@ -199,20 +199,34 @@ class FastAndFurious:
         self._correction = np.zeros(n * n)
         if self.basis is not None:
             n_modes = self.basis.shape[0]
-            # c_i = sum (w B_i) Re FT^-1[v - i y] (w: pupil weight), projected in the pupil
-            # plane: the fields' inverse transform by parity blocks
-            # (modal_kernels.pupil_quadrants) is far less data than the focal-plane
-            # projection. Its [T_ee, T_oo] come from v, [T_eo, T_oe] from y.
+            # c_i = Re(sum G_i (v - i y)), G_i = iy^T (w B_i) iy (w: pupil weight): projected
+            # where the fields have fewer values. A field of view wider than the pupil
+            # grid (MITHIC's 100 px on 40) projects in the pupil plane, after the fields'
+            # inverse transform by parity blocks (modal_kernels.pupil_quadrants, [T_ee,
+            # T_oo] from v, [T_eo, T_oe] from y): far less data than the focal-plane
+            # matrices, which were most of that step's memory traffic.
             nh = (n + 1) // 2
-            self._inv = np.ascontiguousarray(
-                np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
-            )
-            self._iwork = np.zeros(4 * na * (na + nh), dtype=np.float32)
-            self._pquad = np.zeros((4, nh, nh), dtype=np.float32)
-            self._cell_idx, self._cell_coef = self._cell_tables(na)
-            ee, eo, oe, oo = fold_quadrants(self.basis * self.pupil * inv_scale)
-            proj_v = np.hstack([ee, -oo])
-            proj_y = np.hstack([eo, oe])
+            if self._folded.size > 4 * nh * nh:
+                self._inv = np.ascontiguousarray(
+                    np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
+                )
+                self._iwork = np.zeros(4 * na * (na + nh), dtype=np.float32)
+                self._pquad = np.zeros((4, nh, nh), dtype=np.float32)
+                self._cell_idx, self._cell_coef = self._cell_tables(na)
+                ee, eo, oe, oo = fold_quadrants(self.basis * self.pupil * inv_scale)
+                proj_v, proj_y = np.hstack([ee, -oo]), np.hstack([eo, oe])
+            else:
+                self._inv, self._pquad = (np.zeros((0, 0, 0), dtype=np.float32) for _ in "ab")
+                self._iwork = np.zeros(0, dtype=np.float32)
+                self._cell_idx = np.zeros((0, 0), dtype=np.int32)
+                self._cell_coef = np.zeros((0, 0), dtype=np.float32)
+                weighted = self.basis * self.pupil
+                gmat = np.einsum("yk,myx,xl->mkl", iy, weighted, iy, optimize=True) * inv_scale
+                pv, py = gmat.real.reshape(n_modes, -1), gmat.imag.reshape(n_modes, -1)
+                # v is even and y odd: fold each pixel pair onto its slot (kernels.fields).
+                lo, hi = self._pair_lo, self._pair_hi
+                proj_v = np.hstack([pv[:, lo] + pv[:, hi], pv[:, self._self_idx]])
+                proj_y = py[:, lo] - py[:, hi]
             smoothed = np.stack([self._smooth(b, sigma) for b in self.basis])
             # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
             self._synth = np.ascontiguousarray(smoothed.reshape(n_modes, -1), dtype=np.float32)
@@ -221,7 +235,8 @@ class FastAndFurious:
             self._proj_v, self._proj_y, self._lift = factors.proj_v, factors.proj_y, factors.lift
             self._synth_e, self._synth_o = factors.synth_e, factors.synth_o
             self._synth_cols = factors.synth_cols
-            self._fwork = np.zeros(factors.work_size(self._pquad.size), dtype=np.float32)
+            n_input = max(self._pquad.size, self._folded.size)
+            self._fwork = np.zeros(factors.work_size(n_input), dtype=np.float32)
             self._free_q, self._free_maps = modal_tip_tilt(self.basis, self.pupil, self._synth)
         else:
             inv = iy * np.sqrt(inv_scale)  # split the scale over both sides

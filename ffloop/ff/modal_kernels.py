@@ -59,7 +59,8 @@ def modal_correction(
 ) -> None:
     """Modal projection and smoothed synthesis of the folded fields, by parity.
 
-    z = [P_v @ v, P_y @ y] (the folded vector split at ``n_v``), then the mode
+    ``folded`` is [v; y]: the fields on the focal slots or on the pupil's parity blocks
+    (:func:`fields_to_modes`). z = [P_v @ v, P_y @ y] (``folded`` split at ``n_v``), then the mode
     coefficients and the synthesis weights [c; t_e; t_o] = lift @ z, or, when ``lift``
     has only the rows of c, c = lift @ z and t = z (the engine folds the weights into P
     when the even weights depend on v only and the odd ones on y only). Then the even
@@ -158,6 +159,61 @@ def pupil_quadrants(
     np.dot(im, half[1, :na], out[1])  # T_oo
     np.dot(re, half[1, na:], out[2])  # T_eo
     np.dot(im, half[0, na:], out[3])  # T_oe
+
+
+@njit(cache=True, nogil=True)
+def fields_to_modes(
+    folded: np.ndarray,
+    n_v: int,
+    cell_idx: np.ndarray,
+    cell_coef: np.ndarray,
+    inv: np.ndarray,
+    iwork: np.ndarray,
+    pquad: np.ndarray,
+    proj_v: np.ndarray,
+    proj_y: np.ndarray,
+    lift: np.ndarray,
+    synth_e: np.ndarray,
+    synth_o: np.ndarray,
+    cols: np.ndarray,
+    fwork: np.ndarray,
+    coefficients: np.ndarray,
+    correction: np.ndarray,
+) -> None:
+    """:func:`modal_correction` of the folded fields (``n_v`` slots of v), projected in
+    the pupil plane through :func:`pupil_quadrants` when the engine gave it its arrays
+    (``pquad`` not empty: the projection matrices then act on the pupil's parity blocks),
+    else in the focal plane."""
+    if pquad.size > 0:
+        pupil_quadrants(folded, cell_idx, cell_coef, inv, iwork, pquad)
+        x = pquad.ravel()
+        modal_correction(
+            x,
+            x.size // 2,
+            proj_v,
+            proj_y,
+            lift,
+            synth_e,
+            synth_o,
+            cols,
+            fwork,
+            coefficients,
+            correction,
+        )
+    else:
+        modal_correction(
+            folded,
+            n_v,
+            proj_v,
+            proj_y,
+            lift,
+            synth_e,
+            synth_o,
+            cols,
+            fwork,
+            coefficients,
+            correction,
+        )
 
 
 @njit(cache=True, nogil=True)
@@ -355,18 +411,14 @@ def step_modal(
         return status, scale, sigma, rc, strehl
     correction = _flat(f64, layout, CORRECTION)
     coefficients = _flat(f32, layout, COEFFICIENTS)
-    pquad = _flat(f32, layout, PQUAD)
-    pupil_quadrants(
+    fields_to_modes(
         folded,
+        layout[SLOT_IDX, 2],
         _mat(i32, layout, CELL_IDX),
         _mat(f32, layout, CELL_COEF),
         _cube(f32, layout, INV),
         _flat(f32, layout, IWORK),
-        pquad.reshape((4, layout[PQUAD, 2], layout[PQUAD, 3])),
-    )
-    modal_correction(
-        pquad,
-        pquad.size // 2,
+        _cube(f32, layout, PQUAD),
         _mat(f32, layout, PROJ_V),
         _mat(f32, layout, PROJ_Y),
         _mat(f64, layout, LIFT),

@@ -167,24 +167,18 @@ def test_window_table_is_the_sigmoid_of_each_radius():
     assert np.all(f.table[n : 2 * n] == 1.0)
 
 
-@pytest.mark.parametrize("basis", ["ptt+zernike", "zernike", "ptt"])
-def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
-    """The pupil-plane projection by parity blocks and the low-rank factors reproduce the
-    focal-plane projection proj @ folded and c @ synth (float64)."""
-    pupil = vlt_pupil(40)
-    e = FastAndFurious(FFGeometry(pupil=pupil, fov_px=32, sampling_px_per_lod=3.5, basis=basis))
-    rng = np.random.default_rng(2)
-    folded = rng.standard_normal(e._folded.size)
-    coefficients = np.zeros(e.basis.shape[0], dtype=np.float32)
-    correction = np.zeros(40 * 40)
-    pq = e._pquad
-    modal_kernels.pupil_quadrants(folded, e._cell_idx, e._cell_coef, e._inv, e._iwork, pq)
-    modal_kernels.modal_correction(
-        pq.ravel(),
-        pq.size // 2,
+def _fields_to_modes(e, folded, coefficients, correction, lift=None):
+    modal_kernels.fields_to_modes(
+        folded,
+        folded.size - e._n_pairs,
+        e._cell_idx,
+        e._cell_coef,
+        e._inv,
+        e._iwork,
+        e._pquad,
         e._proj_v,
         e._proj_y,
-        e._lift,
+        e._lift if lift is None else lift,
         e._synth_e,
         e._synth_o,
         e._synth_cols,
@@ -192,8 +186,32 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
         coefficients,
         correction,
     )
+
+
+@pytest.mark.parametrize(
+    "basis, fov, n",
+    [
+        ("ptt+zernike", 32, 40),
+        ("zernike", 32, 40),
+        ("ptt", 32, 40),
+        ("ptt+zernike", 100, 40),
+        ("ptt+zernike", 101, 41),
+    ],
+)
+def test_factored_projection_and_synthesis_match_the_full_matrices(basis, fov, n):
+    """The low-rank parity factors, and the pupil-plane projection by parity blocks (a
+    field of view wider than the pupil grid), reproduce the focal-plane projection
+    proj @ folded and c @ synth (float64)."""
+    pupil = vlt_pupil(n)
+    e = FastAndFurious(FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=3.5, basis=basis))
+    assert (e._pquad.size > 0) == (fov > n)
+    rng = np.random.default_rng(2)
+    folded = rng.standard_normal(e._folded.size)
+    coefficients = np.zeros(e.basis.shape[0], dtype=np.float32)
+    correction = np.zeros(n * n)
+    _fields_to_modes(e, folded, coefficients, correction)
     # The unfactored float64 matrices, as the engine builds them.
-    fy_inv = mft_matrix(40, 32, 3.5, inverse=True)
+    fy_inv = mft_matrix(n, fov, 3.5, inverse=True)
     gmat = np.einsum("yk,myx,xl->mkl", fy_inv, e.basis * e.pupil, fy_inv) * e.a0
     pv, py = gmat.real.reshape(len(gmat), -1), gmat.imag.reshape(len(gmat), -1)
     ks, rs = e._slot_idx[:2]
@@ -210,19 +228,7 @@ def test_factored_projection_and_synthesis_match_the_full_matrices(basis):
     if e._lift.shape[0] == n_modes:
         general = np.vstack([e._lift, np.eye(e._lift.shape[1])])
         again = np.zeros_like(correction)
-        modal_kernels.modal_correction(
-            pq.ravel(),
-            pq.size // 2,
-            e._proj_v,
-            e._proj_y,
-            general,
-            e._synth_e,
-            e._synth_o,
-            e._synth_cols,
-            e._fwork,
-            coefficients,
-            again,
-        )
+        _fields_to_modes(e, folded, coefficients, again, lift=general)
         np.testing.assert_allclose(again, correction, atol=1e-6 * np.abs(expected).max())
     # Each mode is even or odd: the factors stream about half the full matrices.
     assert e._proj_v.shape[0] + e._proj_y.shape[0] <= n_modes + 2
