@@ -8,6 +8,9 @@ are made once in ``__init__``; :meth:`FastAndFurious.step` allocates nothing.
 Symbols follow the paper: ``a`` the reference focal field FT[A] (real, even), ``p`` the
 image normalised to ``a**2`` on the same window, ``p_e``/``p_o`` its even/odd parts under
 point reflection through the optical axis, ``y`` the odd field, ``v`` the even field.
+
+One class, a little over 600 lines: most of it is ``__init__`` and ``_pack`` laying out the
+buffers ``step`` reads; the kernels, frame handling and settings are in their own modules.
 """
 
 from __future__ import annotations
