@@ -346,8 +346,9 @@ class Worker(Node):
             self._poll(self._poller, wait_ms)
             return
         if usable and warm_up_due(now, period_ns, usable_from_ns, self.n_stack):
-            self.corrections.send_warm_up()
+            # counted before it leaves, so the actuator's count never runs ahead of this one
             self.counts.warm_ups_sent += 1
+            self.corrections.send_warm_up()
         applied_id = self.applied.command_id
         if (
             usable
