@@ -324,41 +324,20 @@ class Config(Strict):
                 f"actuator.kind={act.kind!r} (simulated: camera {simulated_kinds('camera')}, "
                 f"actuator {simulated_kinds('actuator')})"
             )
+        # Every [bench] key is a BenchSpec field of the same name (lwe_coherence_time_s is
+        # its drift); None leaves the simulator's default.
+        bench = {k: v for k, v in b.model_dump().items() if v is not None}
         ff_spec = BenchSpec(
-            wavelength_nm=b.wavelength_nm,
-            pupil=b.pupil,
-            pupil_px=b.pupil_px,
-            pupil_rotation_deg=b.pupil_rotation_deg,
-            apodiser=b.apodiser,
-            lwe_pv_nm=b.lwe_pv_nm,
-            lwe_pattern=b.lwe_pattern,
-            low_order_rms_nm=b.low_order_rms_nm,
-            ncpe_rms_nm=b.ncpe_rms_nm,
-            drift=b.lwe_coherence_time_s,
-            xao_halo_rms_nm=b.xao_halo_rms_nm,
-            snr=b.snr,
-            seed=b.seed,
+            drift=bench.pop("lwe_coherence_time_s", None),
+            **bench,
             detector="hawaii" if isinstance(cam, SimHawaiiOptions) else "coolsnap",
             fov_px=cam.fov_px,
             sampling_px_per_lod=cam.sampling_px_per_lod,
             corrector="slm" if isinstance(act, SimSlmOptions) else "dm",
             ff_pupil_px=self.ff.pupil_px,
-            actuator_gain_error_rms=b.actuator_gain_error_rms,
-            bandwidth_frac=b.bandwidth_frac,
             read_noise_e=cam.read_noise_e,
             frame_rate_hz=cam.frame_rate_hz,
-            tip_tilt_loop=b.tip_tilt_loop,
-            tip_tilt_jitter_lod=b.tip_tilt_jitter_lod,
-            actuator_shift_px=b.actuator_shift_px,
-            actuator_rotation_deg=b.actuator_rotation_deg,
-            actuator_magnification=b.actuator_magnification,
-            slm_lut_gain=b.slm_lut_gain,
-            pupil_rotation_rate_deg_s=b.pupil_rotation_rate_deg_s,
         )
-        if b.tip_tilt_loop_gain is not None:
-            ff_spec.tip_tilt_loop_gain = b.tip_tilt_loop_gain
-        if b.tip_tilt_zero_point_px is not None:
-            ff_spec.tip_tilt_zero_point_px = b.tip_tilt_zero_point_px
         camera_spec = ff_spec
         if isinstance(cam, SimCoolsnapOptions) and cam.numerical_binning == "worker":
             native = CoolSnapDetector.NATIVE_SAMPLING
