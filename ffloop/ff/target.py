@@ -187,7 +187,12 @@ class TargetedEngine:
             edge[0, :] = edge[:, 0] = True
             signature[edge.ravel()] = 0.0
         self._weight = signature / np.linalg.norm(signature)
-        self._orient = orientation_index((fov, fov), self.engine.geometry.orientation)
+        # The same weight on the camera's pixel order, so a frame is read without reordering.
+        self._camera_weight = np.empty_like(self._weight)
+        self._camera_weight[orientation_index((fov, fov), self.engine.geometry.orientation)] = (
+            self._weight
+        )
+        self._a2_sum = float(self.engine.a2.sum())
         self.reading_at_target = float(self._weight @ difference(ct).ravel())
         h = max(0.05 * max(ct, d), 1e-4)
         up, down = difference(ct + h).ravel(), difference(ct - h).ravel()
@@ -254,9 +259,8 @@ class TargetedEngine:
         return self._command
 
     def _demodulate(self, image: np.ndarray, sign: float) -> None:
-        frame = np.asarray(image, dtype=float).ravel()[self._orient]
-        total = float(frame.sum())
-        projection = float(self._weight @ frame) * (float(self.engine.a2.sum()) / total)
+        frame = np.asarray(image, dtype=float).ravel()
+        projection = float(self._camera_weight @ frame) * (self._a2_sum / float(frame.sum()))
         prev, self._prev_projection = self._prev_projection, projection
         if not np.isfinite(prev):
             return
