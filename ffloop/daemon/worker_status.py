@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ffloop import bus
+from ffloop import bus, params
 from ffloop.daemon.applied import REFUSED_REASONS, Pending
 from ffloop.daemon.frame_checks import ReasonCounts
 from ffloop.lane import LaneReceiver
@@ -247,21 +247,19 @@ def worker_status(w: Worker) -> WorkerStatus:
 
 
 def loop_settings(w: Worker) -> dict[str, Any]:
-    """The loop parameters of worker ``w`` (``get``, status ``settings``)."""
+    """The loop parameters worker ``w`` owns (``ffloop.params``), as it runs them (``get``,
+    status ``settings``): the engine's settings, and what the worker itself holds."""
     s = w.engine.settings
-    return {
-        "gain": s.gain,
-        "leak": s.leak,
-        "epsilon": s.epsilon,
-        "filter": s.filter,
+    held = {
         "basis": w.geometry.basis,
         "pupil_rotation_deg": w.geometry.pupil_rotation_deg,
         "algorithm": w.algorithm,
-        "global_tip_tilt": s.global_tip_tilt,
         "n_stack": w.n_stack,
-        "snr_threshold": s.snr_threshold,
-        "filter_width_px": s.filter_width_px,
-        "noise_sigma": s.noise_sigma,
+    }
+    return {
+        p.name: getattr(s, p.name) if p.engine else held[p.name]
+        for p in params.PARAMETERS.values()
+        if p.owner == "worker"
     }
 
 
