@@ -145,42 +145,32 @@ def ff_frame(cfg: Config) -> tuple[int | None, float | None]:
     return int(shape[0]), float(sampling)
 
 
-COOLSNAP_SENSOR_XY = (1392, 1040)
-
-
 def frame_binner(cfg: Config) -> FrameBinner | None:
-    """The worker's binning of native frames to the F&F frame, or None if they are it already.
+    """The worker's binning of delivered frames to the F&F frame, or None if they are it.
 
-    sim-coolsnap with ``numerical_binning = "worker"`` delivers its ``roi`` at 9.6 / binning
-    px per lambda/D with the axis on sensor pixel ``psf_xy_px``; a real camera with
-    ``[worker.framing]`` delivers its ``roi``/``binning`` (pvcam) or ``shape`` frames at its
-    ``sampling_px_per_lod`` (unbinned) with the axis where the framing says.
+    A camera that knows where its optical axis falls (sim-coolsnap with ``numerical_binning =
+    "worker"``) is binned to its own F&F frame; any other camera needs ``[worker.framing]``,
+    and its options must fix the frames' shape and sampling (``shape`` or ``roi``/``binning``,
+    ``sampling_px_per_lod``: ``DriverOptions.delivered_frames``).
     """
     cam = cfg.camera
-    roi = getattr(cam, "roi", None)
-    bx, by = getattr(cam, "binning", (1, 1))
-    if cam.kind == "sim-coolsnap" and cam.numerical_binning == "worker":
-        cols, rows = COOLSNAP_SENSOR_XY
-        x0, y0, w, h = roi if roi is not None else (0, 0, cols, rows)
-        px, py = cam.psf_xy_px if cam.psf_xy_px is not None else (cols // 2, rows // 2)
-        axis = ((py - y0 + 0.5) / by - 0.5, (px - x0 + 0.5) / bx - 0.5)
-        return FrameBinner((h // by, w // bx), 9.6 / bx, cam.sampling_px_per_lod, cam.fov_px, axis)
+    frames = cam.delivered_frames()
+    ff = cam.ff_frame()
+    if frames is not None and frames.axis_yx_px is not None and ff is not None:
+        assert frames.sampling_px_per_lod is not None  # a camera that knows its axis knows this
+        fov_px, sampling = ff
+        return FrameBinner(
+            frames.shape, frames.sampling_px_per_lod, sampling, fov_px, frames.axis_yx_px
+        )
     framing = cfg.worker.framing
     if framing is None:
         return None
-    if roi is not None:
-        shape = (roi[3] // by, roi[2] // bx)
-    elif (cam_shape := getattr(cam, "shape", None)) is not None:
-        shape = cam_shape  # a validated (rows, cols) tuple
-    elif cam.kind == "pvcam":
-        shape = (COOLSNAP_SENSOR_XY[1] // by, COOLSNAP_SENSOR_XY[0] // bx)
-    else:
+    if frames is None:
         raise ConfigError(
             f"camera.kind = {cam.kind!r}: [worker.framing] needs the camera's "
             "frame shape ('shape' or 'roi')"
         )
-    native = getattr(cam, "sampling_px_per_lod", None)
-    if native is None:
+    if frames.sampling_px_per_lod is None:
         raise ConfigError(
             f"camera.kind = {cam.kind!r}: [worker.framing] needs "
             "camera.sampling_px_per_lod of the delivered frames"
@@ -188,7 +178,11 @@ def frame_binner(cfg: Config) -> FrameBinner | None:
     ax, ay = framing.axis_xy_px
     try:
         return FrameBinner(
-            shape, native / bx, framing.sampling_px_per_lod, framing.fov_px, (ay, ax)
+            frames.shape,
+            frames.sampling_px_per_lod,
+            framing.sampling_px_per_lod,
+            framing.fov_px,
+            (ay, ax),
         )
     except ValueError as exc:
         raise ConfigError(f"worker.framing: {exc}") from None

@@ -12,6 +12,7 @@ that shape the simulated bench rather than the driver (the factory does not pass
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -21,6 +22,7 @@ __all__ = [
     "ActuatorOptions",
     "Binning",
     "CameraOptions",
+    "DeliveredFrames",
     "DriverOptions",
     "Finite",
     "LimitPolicy",
@@ -44,6 +46,19 @@ SensorRoi = tuple[
 Binning = tuple[Annotated[int, Field(ge=1)], Annotated[int, Field(ge=1)]]  # (x, y) pixels
 
 
+@dataclass(frozen=True)
+class DeliveredFrames:
+    """The frames a camera delivers, as far as its options fix them.
+
+    ``axis_yx_px`` is where the optical axis falls in them when the camera itself knows
+    (a simulated camera); otherwise ``[worker.framing]`` says.
+    """
+
+    shape: tuple[int, int]  # (rows, cols)
+    sampling_px_per_lod: float | None
+    axis_yx_px: tuple[float, float] | None = None
+
+
 class DriverOptions(BaseModel):
     """A driver's configurable options: the keyword arguments of its constructor.
 
@@ -63,6 +78,18 @@ class DriverOptions(BaseModel):
 
     def ff_frame(self) -> tuple[int, float] | None:
         """``(fov_px, sampling_px_per_lod)`` of the F&F frame when the section gives it."""
+        return None
+
+    def delivered_frames(self) -> DeliveredFrames | None:
+        """The camera's frames: its ``shape``, or its ``roi`` at its ``binning`` (the sampling
+        of unbinned pixels divided by the binning); None when its options do not fix them."""
+        bx, by = getattr(self, "binning", (1, 1))
+        sampling = getattr(self, "sampling_px_per_lod", None)
+        sampling = None if sampling is None else sampling / bx
+        if (roi := getattr(self, "roi", None)) is not None:
+            return DeliveredFrames((roi[3] // by, roi[2] // bx), sampling)
+        if (shape := getattr(self, "shape", None)) is not None:
+            return DeliveredFrames(tuple(shape), sampling)
         return None
 
 

@@ -29,7 +29,7 @@ from pydantic import Field
 from ffloop.drivers._validate import as_int, positive
 from ffloop.drivers.camera import Camera, FrameMeta, Roi, saturation_flag
 from ffloop.drivers.errors import CameraError, FrameTimeout, MissingExtra
-from ffloop.drivers.options import Binning, DriverOptions, SensorRoi
+from ffloop.drivers.options import Binning, DeliveredFrames, DriverOptions, SensorRoi
 
 __all__ = ["PVCAM_EXTRA_MESSAGE", "PvcamCamera"]
 
@@ -37,6 +37,8 @@ PVCAM_EXTRA_MESSAGE = "pvcam driver needs the 'pvcam' extra: pip install 'ffloop
 
 # PVCAM exposure resolutions (PL_EXP_RES_MODES) in seconds.
 _RESOLUTION_S = {0: 1e-3, 1: 1e-6, 2: 1.0}
+# (rows, cols): the CoolSnap HQ2's Sony ICX285, the full frame when no roi is configured
+COOLSNAP_HQ2_SENSOR_SHAPE = (1040, 1392)
 _EXP_RES_MICROSEC = 1
 _EXP_RES_MILLISEC = 0
 
@@ -65,6 +67,14 @@ class PvcamOptions(DriverOptions):
     readout_port: int | None = None
     gain: int | None = None
     clear_mode: str | int | None = None
+
+    def delivered_frames(self) -> DeliveredFrames:
+        frames = super().delivered_frames()
+        if frames is not None:
+            return frames
+        bx, by = self.binning
+        rows, cols = COOLSNAP_HQ2_SENSOR_SHAPE
+        return DeliveredFrames((rows // by, cols // bx), self.sampling_px_per_lod / bx)
 
 
 class PvcamCamera(Camera):

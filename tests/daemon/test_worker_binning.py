@@ -68,3 +68,18 @@ def test_a_real_camera_with_a_framing_section_gets_a_worker():
     binner = frame_binner(cfg)
     assert binner is not None and binner.native_shape == (200, 200)
     Daemon(cfg, ["worker"])  # nothing opens yet: the configuration is enough
+
+
+def test_a_pvcam_without_roi_delivers_its_whole_sensor_binned():
+    cfg = load_config(
+        CONFIGS / "pvcam.toml",
+        [
+            "camera.binning=[2, 2]",
+            "worker.framing.fov_px=32",
+            "worker.framing.sampling_px_per_lod=3.3",
+            "worker.framing.axis_xy_px=[348.0, 260.0]",
+        ],
+    )
+    cfg.camera.roi = None  # the shipped configuration reads a window out
+    binner = frame_binner(cfg)
+    assert binner is not None and binner.native_shape == (520, 696)

@@ -18,7 +18,7 @@ from pydantic import Field, model_validator
 from ffloop.drivers._validate import as_int
 from ffloop.drivers.camera import Roi
 from ffloop.drivers.errors import NotSupported
-from ffloop.drivers.options import Binning, PixelYX, SensorRoi
+from ffloop.drivers.options import Binning, DeliveredFrames, PixelYX, SensorRoi
 from ffloop.drivers.sim.bench import OpticalBench
 from ffloop.drivers.sim.cameras import SimCamera, SimCameraOptions
 from ffloop.drivers.sim.detectors import CoolSnapDetector
@@ -78,6 +78,20 @@ class SimCoolsnapOptions(SimCameraOptions):
     roi: SensorRoi | None = None
     binning: Binning = (1, 1)
     psf_xy_px: PixelYX | None = None
+
+    def delivered_frames(self) -> DeliveredFrames | None:
+        """With ``"worker"`` binning, the native ``roi`` (default the sensor) at 9.6 /
+        ``binning`` px per lambda/D, the axis on ``psf_xy_px`` (default the sensor's centre);
+        with ``"camera"``, None: the frames are the F&F frame."""
+        if self.numerical_binning == "camera":
+            return None
+        rows, cols = COOLSNAP_SENSOR_SHAPE
+        x0, y0, w, h = self.roi if self.roi is not None else (0, 0, cols, rows)
+        bx, by = self.binning
+        px, py = self.psf_xy_px if self.psf_xy_px is not None else (cols // 2, rows // 2)
+        axis = ((py - y0 + 0.5) / by - 0.5, (px - x0 + 0.5) / bx - 0.5)
+        native = CoolSnapDetector.NATIVE_SAMPLING
+        return DeliveredFrames((h // by, w // bx), native / bx, axis)
 
     @model_validator(mode="after")
     def _sensor_options_need_native_frames(self) -> Self:

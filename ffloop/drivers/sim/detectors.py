@@ -20,6 +20,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ffloop.drivers.pvcam import COOLSNAP_HQ2_SENSOR_SHAPE
 from ffloop.drivers.sim.noise import bitgen_pointers, poisson_table, readout_pass
 from ffloop.optics.fourier import rebin_matrix
 
@@ -324,7 +325,7 @@ class CoolSnapDetector(Detector):
     """
 
     NATIVE_SAMPLING = 9.6
-    SENSOR_SHAPE = (1040, 1392)
+    SENSOR_SHAPE = COOLSNAP_HQ2_SENSOR_SHAPE
 
     def __init__(
         self,
