@@ -41,6 +41,9 @@ from ffloop.simulate import STREHL_TARGET, ClosedLoop
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 CONFIG = CONFIGS / "mithic-sim.toml"
+# The paper's control law is a plain integrator; mithic-sim.toml's leak is for long runs
+# (docs/control.md, "The leak"), and at S/N 5 it costs the start (the effective gain is small).
+PAPER_INTEGRATOR = ["ff.leak=0"]
 FINAL_FRAMES = 5  # the paper quotes the last five frames
 NOISE_SEED_BASE = 1000  # noise seeds of the paper's protocol: 1000, 1001, ...
 
@@ -286,12 +289,16 @@ def cases(
         if row in BEND_ROWS:
             config, ov, change, _ = BEND_ROWS[row]
             # they start far from the goal: give them time
-            out[("bend", row)] = (CONFIGS / f"{config}.toml", ov, change, bend_iterations)
+            path = CONFIGS / f"{config}.toml"
+            ov = PAPER_INTEGRATOR + ov if path == CONFIG else ov
+            out[("bend", row)] = (path, ov, change, bend_iterations)
         else:
-            out[("table1", row)] = (CONFIG, TABLE_ROWS[int(row)][0], None, iterations)
+            ov = PAPER_INTEGRATOR + TABLE_ROWS[int(row)][0]
+            out[("table1", row)] = (CONFIG, ov, None, iterations)
     for filt in FIG5_FILTERS:
         for snr in fig5_snr:
-            out[("fig5", f"{filt}/{snr}")] = (CONFIG, fig5_overrides(filt, snr), None, iterations)
+            ov = PAPER_INTEGRATOR + fig5_overrides(filt, snr)
+            out[("fig5", f"{filt}/{snr}")] = (CONFIG, ov, None, iterations)
     return out
 
 

@@ -96,8 +96,8 @@ CASES = (
     Case("all", BOTH, combined=True, length=4),
     # at S/N 50 the adaptive filter at 4 sigma instead of 2.5 (docs/robustness.md)
     Case("all-filter-4", SPHERE, ("ff.snr_threshold=4",), combined=True, length=4, on_request=True),
-    # SPHERE's configuration has leak 0.01 already: there this is "all"
-    Case("all-leak-0.01", MITHIC, ("ff.leak=0.01",), combined=True, length=4),
+    # both configurations have leak 0.01: what "all" does without it
+    Case("all-leak-0", MITHIC, ("ff.leak=0",), combined=True, length=4, on_request=True),
     Case(
         "dtts-tip-tilt-long",
         SPHERE,

@@ -70,7 +70,14 @@ def test_low_snr_loop_is_stable_over_50_iterations(seed):
     """S/N 5 with the adaptive filter: the loop never ends worse than where it started."""
     cfg = load_config(
         MITHIC,
-        ["bench.snr=5", "bench.low_order_rms_nm=0", 'ff.basis="ptt"', 'bench.apodiser="none"'],
+        # the paper's plain integrator: at S/N 5 a leak costs the start (docs/control.md)
+        [
+            "bench.snr=5",
+            "bench.low_order_rms_nm=0",
+            'ff.basis="ptt"',
+            'bench.apodiser="none"',
+            "ff.leak=0",
+        ],
     )
     records, _summary = simulate(cfg, iterations=50, seed=seed)
     strehl = np.array([r.strehl for r in records])
@@ -88,6 +95,7 @@ def test_low_snr_without_filter_is_what_the_filter_fixes():
             'ff.basis="ptt"',
             'bench.apodiser="none"',
             'ff.filter="none"',
+            "ff.leak=0",
         ],
     )
     _, summary = simulate(cfg, iterations=25, seed=21)
