@@ -12,6 +12,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -54,6 +55,19 @@ def call_until_ok(endpoint: str, command: str, attempts: int = 60) -> object:
     raise AssertionError(f"the daemon did not take {command!r} on {endpoint}")
 
 
+def record_until_iterations(recorder: Recorder, commands: str, iterations: int = 8) -> None:
+    """Record until the loop has made ``iterations`` corrections (a loaded machine makes
+    them slowly), within a generous deadline."""
+    deadline = time.monotonic() + 90.0
+    while True:
+        recorder.run(duration_s=0.5)
+        status = call_until_ok(commands, "status")
+        assert isinstance(status, dict)
+        if status["iteration"] >= iterations:
+            return
+        assert time.monotonic() < deadline, f"{status['iteration']} iterations in 90 s"
+
+
 @pytest.mark.slow
 def test_records_the_daemon_and_replays_it_exactly(tmp_path):
     ports = free_ports(8)
@@ -87,7 +101,7 @@ def test_records_the_daemon_and_replays_it_exactly(tmp_path):
         with Recorder(writer, [telemetry, applied]) as recorder:
             recorder.run(duration_s=0.5)  # subscribed before the loop closes
             call_until_ok(commands, "start")
-            recorder.run(duration_s=1.5)
+            record_until_iterations(recorder, commands)
         with Client(commands, timeout_s=2.0) as client:
             client.shutdown()
         for proc, log in zip(procs, logs, strict=True):
@@ -123,7 +137,7 @@ def test_records_the_daemon_and_replays_it_exactly(tmp_path):
 
 def record_single_process_run(tmp_path: Path, *settings: str) -> Recording:
     """Record the telemetry socket of a one-process ``ffloop run`` (every frame and correction
-    published) over 1.5 s of closed loop, with ``settings`` as more ``--set`` overrides."""
+    published) over at least 8 iterations of closed loop, with ``settings`` as more ``--set`` overrides."""
     commands, telemetry = (f"tcp://127.0.0.1:{p}" for p in free_ports(2))
     overrides = [
         f"control.commands={commands}",
@@ -157,7 +171,7 @@ def record_single_process_run(tmp_path: Path, *settings: str) -> Recording:
         with Recorder(writer, [telemetry]) as recorder:
             recorder.run(duration_s=0.5)
             call_until_ok(commands, "start")
-            recorder.run(duration_s=1.5)
+            record_until_iterations(recorder, commands)
         with Client(commands, timeout_s=2.0) as client:
             client.shutdown()
         assert proc.wait(timeout=20) == 0, log.read_text()
