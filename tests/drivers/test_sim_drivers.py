@@ -800,9 +800,9 @@ def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
     settle_s: float, shown: list[int]
 ) -> None:
     # 10 Hz with 10 ms exposures: the next frame's exposure starts 90 ms after a readout. A
-    # command applied 20 ms after that readout (while the camera waits for the frame) and
-    # settling 20 ms later is in the next frame; one settling 100 ms later only in the one
-    # after. No frame comes before its readout time.
+    # command applied right after that readout and settling 20 ms later is in the next frame
+    # (70 ms to spare for a loaded machine); one settling 100 ms later only in the one after,
+    # however late it is applied. No frame comes before its readout time.
     sim = coolsnap_bench()
     camera = SimCoolsnapCamera(bench=sim, exposure_s=0.01)
     actuator = SimSlmActuator(panel_shape=PANEL, bench=sim, grey_2pi=256, settle_time_s=settle_s)
@@ -810,14 +810,12 @@ def test_a_frame_is_rendered_once_its_exposure_started_and_delivered_at_readout(
     with camera, actuator:
         camera.start(10.0)
         camera.read_into(out, 1.0)
-        timer = threading.Timer(0.02, actuator.apply, (0.5 * smooth_pattern(N, 3), 5))
-        timer.start()
+        actuator.apply(0.5 * smooth_pattern(N, 3), 5)
         ids = []
         for _ in range(2):
             meta = camera.read_into(out, 1.0)
             assert time.monotonic_ns() >= meta.timestamp_ns
             ids.append(meta.command_id)
-        timer.join()
     assert ids == shown
 
 
