@@ -14,6 +14,7 @@ from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
+from ffloop.ff.probe import with_probe
 from ffloop.ff.target import target_map_rad, with_target
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
@@ -54,6 +55,10 @@ def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engin
 
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
         engine = configured(build_engine(algorithm, geometry, settings), cfg)
+        try:
+            engine = with_probe(engine, ff_probe_rad(cfg), cfg.ff.probe_patterns)
+        except ValueError as exc:
+            raise ConfigError(f"ff.probe_rms_nm: {exc}") from None
         try:
             return with_target(engine, ff_target_rad(cfg, geometry.pupil))
         except ValueError as exc:
@@ -97,15 +102,25 @@ def ff_geometry(
     )
 
 
+def ff_wavelength_nm(cfg: Config) -> float:
+    """The F&F wavelength: the camera's ``wavelength_nm``, else the bench's."""
+    wavelength_nm: float = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
+    return wavelength_nm
+
+
+def ff_probe_rad(cfg: Config) -> float:
+    """``ff.probe_rms_nm`` in rad at the F&F wavelength (0: no probe)."""
+    return 2 * np.pi * cfg.ff.probe_rms_nm / ff_wavelength_nm(cfg)
+
+
 def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
     """``ff.target_modes_nm`` and ``ff.target_file`` on the F&F grid of ``pupil``, rad at
     the F&F wavelength (the camera's ``wavelength_nm``, else the bench's); None: flat."""
     f = cfg.ff
     if not f.target_modes_nm and f.target_file is None:
         return None
-    wavelength_nm = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
     try:
-        return target_map_rad(f.target_modes_nm, f.target_file, wavelength_nm, pupil)
+        return target_map_rad(f.target_modes_nm, f.target_file, ff_wavelength_nm(cfg), pupil)
     except ValueError as exc:
         raise ConfigError(f"ff.target: {exc}") from None
 
