@@ -218,6 +218,11 @@ class FFConfig(LoopParameters):
     # RMS 1 on the full disc), plus an optional map (FITS or .npz, rad or nm; ffloop.ff.target).
     target_modes_nm: dict[Annotated[int, Field(ge=2, le=300)], Finite] = Field(default_factory=dict)
     target_file: str | None = Field(None, min_length=1)
+    # A known even probe on every command, cycled in sign (ffloop.ff.probe), nm RMS at the
+    # F&F wavelength; 0: off. Up to 50 nm: F&F's small-phase model holds it at 677 nm.
+    probe_rms_nm: float = Field(0.0, ge=0, le=50)
+    probe_patterns: Literal[1, 2] = 2  # 1: +P -P; 2: +P1 +P2 -P1 -P2
+    probe_steps: int = Field(0, ge=0)  # the first N steps after each (re)start; 0: every step
 
 
 class Config(Strict):

@@ -279,24 +279,6 @@ PARAMETERS: Mapping[str, Parameter] = MappingProxyType(
                 engine=True,
             ),
             Parameter(
-                "probe_rms_nm",
-                float,
-                0.0,
-                "a known even probe added to every command, cycled in sign so each image "
-                "pair has an even diversity; nm RMS at the F&F wavelength, 0: off "
-                "(ffloop.ff.probe, docs/control.md)",
-                low=0.0,
-                high=100.0,
-            ),
-            Parameter(
-                "probe_patterns",
-                int,
-                2,
-                "the probe's patterns: 1 alternates one in sign, 2 cycles +P1 +P2 -P1 -P2",
-                low=1,
-                high=2,
-            ),
-            Parameter(
                 "noise_sigma",
                 float,
                 None,

@@ -51,12 +51,14 @@ def configured(engine: Engine, cfg: Config) -> Engine:
 def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engine]:
     """``build_engine`` with what the configuration adds to every engine a loop builds (the
     first, and those ``set algorithm`` or a rotation builds later): the engine's own settings
-    (``[ff.gs]``) and the target it holds (:func:`ff_target_rad`)."""
+    (``[ff.gs]``), its even probe (``ff.probe_rms_nm``) and the target it holds
+    (:func:`ff_target_rad`)."""
 
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
         engine = configured(build_engine(algorithm, geometry, settings), cfg)
         try:
-            engine = with_probe(engine, ff_probe_rad(cfg), cfg.ff.probe_patterns)
+            f = cfg.ff
+            engine = with_probe(engine, ff_probe_rad(cfg), f.probe_patterns, f.probe_steps)
         except ValueError as exc:
             raise ConfigError(f"ff.probe_rms_nm: {exc}") from None
         try:

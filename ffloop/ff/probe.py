@@ -136,11 +136,18 @@ class ProbedEngine:
         The probe's RMS over the pupil, rad at the engine's wavelength (> 0).
     n_patterns : {1, 2}
         One pattern, alternating in sign, or two, cycled as ``+P1, +P2, -P1, -P2``.
+    steps : int
+        Probe the first ``steps`` steps after each reset only (the loop's first corrections,
+        when its own diversity has the least even part), or every step (0).
     """
 
-    def __init__(self, engine: Engine, probe_rad: float, n_patterns: int = 2):
+    def __init__(self, engine: Engine, probe_rad: float, n_patterns: int = 2, steps: int = 0):
         if not (np.isfinite(probe_rad) and probe_rad > 0.0):
             raise ValueError(f"probe RMS must be > 0 rad, got {probe_rad}")
+        if steps < 0:
+            raise ValueError(f"probe steps must be >= 0 (0: every step), got {steps}")
+        self.steps = steps
+        self._probed = 0  # steps since the last reset that returned a probe
         self.engine = engine
         self.probe_rad = float(probe_rad)
         patterns = probe_rad * probe_patterns(engine, n_patterns)
@@ -187,6 +194,7 @@ class ProbedEngine:
     def reset(self) -> None:
         self.engine.reset()
         self._first = True
+        self._probed = 0
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
         if command_rad is None:
@@ -216,11 +224,15 @@ class ProbedEngine:
             np.matmul(response, self._synthesis, out=self._answer.ravel())
             self._engine_command += (sign * s.gain) * self._answer
         e.resync(self._engine_command)
-        self._phase = (self._phase + 1) % len(self.cycle)
+        if self.steps and self._probed >= self.steps:
+            self._phase = -1  # probed long enough: the next command carries none
+        else:
+            self._phase = (self._phase + 1) % len(self.cycle)
+            self._probed += 1
         np.add(self._engine_command, self.probe, out=self._command)
         return self._command
 
 
-def with_probe(engine: Engine, probe_rad: float, n_patterns: int = 2) -> Engine:
+def with_probe(engine: Engine, probe_rad: float, n_patterns: int = 2, steps: int = 0) -> Engine:
     """``engine`` with a probe of ``probe_rad`` RMS, or ``engine`` itself for 0 (off)."""
-    return engine if probe_rad == 0.0 else ProbedEngine(engine, probe_rad, n_patterns)
+    return engine if probe_rad == 0.0 else ProbedEngine(engine, probe_rad, n_patterns, steps)

@@ -85,6 +85,17 @@ def test_each_command_carries_the_next_probe_of_the_cycle(aberration):
         np.testing.assert_array_equal(probe, engine.cycle[k % 4])
 
 
+def test_a_probe_of_the_first_steps_stops_and_starts_again_at_a_reset(aberration):
+    engine = ProbedEngine(_engine(), PROBE_RAD, steps=3)
+    _, probes = _loop(engine, aberration, 5)
+    for k in range(3):
+        np.testing.assert_array_equal(probes[k], engine.cycle[k])
+    np.testing.assert_array_equal(probes[3:], 0.0)
+    engine.reset()
+    _, probes = _loop(engine, aberration, 1)
+    assert np.any(probes[0])
+
+
 def test_the_probe_is_not_integrated(aberration):
     """The controller's command (without the probe) converges as the plain engine's does,
     and carries none of the probe: without the add-back, the integrator answers each probe
@@ -173,6 +184,7 @@ def test_the_configuration_turns_it_on_at_the_f_and_f_wavelength():
     assert isinstance(engine, ProbedEngine)
     assert engine.probe_rad == pytest.approx(10 * NM)
     assert len(engine.cycle) == 2
+    assert ff_engine(load_config(DTTS, ["ff.probe_rms_nm=10", "ff.probe_steps=8"])).steps == 8
     assert not isinstance(ff_engine(load_config(DTTS, ["ff.probe_rms_nm=0"])), ProbedEngine)
 
 
@@ -181,6 +193,7 @@ def test_the_configuration_turns_it_on_at_the_f_and_f_wavelength():
     [
         (["ff.probe_rms_nm=-1"], "probe_rms_nm"),
         (["ff.probe_patterns=3"], "probe_patterns"),
+        (["ff.probe_steps=-1"], "probe_steps"),
         (["ff.probe_rms_nm=10", 'ff.basis="none"'], "modal basis"),
     ],
 )
