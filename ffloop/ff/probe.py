@@ -27,13 +27,12 @@ winds up on it.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from ffloop.ff.engines import Engine
 from ffloop.ff.settings import dm_smoothing_fwhm_px
 from ffloop.ff.smoothing import gaussian_filter
+from ffloop.ff.wrapper import EngineWrapper
 from ffloop.optics.fourier import mft_matrix
 
 __all__ = ["PROBE_PATTERNS", "ProbedEngine", "probe_patterns", "with_probe"]
@@ -112,20 +111,7 @@ def probe_patterns(engine: Engine, n_patterns: int) -> np.ndarray:
     return patterns
 
 
-class _Forwarded:
-    """An attribute of the wrapped engine, read and written through the wrapper."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, wrapper: ProbedEngine, owner: type | None = None) -> Any:
-        return getattr(wrapper.engine, self.name)
-
-    def __set__(self, wrapper: ProbedEngine, value: Any) -> None:
-        setattr(wrapper.engine, self.name, value)
-
-
-class ProbedEngine:
+class ProbedEngine(EngineWrapper):
     """An engine whose every command carries a known even probe, which it never integrates.
 
     Parameters
@@ -169,27 +155,6 @@ class ProbedEngine:
     def probe(self) -> np.ndarray:
         """The probe the last returned command carries (zero before the first step)."""
         return self._no_probe if self._phase < 0 else self.cycle[self._phase]
-
-    # -- the Engine protocol, passed through --------------------------------------
-
-    geometry = _Forwarded()
-    settings = _Forwarded()
-    n_pupil_px = _Forwarded()
-    fov_px = _Forwarded()
-    pupil = _Forwarded()
-    a2 = _Forwarded()
-    basis = _Forwarded()
-    coefficients = _Forwarded()
-    iteration = _Forwarded()
-    last_strehl = _Forwarded()
-    last_cutoff_px = _Forwarded()
-    last_noise_sigma = _Forwarded()
-
-    def prime(self, applied_rad: np.ndarray) -> None:
-        self.engine.prime(applied_rad)
-
-    def update(self, **changes: Any) -> None:
-        self.engine.update(**changes)
 
     def reset(self) -> None:
         self.engine.reset()

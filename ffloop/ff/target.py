@@ -24,7 +24,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -32,6 +31,7 @@ from ffloop.ff.engines import Engine
 from ffloop.ff.frame import orientation_index
 from ffloop.ff.settings import dm_smoothing_fwhm_px
 from ffloop.ff.smoothing import gaussian_filter
+from ffloop.ff.wrapper import EngineWrapper
 from ffloop.optics.fourier import mft_matrix, point_reflect_index
 from ffloop.optics.modes import zernike
 
@@ -79,20 +79,7 @@ MIN_EVEN_RAD = 1e-9  # rad RMS
 MAX_ODD_RAD = 1e-3  # rad RMS: 0.25 nm at 1536 nm, what rounding of a map leaves
 
 
-class _Forwarded:
-    """An attribute of the wrapped engine, read and written through the wrapper."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.name = name
-
-    def __get__(self, wrapper: TargetedEngine, owner: type | None = None) -> Any:
-        return getattr(wrapper.engine, self.name)
-
-    def __set__(self, wrapper: TargetedEngine, value: Any) -> None:
-        setattr(wrapper.engine, self.name, value)
-
-
-class TargetedEngine:
+class TargetedEngine(EngineWrapper):
     """An engine that converges to ``target_rad`` instead of a flat wavefront.
 
     Parameters
@@ -197,27 +184,6 @@ class TargetedEngine:
         h = max(0.05 * max(ct, d), 1e-4)
         up, down = difference(ct + h).ravel(), difference(ct - h).ravel()
         self.reading_slope = float(self._weight @ (up - down)) / (2 * h)
-
-    # -- the Engine protocol, passed through --------------------------------------
-
-    geometry = _Forwarded()
-    settings = _Forwarded()
-    n_pupil_px = _Forwarded()
-    fov_px = _Forwarded()
-    pupil = _Forwarded()
-    a2 = _Forwarded()
-    basis = _Forwarded()
-    coefficients = _Forwarded()
-    iteration = _Forwarded()
-    last_strehl = _Forwarded()
-    last_cutoff_px = _Forwarded()
-    last_noise_sigma = _Forwarded()
-
-    def prime(self, applied_rad: np.ndarray) -> None:
-        self.engine.prime(applied_rad)
-
-    def update(self, **changes: Any) -> None:
-        self.engine.update(**changes)
 
     def reset(self) -> None:
         self.engine.reset()

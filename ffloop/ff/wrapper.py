@@ -1,0 +1,55 @@
+"""An engine around an engine: what a wrapper passes through to the engine it wraps.
+
+The probe (``ffloop.ff.probe``) and the target (``ffloop.ff.target``) change what an engine
+is told and what it returns, through the :class:`~ffloop.ff.engines.Engine` protocol only. A
+wrapper sets ``engine`` and writes ``step``, ``reset`` and ``resync``; the protocol's
+attributes, ``prime`` and ``update`` are the wrapped engine's.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ffloop.ff.engines import Engine
+
+__all__ = ["EngineWrapper"]
+
+
+class _Forwarded:
+    """An attribute of the wrapped engine, read and written through the wrapper."""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, wrapper: EngineWrapper, owner: type | None = None) -> Any:
+        return getattr(wrapper.engine, self.name)
+
+    def __set__(self, wrapper: EngineWrapper, value: Any) -> None:
+        setattr(wrapper.engine, self.name, value)
+
+
+class EngineWrapper:
+    """The part of the Engine protocol a wrapper passes through to ``engine``."""
+
+    engine: Engine
+
+    geometry = _Forwarded()
+    settings = _Forwarded()
+    n_pupil_px = _Forwarded()
+    fov_px = _Forwarded()
+    pupil = _Forwarded()
+    a2 = _Forwarded()
+    basis = _Forwarded()
+    coefficients = _Forwarded()
+    iteration = _Forwarded()
+    last_strehl = _Forwarded()
+    last_cutoff_px = _Forwarded()
+    last_noise_sigma = _Forwarded()
+
+    def prime(self, applied_rad: np.ndarray) -> None:
+        self.engine.prime(applied_rad)
+
+    def update(self, **changes: Any) -> None:
+        self.engine.update(**changes)
