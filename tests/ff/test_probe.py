@@ -98,9 +98,10 @@ def test_a_probe_of_the_first_steps_stops_and_starts_again_at_a_reset(aberration
 
 def test_the_probe_is_not_integrated(aberration):
     """The controller's command (without the probe) converges as the plain engine's does,
-    and carries none of the probe: without the add-back, the integrator answers each probe
-    with its gain times F&F's reading of it (0.5-0.8 of the probe at gain 1), which this
-    measures along the probe. A resync every 7 steps (a clip) must not let it in either."""
+    and does not answer the probe: its change along each probe it saw averages out. Without
+    the add-back that average is 0.26 of the probe here; adding back the whole probe (as if
+    F&F read all of it) makes it 0.69. A resync every 7 steps (a clip) must not let the probe
+    in either."""
     pupil = make_pupil("vlt", N)
     plain, _ = _loop(_engine(), aberration, 150)
     for resync_every in (0, 7):
