@@ -1,5 +1,7 @@
 """A deliberate even probe (ffloop.ff.probe): known, cycled, never integrated, in the diversity."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -10,11 +12,11 @@ from ffloop.ff.probe import ProbedEngine
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.modes import zernike
 from ffloop.optics.pupils import make_pupil
-from tests.ff.test_target import DTTS
 
 N, FOV, Q = 40, 32, 3.5
 NM = 2 * np.pi / 1536.0  # rad per nm
 PROBE_RAD = 20 * NM
+DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
 
 
 def _engine(basis: str = "ptt+zernike", gain: float = 1.0) -> FastAndFurious:
