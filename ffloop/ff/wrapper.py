@@ -47,6 +47,9 @@ class EngineWrapper:
     last_strehl = _Forwarded()
     last_cutoff_px = _Forwarded()
     last_noise_sigma = _Forwarded()
+    # Not the protocol's: what the daemon reads of an engine that has it (FF-GS's pupil
+    # amplitude, worker_telemetry); missing on one that has not, as on the engine itself.
+    amplitude_estimate = _Forwarded()
 
     def prime(self, applied_rad: np.ndarray) -> None:
         self.engine.prime(applied_rad)

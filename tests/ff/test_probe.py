@@ -8,6 +8,7 @@ import pytest
 from ffloop.config import ConfigError, load_config
 from ffloop.ff.configure import ff_engine
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
+from ffloop.ff.engines import build_engine
 from ffloop.ff.probe import ProbedEngine
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.modes import zernike
@@ -203,3 +204,17 @@ def test_the_configuration_turns_it_on_at_the_f_and_f_wavelength():
 def test_a_bad_probe_is_refused_with_its_reason(overrides, match):
     with pytest.raises(ConfigError, match=match):
         ff_engine(load_config(DTTS, overrides))
+
+
+def test_the_wrapped_engines_extras_show_through_it():
+    """The daemon publishes FF-GS's pupil amplitude when the engine has one
+    (``getattr(engine, "amplitude_estimate", None)``): a probe around FF-GS must not hide it,
+    nor invent one around F&F."""
+    pupil = make_pupil("vlt", N)
+    geometry = FFGeometry(pupil=pupil, fov_px=FOV, sampling_px_per_lod=Q)
+    ffgs = build_engine("ff-gs", geometry, FFSettings())
+    assert (
+        getattr(ProbedEngine(ffgs, PROBE_RAD), "amplitude_estimate", None)
+        is ffgs.amplitude_estimate
+    )
+    assert getattr(ProbedEngine(_engine(), PROBE_RAD), "amplitude_estimate", None) is None
