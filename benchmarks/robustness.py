@@ -37,7 +37,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ffloop import metrics
 from ffloop.config import load_config
+from ffloop.drivers.sim.bench import OpticalBench
+from ffloop.optics.pupils import pupil_coordinates
 from ffloop.simulate import ClosedLoop
 
 CONFIGS = {
@@ -157,6 +160,19 @@ def trend_per_1000(strehl: np.ndarray) -> tuple[float | None, float | None, floa
     return float(slope), se, se * float(np.sqrt((1 + r1) / (1 - r1)))
 
 
+def tilt_free_strehl(bench: OpticalBench) -> float:
+    """The true Strehl with global tip and tilt taken out of the residual: what the fitting
+    limit compares with when the bench's tip-tilt loop owns them (it counts them corrected),
+    while the loop holds its own zero point and answers the jitter."""
+    phase = bench.residual_phase_rad()
+    amplitude = bench.amplitude
+    y, x = pupil_coordinates(phase.shape[0])
+    w = amplitude.ravel()
+    ramps = np.stack([np.ones_like(w), x.ravel(), y.ravel()])
+    fit = np.linalg.solve((ramps * w) @ ramps.T, (ramps * w) @ phase.ravel())
+    return metrics.true_strehl(phase - (fit @ ramps).reshape(phase.shape), amplitude)
+
+
 def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
     """One closed-loop run of a case on a bench with aberration draw ``seed``."""
     case = CASES[CASE_NAMES.index(case_name)]
@@ -164,7 +180,7 @@ def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
     cfg = load_config(CONFIGS[bench], [*case_overrides(case, bench), f"bench.seed={seed}"])
     t0 = time.perf_counter()
     loop = ClosedLoop(cfg, seed=seed)
-    strehl, residual = np.empty(n + 1), []
+    strehl, residual, tilt_free = np.empty(n + 1), [], []
     strehl[0] = loop.bench.true_strehl()
     tail_from = n + 1 - min(TAIL, n)
     for k in range(1, n + 1):
@@ -172,6 +188,7 @@ def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
         strehl[k] = loop.bench.true_strehl()
         if k >= tail_from:  # the residual is only reported over the tail: half the cost
             residual.append(loop.rms_to_target_nm())
+            tilt_free.append(tilt_free_strehl(loop.bench))
     reach = loop.reach()
     tail = strehl[-min(TAIL, n) :]
     limit = reach["fitting_limit_strehl"]
@@ -188,6 +205,7 @@ def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
         "last100_strehl": float(tail.mean()),
         "residual_last100_nm": float(np.mean(residual)),
         "fraction_of_limit": float(tail.mean() / limit),
+        "fraction_of_limit_tilt_free": float(np.mean(tilt_free) / limit),
         "trend_per_1000": slope,
         "trend_se": se,
         "trend_se_autocorr": se_corr,
@@ -211,6 +229,7 @@ COLUMNS = {
     "residual_last100_nm": ("residual nm", False),
     "fitting_limit_strehl": ("fitting limit", True),
     "fraction_of_limit": ("of limit", True),
+    "fraction_of_limit_tilt_free": ("of limit, tip-tilt out", True),
     "trend_per_1000": ("trend /1000 it", True),
 }
 
@@ -231,7 +250,8 @@ def aggregate(runs: list[dict]) -> list[dict]:
                 "diverged": sum(diverged(r) for r in group),
             }
             for key, (_, low_is_worse) in COLUMNS.items():
-                values = np.array([np.nan if r[key] is None else r[key] for r in group])
+                # a run kept from before a column was added has no value for it
+                values = np.array([np.nan if r.get(key) is None else r[key] for r in group])
                 if np.isnan(values).all():
                     row[key] = None
                     continue

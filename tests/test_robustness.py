@@ -127,3 +127,24 @@ def test_runs_kept_in_a_file_are_not_run_again(tmp_path, monkeypatch, capsys):
     rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| mithic |")]
     assert [ln.split("|")[2].strip() for ln in rows] == ["ideal", "band-0.03"]
     assert len(robustness.read_runs(runs)) == 2
+
+
+def test_the_tilt_free_strehl_takes_out_global_tilt_and_nothing_else():
+    from ffloop import metrics
+    from ffloop.optics.pupils import make_pupil, pupil_coordinates
+
+    pupil = make_pupil("vlt", 64)
+    y, x = pupil_coordinates(64)
+    focus = 0.3 * (2 * (x**2 + y**2) - 0.5)
+    tilt = 2.0 * x - 1.5 * y
+
+    class Bench:  # what tilt_free_strehl reads of an OpticalBench
+        amplitude = pupil
+
+        def residual_phase_rad(self) -> np.ndarray:
+            return (focus + tilt) * (pupil > 0)
+
+    expected = metrics.true_strehl(focus * (pupil > 0), pupil)
+    with_tilt = metrics.true_strehl(Bench().residual_phase_rad(), pupil)
+    assert with_tilt < expected - 0.2
+    assert robustness.tilt_free_strehl(Bench()) == pytest.approx(expected, rel=1e-3)
