@@ -175,6 +175,9 @@ def even_clip() -> None:
 
     from ffloop.ff import kernels
 
+    if not hasattr(kernels, "_signed_even_field"):
+        raise SystemExit("even-clip: ffloop.ff.kernels has no _signed_even_field to replace")
+
     @njit(cache=True, nogil=True, error_model="numpy", inline="never")
     def signed(pe, y, vd, yd, a2, pe_prev, v_prev, s, v):  # type: ignore[no-untyped-def]
         for j in range(v.size):
