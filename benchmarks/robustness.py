@@ -206,6 +206,7 @@ def run_one(bench: str, case_name: str, seed: int, iterations: int) -> dict:
         "residual_last100_nm": float(np.mean(residual)),
         "fraction_of_limit": float(tail.mean() / limit),
         "fraction_of_limit_tilt_free": float(np.mean(tilt_free) / limit),
+        "tip_tilt_loop": bool(loop.bench.tip_tilt is not None and loop.bench.tip_tilt.loop),
         "trend_per_1000": slope,
         "trend_se": se,
         "trend_se_autocorr": se_corr,
@@ -286,6 +287,14 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def held_fraction(run: dict) -> float:
+    """The share of the fitting limit a run held over its last 100 iterations, read as the
+    limit is: where the bench's tip-tilt loop owns global tip-tilt, the limit counts it
+    corrected, so the residual is taken without it (the loop's zero point and its answer to
+    the jitter are the case's, not F&F's)."""
+    return run["fraction_of_limit_tilt_free" if run.get("tip_tilt_loop") else "fraction_of_limit"]
+
+
 def acceptance(runs: list[dict]) -> list[str]:
     """Issue 14's criteria, on the runs there are: one line each, PASS or FAIL."""
     out = []
@@ -294,12 +303,18 @@ def acceptance(runs: list[dict]) -> list[str]:
             combined = [r for r in runs if r["bench"] == bench and r["case"] == case]
             if not combined:
                 continue
-            worst = min(r["fraction_of_limit"] for r in combined)
+            held = [held_fraction(r) for r in combined]
+            worst = min(held)
             ok = worst >= HOLD_FRACTION and not any(diverged(r) for r in combined)
+            tilt = (
+                " (global tip-tilt out: the DTTS loop's)"
+                if combined[0].get("tip_tilt_loop")
+                else ""
+            )
             out.append(
                 f"{'PASS' if ok else 'FAIL'} {bench} {case}: no divergence and the last "
-                f"100 hold >= {HOLD_FRACTION:.0%} of the fitting limit (worst seed "
-                f"{worst:.1%})"
+                f"100 hold >= {HOLD_FRACTION:.0%} of the fitting limit{tilt} on every seed "
+                f"(worst {worst:.1%}, mean {np.mean(held):.1%})"
             )
         gains = [r for r in runs if r["bench"] == bench and r["case"].startswith("dm-gain")]
         if gains:

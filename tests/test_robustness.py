@@ -148,3 +148,22 @@ def test_the_tilt_free_strehl_takes_out_global_tilt_and_nothing_else():
     with_tilt = metrics.true_strehl(Bench().residual_phase_rad(), pupil)
     assert with_tilt < expected - 0.2
     assert robustness.tilt_free_strehl(Bench()) == pytest.approx(expected, rel=1e-3)
+
+
+def test_the_criterion_reads_the_limit_without_tip_tilt_only_where_the_dtts_loop_owns_it():
+    def run(seed, plain, tilt_free, loop):
+        return {
+            "bench": "sphere",
+            "case": "all",
+            "seed": seed,
+            "fraction_of_limit": plain,
+            "fraction_of_limit_tilt_free": tilt_free,
+            "tip_tilt_loop": loop,
+            "initial_strehl": 0.5,
+            "last100_strehl": 0.9,
+        }
+
+    owned = robustness.acceptance([run(0, 0.88, 0.93, True), run(1, 0.89, 0.91, True)])
+    assert owned[0].startswith("PASS sphere all") and "worst 91.0%" in owned[0]
+    free = robustness.acceptance([run(0, 0.88, 0.93, False), run(1, 0.95, 0.96, False)])
+    assert free[0].startswith("FAIL sphere all") and "worst 88.0%" in free[0]
