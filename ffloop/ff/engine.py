@@ -19,7 +19,13 @@ import numpy as np
 
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
-from ffloop.ff.frame import SubPixelShift, centroid, focal_slots, orientation_index
+from ffloop.ff.frame import (
+    SubPixelShift,
+    cell_slots,
+    centroid,
+    focal_slots,
+    orientation_index,
+)
 from ffloop.ff.modal_layout import aligned_zeros, fold_quadrants, pack, parity_factors
 from ffloop.ff.settings import (  # the engine's inputs, importable from here as they were
     DM_ACTUATORS_ACROSS,
@@ -145,7 +151,19 @@ class FastAndFurious:
         # The fields are computed once per pixel pair (v is even, y odd): on one slot per
         # pair, then one per self-symmetric pixel, each slot with its pixels, radius
         # class, place in the diversity's parity blocks and signs (kernels.fields).
+        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
+        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         ks, rs = focal_slots(self._reflect_idx, fov)
+        # A field of view wider than the pupil grid (MITHIC's 100 px on 40) projects in
+        # the pupil plane, after the fields' inverse transform by parity blocks
+        # (modal_kernels.pupil_quadrants): far less data than the focal-plane matrices,
+        # which were most of that step's memory traffic. Its slots go in cell order, so
+        # that the fields write the parity blocks directly (kernels.fields_cells).
+        nh = (n + 1) // 2
+        n_folded = ks.size + np.count_nonzero(ks != rs)  # v on every slot, y on the pairs
+        pupil_plane = self.basis is not None and n_folded > 4 * nh * nh
+        if pupil_plane:
+            ks, rs = cell_slots(self._reflect_idx, fov)
         n_v = ks.size
         self._n_pairs = h = int(np.count_nonzero(ks != rs))
         self._pair_lo, self._pair_hi, self._self_idx = ks[:h], rs[:h], ks[h:]
@@ -194,22 +212,16 @@ class FastAndFurious:
         self._image_filtered = False
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
         self.smoothing_fwhm_px = fwhm
         sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
-        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         inv_scale = self.a0
         self._correction = np.zeros(n * n)
         if self.basis is not None:
             n_modes = self.basis.shape[0]
             # c_i = Re(sum G_i (v - i y)), G_i = iy^T (w B_i) iy (w: pupil weight): projected
-            # where the fields have fewer values. A field of view wider than the pupil
-            # grid (MITHIC's 100 px on 40) projects in the pupil plane, after the fields'
-            # inverse transform by parity blocks (modal_kernels.pupil_quadrants, [T_ee,
-            # T_oo] from v, [T_eo, T_oe] from y): far less data than the focal-plane
-            # matrices, which were most of that step's memory traffic.
-            nh = (n + 1) // 2
-            if self._folded.size > 4 * nh * nh:
+            # where the fields have fewer values (pupil_plane: [T_ee, T_oo] from v,
+            # [T_eo, T_oe] from y, modal_kernels.pupil_quadrants).
+            if pupil_plane:
                 self._inv = np.ascontiguousarray(
                     np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
                 )
@@ -255,6 +267,7 @@ class FastAndFurious:
             self._gauss = gaussian_matrix(n, sigma)
             self._gauss_t = np.ascontiguousarray(self._gauss.T)
             self.coefficients = np.zeros(0)
+            self._iwork = np.zeros(0, dtype=np.float32)
             self._zonal_tt = zonal_tip_tilt(self.pupil)
 
         # Work arrays.
@@ -554,6 +567,7 @@ class FastAndFurious:
                 self._pstate,
                 self._swork,
                 self._folded,
+                self._iwork,  # empty: no basis, no pupil-plane projection
                 True,
             )
         self._image_scale = scale if scale > 0.0 else 1.0

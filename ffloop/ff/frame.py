@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SubPixelShift", "centroid", "focal_slots", "orientation_index"]
+__all__ = ["SubPixelShift", "cell_slots", "centroid", "focal_slots", "orientation_index"]
 
 
 def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
@@ -34,6 +34,25 @@ def focal_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
     keep = informative & informative[reflect]
     pairs, selves = keep & (k < reflect), keep & (k == reflect)
     ks = np.concatenate([k[pairs], k[selves]])
+    return ks, reflect[ks]
+
+
+def cell_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`focal_slots`' pixels ordered by distance cell (|u_y|, |u_x|), for the
+    pupil-plane projection (kernels.fields_cells): each cell's slots then sit where its
+    parity blocks are, and the step reads them in order instead of through gather tables.
+
+    With na distances per axis and the cell q = |u_y| na + |u_x|: first one pair per cell
+    q = 1 .. na^2 - 1, its pixel k at (+|u_y|, +|u_x|) from the axis; then the second pair
+    of each cell off both axes, k at (+|u_y|, -|u_x|), row by row (|u_y|, |u_x| >= 1);
+    then the axis pixel. Every slot's k then has the signs (+, +) or (+, -).
+    """
+    c, na = fov // 2, (fov + 1) // 2
+    u = np.arange(na)
+    uy, ux = np.divmod(np.arange(1, na * na), na)
+    first = (c + uy) * fov + (c + ux)
+    second = ((c + u[1:, None]) * fov + (c - u[None, 1:])).ravel()
+    ks = np.concatenate([first, second, [c * fov + c]])
     return ks, reflect[ks]
 
 

@@ -264,24 +264,12 @@ def fields(
     is updated; ``work`` is (4, n_v). Returns the Strehl term S.
     """
     cls, qs, src_k, src_r = slot_idx[2], slot_idx[3], slot_idx[4], slot_idx[5]
-    a2, y_gain = slot_const[0], slot_const[1]
+    a2 = slot_const[0]
     n_v = cls.size
     n_pairs = folded.size - n_v
     pe_w, y_w, vd_w, yd_w = work[0], work[1], work[2], work[3]
-    # The gathers in a loop of their own: the arithmetic below then runs on contiguous
-    # arrays and vectorises. w, a^2 and the gain are even, so the filter
-    # w p + (1 - w) a^2 acts on p_e and p_o separately.
-    for j in range(n_v):
-        pk, pr = image[src_k[j]] * inv_scale, image[src_r[j]] * inv_scale
-        w = w_table[cls[j]]
-        pe_w[j] = a2[j] + w * (0.5 * (pk + pr) - a2[j])
-        y_w[j] = w * (0.5 * (pk - pr)) * y_gain[j]
-    s = 0.0
-    for i in range(core.shape[1]):
-        c, ref = core[0, i], core_ref[i]
-        s += (ref + w_table[core[1, i]] * (image[c] * inv_scale - ref)) * ref
-    s /= core_norm
-    s = min(max(s, 0.05), 1.0)
+    _filtered_parts(image, inv_scale, w_table, cls, src_k, src_r, a2, slot_const[1], pe_w, y_w)
+    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
     v_out = folded[:n_v]
     if have_div:
@@ -304,6 +292,197 @@ def fields(
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _filtered_parts(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    cls: np.ndarray,
+    src_k: np.ndarray,
+    src_r: np.ndarray,
+    a2: np.ndarray,
+    y_gain: np.ndarray,
+    pe: np.ndarray,
+    y: np.ndarray,
+) -> None:
+    """The filtered even part p_e and the odd field y = gain p_o at each slot.
+
+    The gathers in a loop of their own: the arithmetic after it then runs on contiguous
+    arrays and vectorises. w, a^2 and the gain are even, so the filter
+    w p + (1 - w) a^2 acts on p_e and p_o separately."""
+    for j in range(cls.size):
+        pk, pr = image[src_k[j]] * inv_scale, image[src_r[j]] * inv_scale
+        w = w_table[cls[j]]
+        pe[j] = a2[j] + w * (0.5 * (pk + pr) - a2[j])
+        y[j] = w * (0.5 * (pk - pr)) * y_gain[j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _strehl(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    core: np.ndarray,
+    core_ref: np.ndarray,
+    core_norm: float,
+) -> float:
+    """The Strehl term S: the filtered core's projection on the reference core."""
+    s = 0.0
+    for i in range(core.shape[1]):
+        c, ref = core[0, i], core_ref[i]
+        s += (ref + w_table[core[1, i]] * (image[c] * inv_scale - ref)) * ref
+    s /= core_norm
+    return min(max(s, 0.05), 1.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fields_cells(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    slot_idx: np.ndarray,
+    slot_const: np.ndarray,
+    core: np.ndarray,
+    core_ref: np.ndarray,
+    core_norm: float,
+    quad: np.ndarray,
+    have_div: bool,
+    pstate: np.ndarray,
+    work: np.ndarray,
+    blocks: np.ndarray,
+) -> float:
+    """:func:`fields` on slots in distance-cell order (frame.cell_slots), written straight
+    into the cells' parity blocks for the pupil-plane projection: ``blocks`` (4 na^2,)
+    float32 = [Vee, Yoe, Voo, Yeo] (modal_kernels.quadrant_transforms' input), each pixel
+    pair counted twice, the axis pixel once, y signed by side.
+
+    In that order each slot's diversity is at its own cell and its signs are those of its
+    segment (sy = +1; sx = +1, then -1 for the cells' second pairs): no index table, no
+    sign rows, no folded vector. The same numbers as :func:`fields` then
+    modal_kernels.pupil_quadrants: the signs and weights (+-1, +-2) are exact.
+    ``work`` is (>= 2, n_v); the other arguments are :func:`fields`'."""
+    cls, src_k, src_r = slot_idx[2], slot_idx[4], slot_idx[5]
+    a2, a = slot_const[0], slot_const[2]
+    n_v = cls.size
+    pe, y = work[0], work[1]
+    _filtered_parts(image, inv_scale, w_table, cls, src_k, src_r, a2, slot_const[1], pe, y)
+    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
+    pe_prev, v_prev = pstate[0], pstate[1]
+    na = quad.shape[1]
+    nb = na * na
+    n1 = nb - 1  # the cells' first pairs: slots 0 .. nb - 2 at cells 1 .. nb - 1
+    if n_v != n1 + (na - 1) * (na - 1) + 1 or blocks.size < 4 * nb:
+        raise ValueError("fields_cells: slots not in cell order, or blocks too small")
+    qf = quad.ravel()
+    ee, eo, oe, oo = qf[:nb], qf[nb : 2 * nb], qf[2 * nb : 3 * nb], qf[3 * nb :]
+    # (first slot, last, first cell, sx) of each run of slots that meets consecutive cells
+    for r in range(na + 1):
+        if r == 0:
+            j0, j1, q0, sx = 0, n1, 1, 1.0
+        elif r < na:
+            j0 = n1 + (r - 1) * (na - 1)
+            j1, q0, sx = j0 + na - 1, r * na + 1, -1.0
+        else:
+            j0, j1, q0, sx = n_v - 1, n_v, 0, 1.0
+        q1 = q0 + j1 - j0
+        if have_div:
+            _signed_even_field_cells(
+                pe[j0:j1],
+                y[j0:j1],
+                ee[q0:q1],
+                eo[q0:q1],
+                oe[q0:q1],
+                oo[q0:q1],
+                sx,
+                a2[j0:j1],
+                pe_prev[j0:j1],
+                v_prev[j0:j1],
+                s,
+            )
+        else:
+            _signed_even_field_first(pe[j0:j1], y[j0:j1], a[j0:j1], a2[j0:j1], s, v_prev[j0:j1])
+            pe_prev[j0:j1] = pe[j0:j1]
+    _cell_blocks(v_prev, y, na, blocks)
+    return s
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field_cells(
+    pe: np.ndarray,
+    y: np.ndarray,
+    ee: np.ndarray,
+    eo: np.ndarray,
+    oe: np.ndarray,
+    oo: np.ndarray,
+    sx: float,
+    a2: np.ndarray,
+    pe_prev: np.ndarray,
+    v_prev: np.ndarray,
+    s: float,
+) -> None:
+    """:func:`_signed_even_field` on a run of slots at consecutive cells, their
+    diversity read in place (sy = +1, ``sx`` the run's sign); v and p_e replace the last
+    step's in ``v_prev`` and ``pe_prev``."""
+    for j in range(pe.size):
+        d = ee[j] - sx * oo[j]
+        yd = -(sx * eo[j] + oe[j])
+        v = _signed_v(pe[j], y[j], d, yd, a2[j], pe_prev[j], v_prev[j], s)
+        pe_prev[j] = pe[j]
+        v_prev[j] = v
+
+
+@njit(cache=True, nogil=True, inline="never")
+def _cell_blocks(v: np.ndarray, y: np.ndarray, na: int, blocks: np.ndarray) -> None:
+    """The fields of cell-ordered slots into the cells' parity blocks (see
+    :func:`fields_cells`): a cell's first pair (signs +, +) and its second (+, -)."""
+    nb = na * na
+    n1 = nb - 1
+    vee, yoe = blocks[:nb], blocks[nb : 2 * nb]
+    voo, yeo = blocks[2 * nb : 3 * nb], blocks[3 * nb : 4 * nb]
+    centre = v[v.size - 1]  # the axis pixel: once, and no odd part
+    vee[0] = centre
+    voo[0] = centre
+    yoe[0] = 0.0
+    yeo[0] = 0.0
+    for q in range(1, na):  # |u_y| = 0: one pair
+        vee[q] = 2.0 * v[q - 1]
+        voo[q] = 2.0 * v[q - 1]
+        yoe[q] = 2.0 * y[q - 1]
+        yeo[q] = 2.0 * y[q - 1]
+    for r in range(1, na):
+        q0, j0 = r * na, n1 + (r - 1) * (na - 1) - 1
+        vee[q0] = 2.0 * v[q0 - 1]  # |u_x| = 0: one pair
+        voo[q0] = 2.0 * v[q0 - 1]
+        yoe[q0] = 2.0 * y[q0 - 1]
+        yeo[q0] = 2.0 * y[q0 - 1]
+        for q in range(q0 + 1, q0 + na):
+            a, b = 2.0 * v[q - 1], 2.0 * v[j0 + q - q0]
+            c, d = 2.0 * y[q - 1], 2.0 * y[j0 + q - q0]
+            vee[q] = a + b
+            voo[q] = a - b
+            yoe[q] = c + d
+            yeo[q] = c - d
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _signed_v(
+    pe: float,
+    y: float,
+    d: float,
+    yd: float,
+    a2: float,
+    pe_prev: float,
+    v_prev: float,
+    s: float,
+) -> float:
+    """|v| from Eq. 5, its sign from the diversity's even part ``d`` (Eq. 6), or where the
+    diversity has none, from the last even field."""
+    vabs = np.sqrt(abs(pe - (s * a2 + y * y)))
+    num = (pe - pe_prev + d * d + yd * yd - 2.0 * y * yd) * d
+    num = num if abs(d) > 1e-9 else v_prev + d
+    return vabs if num > 0.0 else (-vabs if num < 0.0 else 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
 def _signed_even_field(
     pe: np.ndarray,
     y: np.ndarray,
@@ -319,11 +498,7 @@ def _signed_even_field(
     even part, from the last even field. Contiguous arrays only (vectorises); a call of
     its own, so that the compiler sees few arrays to check for overlap."""
     for j in range(v.size):
-        vabs = np.sqrt(abs(pe[j] - (s * a2[j] + y[j] * y[j])))
-        d = vd[j]
-        num = (pe[j] - pe_prev[j] + d * d + yd[j] * yd[j] - 2.0 * y[j] * yd[j]) * d
-        num = num if abs(d) > 1e-9 else v_prev[j] + d
-        v[j] = vabs if num > 0.0 else (-vabs if num < 0.0 else 0.0)
+        v[j] = _signed_v(pe[j], y[j], vd[j], yd[j], a2[j], pe_prev[j], v_prev[j], s)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="never")
@@ -382,6 +557,7 @@ def focal_stages(
     pstate: np.ndarray,
     swork: np.ndarray,
     folded: np.ndarray,
+    blocks: np.ndarray,
     unfold: bool,
 ) -> StepResult:
     """Normalise, filter, transform the diversity and compute the fields (Eqs. 1-9).
@@ -392,7 +568,8 @@ def focal_stages(
     ``w_table`` holds the sigmoid weight of each distinct radius, then as many ones (the
     weights of no filter), then :func:`window_table`'s factors. ``fstate`` is
     (3, fov*fov): [a copy of ``image``, v, y], v and y written only if ``unfold`` (the
-    modal step reads ``folded``).
+    modal step reads ``folded``). With ``blocks`` not empty the slots are in cell order
+    and the fields go to the cells' parity blocks instead (:func:`fields_cells`).
     The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
@@ -425,21 +602,38 @@ def focal_stages(
         w = w_table[n_radii:]  # a row of ones kept after the sigmoid table
     if have_div:
         diversity_transform(applied, applied_prev, pupil, fwd, dwork, quad)
-    strehl = fields(
-        image,
-        1.0 / scale,
-        w,
-        slot_idx,
-        slot_const,
-        core,
-        core_ref,
-        core_norm,
-        quad,
-        have_div,
-        pstate,
-        swork,
-        folded,
-    )
+    if blocks.size > 0:
+        strehl = fields_cells(
+            image,
+            1.0 / scale,
+            w,
+            slot_idx,
+            slot_const,
+            core,
+            core_ref,
+            core_norm,
+            quad,
+            have_div,
+            pstate,
+            swork,
+            blocks,
+        )
+    else:
+        strehl = fields(
+            image,
+            1.0 / scale,
+            w,
+            slot_idx,
+            slot_const,
+            core,
+            core_ref,
+            core_norm,
+            quad,
+            have_div,
+            pstate,
+            swork,
+            folded,
+        )
     if unfold:
         unfold_fields(folded, slot_idx, fstate[1:])
     return OK, scale, sigma, rc, strehl

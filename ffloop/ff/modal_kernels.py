@@ -151,6 +151,17 @@ def pupil_quadrants(
         flat[2 * nb + q] = cell_coef[2, q] * a + cell_coef[3, q] * b  # Voo
         flat[nb + q] = cell_coef[4, q] * c + cell_coef[5, q] * d  # Yoe
         flat[3 * nb + q] = cell_coef[6, q] * c + cell_coef[7, q] * d  # Yeo
+    quadrant_transforms(inv, work, out)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def quadrant_transforms(inv: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
+    """:func:`pupil_quadrants`' folded inverse MFT of the cells' parity blocks, which
+    ``work`` starts with: (2, 2 na, na) = [[Vee; Yoe], [Voo; Yeo]] (the step's fields
+    write them there, kernels.fields_cells)."""
+    na, nh = inv.shape[2], inv.shape[1]
+    nb = na * na
+    blocks = work[: 4 * nb].reshape((2, 2 * na, na))
     half = work[4 * nb : 4 * nb + 4 * na * nh].reshape((2, 2 * na, nh))
     re, im = inv[0], inv[1]
     np.dot(blocks[0], re.T, half[0])
@@ -353,6 +364,34 @@ def _cube(buf: np.ndarray, layout: np.ndarray, slot: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
+def _project(
+    x: np.ndarray,
+    n_v: int,
+    f64: np.ndarray,
+    i32: np.ndarray,
+    f32: np.ndarray,
+    layout: np.ndarray,
+    coefficients: np.ndarray,
+    correction: np.ndarray,
+) -> None:
+    """:func:`modal_correction` of ``x`` (the focal slots' fields or the pupil's parity
+    blocks) with the packed projection and synthesis."""
+    modal_correction(
+        x,
+        n_v,
+        _mat(f32, layout, PROJ_V),
+        _mat(f32, layout, PROJ_Y),
+        _mat(f64, layout, LIFT),
+        _mat(f32, layout, SYNTH_E),
+        _mat(f32, layout, SYNTH_O),
+        _flat(i32, layout, COLS),
+        _flat(f32, layout, FWORK),
+        coefficients,
+        correction,
+    )
+
+
+@njit(cache=True, nogil=True)
 def step_modal(
     image: np.ndarray,
     applied: np.ndarray,
@@ -377,6 +416,12 @@ def step_modal(
     leaves the command and the loop state as they were."""
     scalars = _flat(f64, layout, SCALARS)
     folded = _flat(f64, layout, FOLDED)
+    # The pupil-plane projection: the fields write the cells' parity blocks, which start
+    # its work array (the slots are in cell order); else they write ``folded``.
+    iwork, pquad = _flat(f32, layout, IWORK), _cube(f32, layout, PQUAD)
+    quad = _cube(f32, layout, QUAD)
+    cells = pquad.size > 0
+    blocks = iwork[: 4 * quad.shape[1] * quad.shape[2]] if cells else iwork[:0]
     status, scale, sigma, rc, strehl = focal_stages(
         image,
         scalars[0],
@@ -395,7 +440,7 @@ def step_modal(
         _flat(f64, layout, PUPIL),
         _cube(f32, layout, FWD),
         _flat(f32, layout, DWORK),
-        _cube(f32, layout, QUAD),
+        quad,
         _mat(i32, layout, SLOT_IDX),
         _mat(f64, layout, SLOT_CONST),
         _mat(i32, layout, CORE),
@@ -405,30 +450,19 @@ def step_modal(
         _mat(f64, layout, PSTATE),
         _mat(f64, layout, SWORK),
         folded,
+        blocks,
         False,
     )
     if status != OK:
         return status, scale, sigma, rc, strehl
     correction = _flat(f64, layout, CORRECTION)
     coefficients = _flat(f32, layout, COEFFICIENTS)
-    fields_to_modes(
-        folded,
-        layout[SLOT_IDX, 2],
-        _mat(i32, layout, CELL_IDX),
-        _mat(f32, layout, CELL_COEF),
-        _cube(f32, layout, INV),
-        _flat(f32, layout, IWORK),
-        _cube(f32, layout, PQUAD),
-        _mat(f32, layout, PROJ_V),
-        _mat(f32, layout, PROJ_Y),
-        _mat(f64, layout, LIFT),
-        _mat(f32, layout, SYNTH_E),
-        _mat(f32, layout, SYNTH_O),
-        _flat(i32, layout, COLS),
-        _flat(f32, layout, FWORK),
-        coefficients,
-        correction,
-    )
+    if cells:
+        quadrant_transforms(_cube(f32, layout, INV), iwork, pquad)
+        x = pquad.ravel()
+        _project(x, x.size // 2, f64, i32, f32, layout, coefficients, correction)
+    else:
+        _project(folded, layout[SLOT_IDX, 2], f64, i32, f32, layout, coefficients, correction)
     if free_modes:
         remove_modes(
             coefficients, _mat(f64, layout, FREE_Q), _mat(f64, layout, FREE_MAPS), correction

@@ -308,3 +308,45 @@ def test_commands_are_bitwise_reproducible_across_engines():
         )
     for other in runs[1:]:
         np.testing.assert_array_equal(other, runs[0])
+
+
+@pytest.mark.parametrize("fov, n, ops", [(100, 40, ()), (101, 41, ("transpose", "flip_x"))])
+@pytest.mark.parametrize("have_div", [True, False])
+def test_cell_ordered_fields_write_the_gathered_parity_blocks(fov, n, ops, have_div):
+    """The step's fields in cell order (a field wider than the pupil grid) give bit for
+    bit what the general fields and the gather into the cells give: the same parity
+    blocks, the same inverse transform, the same state for the next step."""
+    q = 3.3
+    pupil = clear_pupil(n)
+    e = FastAndFurious(FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=q, orientation=ops))
+    assert e._pquad.size > 0
+    rng = np.random.default_rng(6)
+    w = mft_matrix(n, fov, q)
+    for _ in range(3):  # a loop state to start from
+        phase = rng.standard_normal((n, n)) * 0.1
+        frame = np.abs(w @ (pupil * np.exp(1j * phase)) @ w.T) ** 2 * 1e4
+        e.step(frame + rng.normal(0, 1, frame.shape), rng.standard_normal((n, n)) * 0.01)
+    image = frame.ravel()
+    na = e._quad.shape[1]
+    quad = rng.standard_normal(e._quad.shape).astype(np.float32)
+    args = (image, 1.0 / e._image_scale, e.filter.table, e._slot_idx, e._slot_const)
+    core = (e._core, e._core_ref, e._core_norm, quad, have_div)
+
+    pstate_general, folded = e._pstate.copy(), np.zeros(e._folded.size)
+    s_general = kernels.fields(
+        *args, *core, pstate_general, np.zeros((4, e._pstate.shape[1])), folded
+    )
+    general = np.zeros_like(e._pquad)
+    modal_kernels.pupil_quadrants(
+        folded, e._cell_idx, e._cell_coef, e._inv, np.zeros_like(e._iwork), general
+    )
+    pstate_cells, iwork = e._pstate.copy(), np.zeros_like(e._iwork)
+    s_cells = kernels.fields_cells(
+        *args, *core, pstate_cells, np.zeros((2, e._pstate.shape[1])), iwork[: 4 * na * na]
+    )
+    cells = np.zeros_like(e._pquad)
+    modal_kernels.quadrant_transforms(e._inv, iwork, cells)
+    assert s_cells == s_general
+    np.testing.assert_array_equal(pstate_cells, pstate_general)
+    np.testing.assert_array_equal(cells, general)
+    assert np.abs(cells).max() > 0
