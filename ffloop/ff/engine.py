@@ -187,8 +187,12 @@ class FastAndFurious:
         self._slot_const = np.stack(
             [self.a2.ravel()[ks], np.zeros(n_v), self.a.ravel()[ks], sy * sx, sx, sy]
         )
-        self._pstate = np.zeros((2, n_v))  # [p_e, v] of the last step
-        self._swork = np.zeros((4, n_v))
+        # The pupil-plane step reads its slots from tables laid out by distance cell
+        # (kernels.fields_cells), [p_e, v] of the last step kept in that layout too.
+        self._cell_src, self._cell_const, self._cell_place = self._cell_layout(na, pupil_plane)
+        n_state = self._cell_const.shape[1] if pupil_plane else n_v
+        self._pstate = np.zeros((2, n_state))  # [p_e, v] of the last step
+        self._swork = np.zeros((2 if pupil_plane else 4, n_state))
         self._folded = np.zeros(n_v + h)  # [v on each slot, y on each pair slot]
         oy, ox = g.reference_offset_px
         self._recentre = None
@@ -205,10 +209,12 @@ class FastAndFurious:
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
         self._centroid_work = np.empty((fov, fov))
 
-        # Focal-plane state [image, v, y]: the last image (as normalise() leaves it, or
-        # the step's copy of the camera's), v and y on the grid for the no-basis path.
+        # Focal-plane state [image, v, y]: the image as normalise() leaves it, v and y on
+        # the grid for the no-basis path. The step does not copy its frame: it keeps the
+        # array it read (the caller's, or the recentred copy) for ``image``.
         self._fstate = np.zeros((3, fov * fov))
-        self._image_scale: float | None = None  # the step's flux scale: row 0 is its camera image
+        self._step_frame = self._fstate[0]
+        self._image_scale: float | None = None  # the step's flux scale, for _step_frame
         self._image_filtered = False
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
@@ -300,6 +306,7 @@ class FastAndFurious:
             "dwork": (self, "_dwork"),
             "quad": (self, "_quad"),
             "slot_const": (self, "_slot_const"),
+            "cell_const": (self, "_cell_const"),
             "core_ref": (self, "_core_ref"),
             "fstate": (self, "_fstate"),
             "pstate": (self, "_pstate"),
@@ -311,6 +318,7 @@ class FastAndFurious:
             "scalars": (self, "_scalars"),
             "corner": (self, "_corner_src"),
             "slot_idx": (self, "_slot_idx"),
+            "cell_src": (self, "_cell_src"),
             "core": (self, "_core"),
             "cols": (self, "_synth_cols"),
             "cell_idx": (self, "_cell_idx"),
@@ -341,6 +349,28 @@ class FastAndFurious:
         self._prime_f32: np.ndarray | None = None
         self._prime_image = np.zeros(0)
         self._layout = layout
+
+    def _cell_layout(self, na: int, pupil_plane: bool) -> tuple[np.ndarray, ...]:
+        """kernels.fields_cells' tables: each slot's [radius class, k and r in the camera
+        image] and [a^2, gain, a] at its place (its cell, plus na^2 for a cell's second
+        pair, whose pixel k lies at -|u_x|), the fillers of the cells on an axis holding
+        the axis pixel with zero weights; and each slot's place. Empty without
+        pupil_plane."""
+        if not pupil_plane:
+            return np.zeros((3, 0), np.int32), np.zeros((3, 0)), np.zeros(0, np.int64)
+        nb = na * na
+        cells, sx, sy = self._slot_idx[3], self._slot_const[4], self._slot_const[5]
+        if np.any(sy < 0):
+            raise ValueError("pupil-plane slots must have their pixel k at +|u_y|")
+        place = cells + nb * (sx < 0)
+        if np.unique(place).size != place.size:
+            raise ValueError("two slots at one place of the cell layout")
+        centre = int(np.flatnonzero(cells == 0)[0])
+        src = np.repeat(self._slot_idx[[2, 4, 5], centre : centre + 1], 2 * nb, axis=1)
+        src[:, place] = self._slot_idx[[2, 4, 5]]
+        const = np.zeros((3, 2 * nb))
+        const[:, place] = self._slot_const[:3]
+        return src, const, place
 
     def _cell_tables(self, na: int) -> tuple[np.ndarray, np.ndarray]:
         """modal_kernels.pupil_quadrants' gather tables: for each distance cell
@@ -373,6 +403,8 @@ class FastAndFurious:
         self._p: np.ndarray = self._fstate[0].reshape(fov, fov)
         self._vy = self._fstate[1:].reshape(2, fov, fov)  # [v, y]
         self._pe_prev, self._v_prev = self._pstate
+        # The slot constants the step reads: the cell layout's when it has one.
+        self._field_const = self._cell_const if self._cell_const.size else self._slot_const
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
         self._pupil_flat = self.pupil.ravel()
@@ -393,6 +425,8 @@ class FastAndFurious:
     def _set_epsilon(self, epsilon: float) -> None:
         a, a2 = self._slot_const[2], self._slot_const[0]
         np.divide(a, 2 * a2 + epsilon, out=self._slot_const[1])
+        if self._cell_place.size:
+            self._cell_const[1, self._cell_place] = self._slot_const[1]
         self._epsilon = epsilon
 
     @staticmethod
@@ -427,7 +461,7 @@ class FastAndFurious:
         self.iteration = 0
         self._applied_prev[:] = 0.0
         self._pe_prev[:] = 0.0
-        np.sign(self._slot_const[2], out=self._v_prev)  # sign(v0) = sign(a)
+        np.sign(self._field_const[2], out=self._v_prev)  # sign(v0) = sign(a)
         self.coefficients[:] = 0.0
         self.last_strehl = float("nan")
         self.last_cutoff_px = float("nan")
@@ -482,10 +516,13 @@ class FastAndFurious:
 
     @property
     def image(self) -> np.ndarray:
-        """The last normalised (and filtered) image, in the F&F frame."""
+        """The last normalised (and filtered) image, in the F&F frame.
+
+        After a step it is made from the frame that step was given, not from a copy (the
+        step spares itself one): read it before the caller overwrites that array."""
         p = self._p
         if self._image_scale is not None:  # the step reads the camera image at its slots
-            p = self._fstate[0][self._orient_idx].reshape(p.shape) / self._image_scale
+            p = self._step_frame[self._orient_idx].reshape(p.shape) / self._image_scale
         if not self._image_filtered:
             return p
         # The step filters the pixel pairs, not the image: apply its window here.
@@ -495,13 +532,14 @@ class FastAndFurious:
 
     def filtered_image(self, image_out: np.ndarray, window_out: np.ndarray) -> None:
         """:attr:`image` and the filter's window of the last step (ones with no filter)
-        into the given (fov, fov) float arrays, without allocating."""
+        into the given (fov, fov) float arrays, without allocating (as :attr:`image`, from
+        the frame the last step was given)."""
         if self._image_scale is None:  # normalise() alone: no step has filtered it
             np.copyto(image_out, self.image)
             window_out[...] = 1.0
             return
         kernels.filtered_image(
-            self._fstate[0],
+            self._step_frame,
             self._orient_idx,
             self._image_scale,
             self.filter.table,
@@ -570,6 +608,7 @@ class FastAndFurious:
                 self._iwork,  # empty: no basis, no pupil-plane projection
                 True,
             )
+        self._step_frame = frame
         self._image_scale = scale if scale > 0.0 else 1.0
         if status != kernels.OK:
             raise ValueError(_REJECTED[status])

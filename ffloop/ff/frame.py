@@ -38,9 +38,9 @@ def focal_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def cell_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`focal_slots`' pixels ordered by distance cell (|u_y|, |u_x|), for the
-    pupil-plane projection (kernels.fields_cells): each cell's slots then sit where its
-    parity blocks are, and the step reads them in order instead of through gather tables.
+    """:func:`focal_slots`' pixels by distance cell (|u_y|, |u_x|), each pair's pixel k
+    on the side kernels.fields_cells takes (the pupil-plane step lays its slots out by
+    cell, each read with its half's signs instead of its own).
 
     With na distances per axis and the cell q = |u_y| na + |u_x|: first one pair per cell
     q = 1 .. na^2 - 1, its pixel k at (+|u_y|, +|u_x|) from the axis; then the second pair

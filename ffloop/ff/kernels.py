@@ -339,8 +339,8 @@ def fields_cells(
     image: np.ndarray,
     inv_scale: float,
     w_table: np.ndarray,
-    slot_idx: np.ndarray,
-    slot_const: np.ndarray,
+    cell_src: np.ndarray,
+    cell_const: np.ndarray,
     core: np.ndarray,
     core_ref: np.ndarray,
     core_norm: float,
@@ -350,58 +350,54 @@ def fields_cells(
     work: np.ndarray,
     blocks: np.ndarray,
 ) -> float:
-    """:func:`fields` on slots in distance-cell order (frame.cell_slots), written straight
-    into the cells' parity blocks for the pupil-plane projection: ``blocks`` (4 na^2,)
-    float32 = [Vee, Yoe, Voo, Yeo] (modal_kernels.quadrant_transforms' input), each pixel
-    pair counted twice, the axis pixel once, y signed by side.
+    """:func:`fields` on the slots laid out by distance cell, written straight into the
+    cells' parity blocks for the pupil-plane projection: ``blocks`` (4 na^2,) float32 =
+    [Vee, Yoe, Voo, Yeo] (modal_kernels.quadrant_transforms' input), each pixel pair
+    counted twice, the axis pixel once, y signed by side.
 
-    In that order each slot's diversity is at its own cell and its signs are those of its
-    segment (sy = +1; sx = +1, then -1 for the cells' second pairs): no index table, no
-    sign rows, no folded vector. The same numbers as :func:`fields` then
-    modal_kernels.pupil_quadrants: the signs and weights (+-1, +-2) are exact.
-    ``work`` is (>= 2, n_v); the other arguments are :func:`fields`'."""
-    cls, src_k, src_r = slot_idx[2], slot_idx[4], slot_idx[5]
-    a2, a = slot_const[0], slot_const[2]
-    n_v = cls.size
-    pe, y = work[0], work[1]
-    _filtered_parts(image, inv_scale, w_table, cls, src_k, src_r, a2, slot_const[1], pe, y)
-    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
-    pe_prev, v_prev = pstate[0], pstate[1]
+    Each cell q = |u_y| na + |u_x| has two places, q and na^2 + q: its first pair, k at
+    (+|u_y|, +|u_x|) from the axis (the axis pixel itself at cell 0), and its second,
+    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds the
+    axis pixel with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
+    diversity is at its own cell and its signs are its half's (sy = +1; sx = +1, then
+    -1): no index table, no sign rows, no folded vector. ``cell_src`` (3, 2 na^2) int:
+    [radius class, k and r in ``image``]; ``cell_const`` (3, 2 na^2): [a^2, the gain,
+    a]; ``pstate`` (2, 2 na^2), ``work`` (>= 2, 2 na^2). The same numbers as
+    :func:`fields` then modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
+    a2, a = cell_const[0], cell_const[2]
     na = quad.shape[1]
     nb = na * na
-    n1 = nb - 1  # the cells' first pairs: slots 0 .. nb - 2 at cells 1 .. nb - 1
-    if n_v != n1 + (na - 1) * (na - 1) + 1 or blocks.size < 4 * nb:
-        raise ValueError("fields_cells: slots not in cell order, or blocks too small")
+    if cell_src.shape[1] != 2 * nb or blocks.size < 4 * nb:
+        raise ValueError("fields_cells: cell tables or blocks misshapen")
+    pe, y = work[0, : 2 * nb], work[1, : 2 * nb]
+    _filtered_parts(
+        image, inv_scale, w_table, cell_src[0], cell_src[1], cell_src[2], a2, cell_const[1], pe, y
+    )
+    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
+    pe_prev, v_prev = pstate[0], pstate[1]
     qf = quad.ravel()
     ee, eo, oe, oo = qf[:nb], qf[nb : 2 * nb], qf[2 * nb : 3 * nb], qf[3 * nb :]
-    # (first slot, last, first cell, sx) of each run of slots that meets consecutive cells
-    for r in range(na + 1):
-        if r == 0:
-            j0, j1, q0, sx = 0, n1, 1, 1.0
-        elif r < na:
-            j0 = n1 + (r - 1) * (na - 1)
-            j1, q0, sx = j0 + na - 1, r * na + 1, -1.0
-        else:
-            j0, j1, q0, sx = n_v - 1, n_v, 0, 1.0
-        q1 = q0 + j1 - j0
+    for half in range(2):
+        h = slice(half * nb, (half + 1) * nb)
         if have_div:
+            sx = 1.0 if half == 0 else -1.0
             _signed_even_field_cells(
-                pe[j0:j1],
-                y[j0:j1],
-                ee[q0:q1],
-                eo[q0:q1],
-                oe[q0:q1],
-                oo[q0:q1],
-                sx,
-                a2[j0:j1],
-                pe_prev[j0:j1],
-                v_prev[j0:j1],
-                s,
+                pe[h], y[h], ee, eo, oe, oo, sx, a2[h], pe_prev[h], v_prev[h], s
             )
         else:
-            _signed_even_field_first(pe[j0:j1], y[j0:j1], a[j0:j1], a2[j0:j1], s, v_prev[j0:j1])
-            pe_prev[j0:j1] = pe[j0:j1]
-    _cell_blocks(v_prev, y, na, blocks)
+            _signed_even_field_first(pe[h], y[h], a[h], a2[h], s, v_prev[h])
+            pe_prev[h] = pe[h]
+    v0, v1, y0, y1 = v_prev[:nb], v_prev[nb:], y[:nb], y[nb:]
+    _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
+    _sum_diff(y0, y1, blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
+    # The cells on an axis have one pair (their second place is a filler), the axis
+    # pixel counts once and has no odd part.
+    for q in range(na):
+        for c in (q, q * na):
+            blocks[c] = blocks[2 * nb + c] = 2.0 * v0[c]
+            blocks[nb + c] = blocks[3 * nb + c] = 2.0 * y0[c]
+    blocks[0] = blocks[2 * nb] = v0[0]
+    blocks[nb] = blocks[3 * nb] = 0.0
     return s
 
 
@@ -419,9 +415,9 @@ def _signed_even_field_cells(
     v_prev: np.ndarray,
     s: float,
 ) -> None:
-    """:func:`_signed_even_field` on a run of slots at consecutive cells, their
-    diversity read in place (sy = +1, ``sx`` the run's sign); v and p_e replace the last
-    step's in ``v_prev`` and ``pe_prev``."""
+    """:func:`_signed_even_field` on one place per cell, the diversity read at its own
+    cell (sy = +1, ``sx`` the half's sign); v and p_e replace the last step's in
+    ``v_prev`` and ``pe_prev``."""
     for j in range(pe.size):
         d = ee[j] - sx * oo[j]
         yd = -(sx * eo[j] + oe[j])
@@ -431,36 +427,12 @@ def _signed_even_field_cells(
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _cell_blocks(v: np.ndarray, y: np.ndarray, na: int, blocks: np.ndarray) -> None:
-    """The fields of cell-ordered slots into the cells' parity blocks (see
-    :func:`fields_cells`): a cell's first pair (signs +, +) and its second (+, -)."""
-    nb = na * na
-    n1 = nb - 1
-    vee, yoe = blocks[:nb], blocks[nb : 2 * nb]
-    voo, yeo = blocks[2 * nb : 3 * nb], blocks[3 * nb : 4 * nb]
-    centre = v[v.size - 1]  # the axis pixel: once, and no odd part
-    vee[0] = centre
-    voo[0] = centre
-    yoe[0] = 0.0
-    yeo[0] = 0.0
-    for q in range(1, na):  # |u_y| = 0: one pair
-        vee[q] = 2.0 * v[q - 1]
-        voo[q] = 2.0 * v[q - 1]
-        yoe[q] = 2.0 * y[q - 1]
-        yeo[q] = 2.0 * y[q - 1]
-    for r in range(1, na):
-        q0, j0 = r * na, n1 + (r - 1) * (na - 1) - 1
-        vee[q0] = 2.0 * v[q0 - 1]  # |u_x| = 0: one pair
-        voo[q0] = 2.0 * v[q0 - 1]
-        yoe[q0] = 2.0 * y[q0 - 1]
-        yeo[q0] = 2.0 * y[q0 - 1]
-        for q in range(q0 + 1, q0 + na):
-            a, b = 2.0 * v[q - 1], 2.0 * v[j0 + q - q0]
-            c, d = 2.0 * y[q - 1], 2.0 * y[j0 + q - q0]
-            vee[q] = a + b
-            voo[q] = a - b
-            yoe[q] = c + d
-            yeo[q] = c - d
+def _sum_diff(x0: np.ndarray, x1: np.ndarray, total: np.ndarray, diff: np.ndarray) -> None:
+    """total = 2 x0 + 2 x1, diff = 2 x0 - 2 x1 (float32 out): a cell's two pairs."""
+    for q in range(x0.size):
+        a, b = 2.0 * x0[q], 2.0 * x1[q]
+        total[q] = a + b
+        diff[q] = a - b
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -567,24 +539,23 @@ def focal_stages(
     pixel radii (rows 0-2, padded), and [max r_c, r_c step, n peaks, n radii] (row 3).
     ``w_table`` holds the sigmoid weight of each distinct radius, then as many ones (the
     weights of no filter), then :func:`window_table`'s factors. ``fstate`` is
-    (3, fov*fov): [a copy of ``image``, v, y], v and y written only if ``unfold`` (the
-    modal step reads ``folded``). With ``blocks`` not empty the slots are in cell order
-    and the fields go to the cells' parity blocks instead (:func:`fields_cells`).
+    (3, fov*fov): [the engine's normalised image, v, y], v and y written only if
+    ``unfold`` (the modal step reads ``folded``), row 0 never (the engine keeps the
+    camera image the step read, for FastAndFurious.image). With ``blocks`` not empty the fields go to the cells'
+    parity blocks instead (:func:`fields_cells`, ``slot_idx`` and ``slot_const`` then its
+    ``cell_src`` and ``cell_const``).
     The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
-    frame (status != OK) nothing but the image copy has been written.
+    frame (status != OK) nothing has been written.
     """
-    p = fstate[0]
-    for k in range(p.size):
-        p[k] = image[k]  # for FastAndFurious.image
     scale, sigma = flux_noise(image, a2_sum, corner)
     if scale <= 0.0:
         return NO_FLUX, scale, sigma, np.nan, np.nan
     # A frame whose total flux is within a few noise sigmas of zero would set the
     # normalisation, and so the loop gain, at random: reject it (the loop holds).
     noise = sigma if noise_sigma < 0.0 else noise_sigma
-    if scale * a2_sum < min_flux_snr * noise * np.sqrt(p.size):
+    if scale * a2_sum < min_flux_snr * noise * np.sqrt(image.size):
         return LOW_FLUX, scale, sigma, np.nan, np.nan
     n_peaks, n_radii = int(filt[3, 2]), int(filt[3, 3])
     max_rc = filt[3, 0]

@@ -281,6 +281,7 @@ F64_SLOTS = (
     "applied_prev",
     "pupil",
     "slot_const",
+    "cell_const",
     "core_ref",
     "fstate",
     "pstate",
@@ -293,7 +294,7 @@ F64_SLOTS = (
     "free_q",
     "free_maps",
 )
-I32_SLOTS = ("corner", "slot_idx", "core", "cols", "cell_idx")
+I32_SLOTS = ("corner", "slot_idx", "cell_src", "core", "cols", "cell_idx")
 F32_SLOTS = (
     "fwd",
     "dwork",
@@ -316,6 +317,7 @@ F32_SLOTS = (
     APPLIED_PREV,
     PUPIL,
     SLOT_CONST,
+    CELL_CONST,
     CORE_REF,
     FSTATE,
     PSTATE,
@@ -328,7 +330,9 @@ F32_SLOTS = (
     FREE_Q,
     FREE_MAPS,
 ) = range(len(F64_SLOTS))
-CORNER, SLOT_IDX, CORE, COLS, CELL_IDX = range(len(F64_SLOTS), len(F64_SLOTS) + len(I32_SLOTS))
+CORNER, SLOT_IDX, CELL_SRC, CORE, COLS, CELL_IDX = range(
+    len(F64_SLOTS), len(F64_SLOTS) + len(I32_SLOTS)
+)
 (
     FWD,
     DWORK,
@@ -441,8 +445,8 @@ def step_modal(
         _cube(f32, layout, FWD),
         _flat(f32, layout, DWORK),
         quad,
-        _mat(i32, layout, SLOT_IDX),
-        _mat(f64, layout, SLOT_CONST),
+        _mat(i32, layout, CELL_SRC if cells else SLOT_IDX),
+        _mat(f64, layout, CELL_CONST if cells else SLOT_CONST),
         _mat(i32, layout, CORE),
         _flat(f64, layout, CORE_REF),
         scalars[1],

@@ -312,9 +312,9 @@ def test_commands_are_bitwise_reproducible_across_engines():
 
 @pytest.mark.parametrize("fov, n, ops", [(100, 40, ()), (101, 41, ("transpose", "flip_x"))])
 @pytest.mark.parametrize("have_div", [True, False])
-def test_cell_ordered_fields_write_the_gathered_parity_blocks(fov, n, ops, have_div):
-    """The step's fields in cell order (a field wider than the pupil grid) give bit for
-    bit what the general fields and the gather into the cells give: the same parity
+def test_cell_layout_fields_write_the_gathered_parity_blocks(fov, n, ops, have_div):
+    """The step's fields in the cell layout (a field wider than the pupil grid) give bit
+    for bit what the general fields and the gather into the cells give: the same parity
     blocks, the same inverse transform, the same state for the next step."""
     q = 3.3
     pupil = clear_pupil(n)
@@ -329,12 +329,14 @@ def test_cell_ordered_fields_write_the_gathered_parity_blocks(fov, n, ops, have_
     image = frame.ravel()
     na = e._quad.shape[1]
     quad = rng.standard_normal(e._quad.shape).astype(np.float32)
-    args = (image, 1.0 / e._image_scale, e.filter.table, e._slot_idx, e._slot_const)
-    core = (e._core, e._core_ref, e._core_norm, quad, have_div)
+    common = (image, 1.0 / e._image_scale, e.filter.table)
+    rest = (e._core, e._core_ref, e._core_norm, quad, have_div)
+    place = e._cell_place
 
-    pstate_general, folded = e._pstate.copy(), np.zeros(e._folded.size)
+    pstate_general, folded = e._pstate[:, place].copy(), np.zeros(e._folded.size)
+    work = np.zeros((4, place.size))
     s_general = kernels.fields(
-        *args, *core, pstate_general, np.zeros((4, e._pstate.shape[1])), folded
+        *common, e._slot_idx, e._slot_const, *rest, pstate_general, work, folded
     )
     general = np.zeros_like(e._pquad)
     modal_kernels.pupil_quadrants(
@@ -342,11 +344,17 @@ def test_cell_ordered_fields_write_the_gathered_parity_blocks(fov, n, ops, have_
     )
     pstate_cells, iwork = e._pstate.copy(), np.zeros_like(e._iwork)
     s_cells = kernels.fields_cells(
-        *args, *core, pstate_cells, np.zeros((2, e._pstate.shape[1])), iwork[: 4 * na * na]
+        *common,
+        e._cell_src,
+        e._cell_const,
+        *rest,
+        pstate_cells,
+        np.zeros_like(e._swork),
+        iwork[: 4 * na * na],
     )
     cells = np.zeros_like(e._pquad)
     modal_kernels.quadrant_transforms(e._inv, iwork, cells)
     assert s_cells == s_general
-    np.testing.assert_array_equal(pstate_cells, pstate_general)
+    np.testing.assert_array_equal(pstate_cells[:, place], pstate_general)
     np.testing.assert_array_equal(cells, general)
     assert np.abs(cells).max() > 0
