@@ -340,10 +340,25 @@ class FastAndFurious:
             (modal_kernels.I32_SLOTS, np.int32),
             (modal_kernels.F32_SLOTS, np.float32),
         ]
-        groups = [(slots, t, {s: getattr(*owners[s]) for s in slots}) for slots, t in dtypes]
+        # What this engine's step does not read is packed empty (prime() copies the
+        # buffers whole, to warm them): the frame state, and on each projection's path
+        # the other one's slot tables and fields.
+        unread = {"fstate"}
+        unread |= (
+            {"slot_const", "folded", "cell_idx", "cell_coef"}
+            if self._cell_place.size
+            else {"cell_const"}
+        )
+
+        def packed(slot: str) -> np.ndarray:
+            a: np.ndarray = getattr(*owners[slot])
+            return np.zeros((*a.shape[:-1], 0), a.dtype) if slot in unread else a
+
+        groups = [(slots, t, {s: packed(s) for s in slots}) for slots, t in dtypes]
         buffers, views, layout = pack(groups)
         for slot, view in views.items():
-            setattr(*owners[slot], view)
+            if slot not in unread:
+                setattr(*owners[slot], view)
         self._f64, self._i32, self._f32 = buffers
         self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
         self._prime_f32: np.ndarray | None = None
