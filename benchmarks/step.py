@@ -98,6 +98,28 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
     f = e.filter
     applied = commands[1].ravel()
     inv_scale = 1.0 / e._image_scale
+    cells = e._cell_place.size > 0
+
+    def project(k: int) -> None:
+        x, n_v = e._folded, e._folded.size - e._n_pairs
+        if cells:
+            modal_kernels.quadrant_transforms(e._inv, e._iwork, e._pquad)
+            x = e._pquad.ravel()
+            n_v = x.size // 2
+        modal_kernels.modal_correction(
+            x,
+            n_v,
+            e._proj_v,
+            e._proj_y,
+            e._lift,
+            e._synth_e,
+            e._synth_o,
+            e._synth_cols,
+            e._fwork,
+            e.coefficients,
+            e._correction,
+        )
+
     stages = {
         # The flux and the noise; the fields normalise the pixels as they read them.
         "normalise + noise": lambda k: kernels.flux_noise(
@@ -122,41 +144,47 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
         "diversity MFT": lambda k: kernels.diversity_transform(
             applied, e._applied_prev_flat, e._pupil_flat, e._fwd, e._dwork, e._quad
         ),
-        "fields (Eqs. 4-8)": lambda k: kernels.fields(
-            frames[k].ravel(),
-            inv_scale,
-            f.table,
-            e._slot_idx,
-            e._slot_const,
-            e._core,
-            e._core_ref,
-            e._core_norm,
-            e._quad,
-            True,
-            e._pstate,
-            e._swork,
-            e._folded,
+        # The pupil-plane step (a field wider than the pupil grid) writes the cells'
+        # parity blocks from its cell layout; the focal one writes the folded fields.
+        "fields (Eqs. 4-8)": (
+            (
+                lambda k: kernels.fields_cells(
+                    frames[k].ravel(),
+                    inv_scale,
+                    f.table,
+                    e._cell_src,
+                    e._cell_const,
+                    e._core,
+                    e._core_ref,
+                    e._core_norm,
+                    e._quad,
+                    True,
+                    e._pstate,
+                    e._swork,
+                    e._iwork[: 4 * e._quad[0].size],
+                )
+            )
+            if cells
+            else (
+                lambda k: kernels.fields(
+                    frames[k].ravel(),
+                    inv_scale,
+                    f.table,
+                    e._slot_idx,
+                    e._slot_const,
+                    e._core,
+                    e._core_ref,
+                    e._core_norm,
+                    e._quad,
+                    True,
+                    e._pstate,
+                    e._swork,
+                    e._folded,
+                )
+            )
         ),
-        # The projection in the pupil plane (a field wider than the pupil grid) includes
-        # the fields' inverse transform.
-        "projection + synthesis": lambda k: modal_kernels.fields_to_modes(
-            e._folded,
-            e._folded.size - e._n_pairs,
-            e._cell_idx,
-            e._cell_coef,
-            e._inv,
-            e._iwork,
-            e._pquad,
-            e._proj_v,
-            e._proj_y,
-            e._lift,
-            e._synth_e,
-            e._synth_o,
-            e._synth_cols,
-            e._fwork,
-            e.coefficients,
-            e._correction,
-        ),
+        # In the pupil plane it includes the fields' inverse transform.
+        "projection + synthesis": project,
         # From the controller's own last command: the loop's steady state.
         "integrate": lambda k: modal_kernels.integrate(
             applied, e._correction, 1.0, 0.0, False, e._command_flat, e._applied_prev_flat
