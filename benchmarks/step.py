@@ -120,6 +120,30 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             e._correction,
         )
 
+    # The pupil-plane step (a field wider than the pupil grid) writes the cells' parity
+    # blocks from its cell layout; the focal one writes the folded fields.
+    fields_kernel, tables, fields_out = (
+        (kernels.fields_cells, (e._cell_src, e._cell_const), e._iwork[: 4 * e._quad[0].size])
+        if cells
+        else (kernels.fields, (e._slot_idx, e._slot_const), e._folded)
+    )
+
+    def fields(k: int) -> None:
+        fields_kernel(
+            frames[k].ravel(),
+            inv_scale,
+            f.table,
+            *tables,
+            e._core,
+            e._core_ref,
+            e._core_norm,
+            e._quad,
+            True,
+            e._pstate,
+            e._swork,
+            fields_out,
+        )
+
     stages = {
         # The flux and the noise; the fields normalise the pixels as they read them.
         "normalise + noise": lambda k: kernels.flux_noise(
@@ -144,45 +168,7 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
         "diversity MFT": lambda k: kernels.diversity_transform(
             applied, e._applied_prev_flat, e._pupil_flat, e._fwd, e._dwork, e._quad
         ),
-        # The pupil-plane step (a field wider than the pupil grid) writes the cells'
-        # parity blocks from its cell layout; the focal one writes the folded fields.
-        "fields (Eqs. 4-8)": (
-            (
-                lambda k: kernels.fields_cells(
-                    frames[k].ravel(),
-                    inv_scale,
-                    f.table,
-                    e._cell_src,
-                    e._cell_const,
-                    e._core,
-                    e._core_ref,
-                    e._core_norm,
-                    e._quad,
-                    True,
-                    e._pstate,
-                    e._swork,
-                    e._iwork[: 4 * e._quad[0].size],
-                )
-            )
-            if cells
-            else (
-                lambda k: kernels.fields(
-                    frames[k].ravel(),
-                    inv_scale,
-                    f.table,
-                    e._slot_idx,
-                    e._slot_const,
-                    e._core,
-                    e._core_ref,
-                    e._core_norm,
-                    e._quad,
-                    True,
-                    e._pstate,
-                    e._swork,
-                    e._folded,
-                )
-            )
-        ),
+        "fields (Eqs. 4-8)": fields,
         # In the pupil plane it includes the fields' inverse transform.
         "projection + synthesis": project,
         # From the controller's own last command: the loop's steady state.

@@ -573,38 +573,11 @@ def focal_stages(
         w = w_table[n_radii:]  # a row of ones kept after the sigmoid table
     if have_div:
         diversity_transform(applied, applied_prev, pupil, fwd, dwork, quad)
+    args = (image, 1.0 / scale, w, slot_idx, slot_const, core, core_ref, core_norm, quad)
     if blocks.size > 0:
-        strehl = fields_cells(
-            image,
-            1.0 / scale,
-            w,
-            slot_idx,
-            slot_const,
-            core,
-            core_ref,
-            core_norm,
-            quad,
-            have_div,
-            pstate,
-            swork,
-            blocks,
-        )
+        strehl = fields_cells(*args, have_div, pstate, swork, blocks)
     else:
-        strehl = fields(
-            image,
-            1.0 / scale,
-            w,
-            slot_idx,
-            slot_const,
-            core,
-            core_ref,
-            core_norm,
-            quad,
-            have_div,
-            pstate,
-            swork,
-            folded,
-        )
+        strehl = fields(*args, have_div, pstate, swork, folded)
     if unfold:
         unfold_fields(folded, slot_idx, fstate[1:])
     return OK, scale, sigma, rc, strehl
