@@ -358,3 +358,33 @@ def test_cell_layout_fields_write_the_gathered_parity_blocks(fov, n, ops, have_d
     np.testing.assert_array_equal(pstate_cells[:, place], pstate_general)
     np.testing.assert_array_equal(cells, general)
     assert np.abs(cells).max() > 0
+
+
+@pytest.mark.parametrize("fov, n, ops", [(100, 40, ()), (101, 40, ("flip_y", "transpose"))])
+def test_pupil_plane_step_matches_the_reference_step(fov, n, ops):
+    """A field wider than the pupil grid (MITHIC's): the cell-layout fields and the
+    pupil-plane projection give the plain padded-FFT step's commands, with the filter and
+    the diversity (the same tolerance as the focal-plane path's test in tests/test_engine.py)."""
+    from ffloop.ff.reference import ReferenceFF
+
+    q = 3.3
+    pupil = clear_pupil(n)
+    geometry = FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=q, orientation=ops)
+    engine, ref = FastAndFurious(geometry), ReferenceFF(geometry)
+    assert engine._pquad.size > 0
+    rng = np.random.default_rng(8)
+    w = mft_matrix(n, fov, q)
+    x = np.arange(n) - (n - 1) / 2
+    aberration = 0.4 * np.sin(2 * np.pi * x / n)[:, None] + 0.3 * (x[None, :] / n) ** 2 * 8
+    orient = engine._orient_idx
+    inverse = np.argsort(orient)
+    cmd = np.zeros((n, n))
+    for _ in range(4):
+        field = w @ (pupil * np.exp(1j * (aberration + cmd))) @ w.T
+        img = np.abs(field) ** 2 / engine.a0**2 * 2e3 + rng.normal(0, 1.0, (fov, fov))
+        camera = img.ravel()[inverse].reshape(fov, fov)  # what the oriented camera sees
+        assert np.array_equal(camera.ravel()[orient], img.ravel())
+        c_ref = ref.step(camera, cmd)
+        c_engine = engine.step(camera, cmd).copy()
+        np.testing.assert_allclose(c_engine, c_ref, atol=2e-5 * np.abs(c_ref).max())
+        cmd = c_engine
