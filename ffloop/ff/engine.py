@@ -148,17 +148,18 @@ class FastAndFurious:
         self._core = np.stack(
             [self._orient_idx[self._core_idx], f.radius_class.ravel()[self._core_idx]]
         )
+        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
+        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         # The fields are computed once per pixel pair (v is even, y odd): on one slot per
         # pair, then one per self-symmetric pixel, each slot with its pixels, radius
         # class, place in the diversity's parity blocks and signs (kernels.fields).
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
-        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         ks, rs = focal_slots(self._reflect_idx, fov)
         # A field of view wider than the pupil grid (MITHIC's 100 px on 40) projects in
         # the pupil plane, after the fields' inverse transform by parity blocks
         # (modal_kernels.pupil_quadrants): far less data than the focal-plane matrices,
-        # which were most of that step's memory traffic. Its slots go in cell order, so
-        # that the fields write the parity blocks directly (kernels.fields_cells).
+        # which were most of that step's memory traffic. Its slots are taken with k on the
+        # side the cell layout reads (frame.cell_slots), so that the step's fields write
+        # the parity blocks directly (kernels.fields_cells).
         nh = (n + 1) // 2
         n_folded = ks.size + np.count_nonzero(ks != rs)  # v on every slot, y on the pairs
         pupil_plane = self.basis is not None and n_folded > 4 * nh * nh

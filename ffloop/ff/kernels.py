@@ -541,9 +541,9 @@ def focal_stages(
     weights of no filter), then :func:`window_table`'s factors. ``fstate`` is
     (3, fov*fov): [the engine's normalised image, v, y], v and y written only if
     ``unfold`` (the modal step reads ``folded``), row 0 never (the engine keeps the
-    camera image the step read, for FastAndFurious.image). With ``blocks`` not empty the fields go to the cells'
-    parity blocks instead (:func:`fields_cells`, ``slot_idx`` and ``slot_const`` then its
-    ``cell_src`` and ``cell_const``).
+    camera image the step read, for FastAndFurious.image). With ``blocks`` not empty the
+    fields go to the cells' parity blocks instead (:func:`fields_cells`, ``slot_idx`` and
+    ``slot_const`` then its ``cell_src`` and ``cell_const``).
     The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
