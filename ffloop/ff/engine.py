@@ -19,7 +19,13 @@ import numpy as np
 
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
-from ffloop.ff.frame import SubPixelShift, centroid, focal_slots, orientation_index
+from ffloop.ff.frame import (
+    SubPixelShift,
+    cell_slots,
+    centroid,
+    focal_slots,
+    orientation_index,
+)
 from ffloop.ff.modal_layout import aligned_zeros, fold_quadrants, pack, parity_factors
 from ffloop.ff.settings import (  # the engine's inputs, importable from here as they were
     DM_ACTUATORS_ACROSS,
@@ -142,10 +148,23 @@ class FastAndFurious:
         self._core = np.stack(
             [self._orient_idx[self._core_idx], f.radius_class.ravel()[self._core_idx]]
         )
+        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
+        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         # The fields are computed once per pixel pair (v is even, y odd): on one slot per
         # pair, then one per self-symmetric pixel, each slot with its pixels, radius
         # class, place in the diversity's parity blocks and signs (kernels.fields).
         ks, rs = focal_slots(self._reflect_idx, fov)
+        # A field of view wider than the pupil grid (MITHIC's 100 px on 40) projects in
+        # the pupil plane, after the fields' inverse transform by parity blocks
+        # (modal_kernels.pupil_quadrants): far less data than the focal-plane matrices,
+        # which were most of that step's memory traffic. Its slots are taken with k on the
+        # side the cell layout reads (frame.cell_slots), so that the step's fields write
+        # the parity blocks directly (kernels.fields_cells).
+        nh = (n + 1) // 2
+        n_folded = ks.size + np.count_nonzero(ks != rs)  # v on every slot, y on the pairs
+        pupil_plane = self.basis is not None and n_folded > 4 * nh * nh
+        if pupil_plane:
+            ks, rs = cell_slots(self._reflect_idx, fov)
         n_v = ks.size
         self._n_pairs = h = int(np.count_nonzero(ks != rs))
         self._pair_lo, self._pair_hi, self._self_idx = ks[:h], rs[:h], ks[h:]
@@ -169,8 +188,12 @@ class FastAndFurious:
         self._slot_const = np.stack(
             [self.a2.ravel()[ks], np.zeros(n_v), self.a.ravel()[ks], sy * sx, sx, sy]
         )
-        self._pstate = np.zeros((2, n_v))  # [p_e, v] of the last step
-        self._swork = np.zeros((4, n_v))
+        # The pupil-plane step reads its slots from tables laid out by distance cell
+        # (kernels.fields_cells), [p_e, v] of the last step kept in that layout too.
+        self._cell_src, self._cell_const, self._cell_place = self._cell_layout(na, pupil_plane)
+        n_state = self._cell_const.shape[1] if pupil_plane else n_v
+        self._pstate = np.zeros((2, n_state))  # [p_e, v] of the last step
+        self._swork = np.zeros((2 if pupil_plane else 4, n_state))
         self._folded = np.zeros(n_v + h)  # [v on each slot, y on each pair slot]
         oy, ox = g.reference_offset_px
         self._recentre = None
@@ -187,29 +210,25 @@ class FastAndFurious:
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
         self._centroid_work = np.empty((fov, fov))
 
-        # Focal-plane state [image, v, y]: the last image (as normalise() leaves it, or
-        # the step's copy of the camera's), v and y on the grid for the no-basis path.
+        # Focal-plane state [image, v, y]: the image as normalise() leaves it, v and y on
+        # the grid for the no-basis path. The step does not copy its frame: it keeps the
+        # array it read (the caller's, or the recentred copy) for ``image``.
         self._fstate = np.zeros((3, fov * fov))
-        self._image_scale: float | None = None  # the step's flux scale: row 0 is its camera image
+        self._step_frame = self._fstate[0]
+        self._image_scale: float | None = None  # the step's flux scale, for _step_frame
         self._image_filtered = False
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
         self.smoothing_fwhm_px = fwhm
         sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
-        self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         inv_scale = self.a0
         self._correction = np.zeros(n * n)
         if self.basis is not None:
             n_modes = self.basis.shape[0]
             # c_i = Re(sum G_i (v - i y)), G_i = iy^T (w B_i) iy (w: pupil weight): projected
-            # where the fields have fewer values. A field of view wider than the pupil
-            # grid (MITHIC's 100 px on 40) projects in the pupil plane, after the fields'
-            # inverse transform by parity blocks (modal_kernels.pupil_quadrants, [T_ee,
-            # T_oo] from v, [T_eo, T_oe] from y): far less data than the focal-plane
-            # matrices, which were most of that step's memory traffic.
-            nh = (n + 1) // 2
-            if self._folded.size > 4 * nh * nh:
+            # where the fields have fewer values (pupil_plane: [T_ee, T_oo] from v,
+            # [T_eo, T_oe] from y, modal_kernels.pupil_quadrants).
+            if pupil_plane:
                 self._inv = np.ascontiguousarray(
                     np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
                 )
@@ -255,6 +274,7 @@ class FastAndFurious:
             self._gauss = gaussian_matrix(n, sigma)
             self._gauss_t = np.ascontiguousarray(self._gauss.T)
             self.coefficients = np.zeros(0)
+            self._iwork = np.zeros(0, dtype=np.float32)
             self._zonal_tt = zonal_tip_tilt(self.pupil)
 
         # Work arrays.
@@ -287,6 +307,7 @@ class FastAndFurious:
             "dwork": (self, "_dwork"),
             "quad": (self, "_quad"),
             "slot_const": (self, "_slot_const"),
+            "cell_const": (self, "_cell_const"),
             "core_ref": (self, "_core_ref"),
             "fstate": (self, "_fstate"),
             "pstate": (self, "_pstate"),
@@ -298,6 +319,7 @@ class FastAndFurious:
             "scalars": (self, "_scalars"),
             "corner": (self, "_corner_src"),
             "slot_idx": (self, "_slot_idx"),
+            "cell_src": (self, "_cell_src"),
             "core": (self, "_core"),
             "cols": (self, "_synth_cols"),
             "cell_idx": (self, "_cell_idx"),
@@ -319,15 +341,52 @@ class FastAndFurious:
             (modal_kernels.I32_SLOTS, np.int32),
             (modal_kernels.F32_SLOTS, np.float32),
         ]
-        groups = [(slots, t, {s: getattr(*owners[s]) for s in slots}) for slots, t in dtypes]
+        # What this engine's step does not read is packed empty (prime() copies the
+        # buffers whole, to warm them): the frame state, and on each projection's path
+        # the other one's slot tables and fields.
+        unread = {"fstate"}
+        unread |= (
+            {"slot_const", "folded", "cell_idx", "cell_coef"}
+            if self._cell_place.size
+            else {"cell_const"}
+        )
+
+        def packed(slot: str) -> np.ndarray:
+            a: np.ndarray = getattr(*owners[slot])
+            return np.zeros((*a.shape[:-1], 0), a.dtype) if slot in unread else a
+
+        groups = [(slots, t, {s: packed(s) for s in slots}) for slots, t in dtypes]
         buffers, views, layout = pack(groups)
         for slot, view in views.items():
-            setattr(*owners[slot], view)
+            if slot not in unread:
+                setattr(*owners[slot], view)
         self._f64, self._i32, self._f32 = buffers
         self._prime_f64: np.ndarray | None = None  # prime()'s copies, made at its first call
         self._prime_f32: np.ndarray | None = None
         self._prime_image = np.zeros(0)
         self._layout = layout
+
+    def _cell_layout(self, na: int, pupil_plane: bool) -> tuple[np.ndarray, ...]:
+        """kernels.fields_cells' tables: each slot's [radius class, k and r in the camera
+        image] and [a^2, gain, a] at its place (its cell, plus na^2 for a cell's second
+        pair, whose pixel k lies at -|u_x|), the fillers of the cells on an axis holding
+        the axis pixel with zero weights; and each slot's place. Empty without
+        pupil_plane."""
+        if not pupil_plane:
+            return np.zeros((3, 0), np.int32), np.zeros((3, 0)), np.zeros(0, np.int64)
+        nb = na * na
+        cells, sx, sy = self._slot_idx[3], self._slot_const[4], self._slot_const[5]
+        if np.any(sy < 0):
+            raise ValueError("pupil-plane slots must have their pixel k at +|u_y|")
+        place = cells + nb * (sx < 0)
+        if np.unique(place).size != place.size:
+            raise ValueError("two slots at one place of the cell layout")
+        centre = int(np.flatnonzero(cells == 0)[0])
+        src = np.repeat(self._slot_idx[[2, 4, 5], centre : centre + 1], 2 * nb, axis=1)
+        src[:, place] = self._slot_idx[[2, 4, 5]]
+        const = np.zeros((3, 2 * nb))
+        const[:, place] = self._slot_const[:3]
+        return src, const, place
 
     def _cell_tables(self, na: int) -> tuple[np.ndarray, np.ndarray]:
         """modal_kernels.pupil_quadrants' gather tables: for each distance cell
@@ -360,6 +419,8 @@ class FastAndFurious:
         self._p: np.ndarray = self._fstate[0].reshape(fov, fov)
         self._vy = self._fstate[1:].reshape(2, fov, fov)  # [v, y]
         self._pe_prev, self._v_prev = self._pstate
+        # The slot constants the step reads: the cell layout's when it has one.
+        self._field_const = self._cell_const if self._cell_const.size else self._slot_const
         self._applied_prev_flat = self._applied_prev.ravel()
         self._command_flat = self._command.ravel()
         self._pupil_flat = self.pupil.ravel()
@@ -380,6 +441,8 @@ class FastAndFurious:
     def _set_epsilon(self, epsilon: float) -> None:
         a, a2 = self._slot_const[2], self._slot_const[0]
         np.divide(a, 2 * a2 + epsilon, out=self._slot_const[1])
+        if self._cell_place.size:
+            self._cell_const[1, self._cell_place] = self._slot_const[1]
         self._epsilon = epsilon
 
     @staticmethod
@@ -414,7 +477,7 @@ class FastAndFurious:
         self.iteration = 0
         self._applied_prev[:] = 0.0
         self._pe_prev[:] = 0.0
-        np.sign(self._slot_const[2], out=self._v_prev)  # sign(v0) = sign(a)
+        np.sign(self._field_const[2], out=self._v_prev)  # sign(v0) = sign(a)
         self.coefficients[:] = 0.0
         self.last_strehl = float("nan")
         self.last_cutoff_px = float("nan")
@@ -469,10 +532,13 @@ class FastAndFurious:
 
     @property
     def image(self) -> np.ndarray:
-        """The last normalised (and filtered) image, in the F&F frame."""
+        """The last normalised (and filtered) image, in the F&F frame.
+
+        After a step it is made from the frame that step was given, not from a copy (the
+        step spares itself one): read it before the caller overwrites that array."""
         p = self._p
         if self._image_scale is not None:  # the step reads the camera image at its slots
-            p = self._fstate[0][self._orient_idx].reshape(p.shape) / self._image_scale
+            p = self._step_frame[self._orient_idx].reshape(p.shape) / self._image_scale
         if not self._image_filtered:
             return p
         # The step filters the pixel pairs, not the image: apply its window here.
@@ -482,13 +548,14 @@ class FastAndFurious:
 
     def filtered_image(self, image_out: np.ndarray, window_out: np.ndarray) -> None:
         """:attr:`image` and the filter's window of the last step (ones with no filter)
-        into the given (fov, fov) float arrays, without allocating."""
+        into the given (fov, fov) float arrays, without allocating (as :attr:`image`, from
+        the frame the last step was given)."""
         if self._image_scale is None:  # normalise() alone: no step has filtered it
             np.copyto(image_out, self.image)
             window_out[...] = 1.0
             return
         kernels.filtered_image(
-            self._fstate[0],
+            self._step_frame,
             self._orient_idx,
             self._image_scale,
             self.filter.table,
@@ -554,8 +621,10 @@ class FastAndFurious:
                 self._pstate,
                 self._swork,
                 self._folded,
+                self._iwork,  # empty: no basis, no pupil-plane projection
                 True,
             )
+        self._step_frame = frame
         self._image_scale = scale if scale > 0.0 else 1.0
         if status != kernels.OK:
             raise ValueError(_REJECTED[status])

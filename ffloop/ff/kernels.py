@@ -264,24 +264,12 @@ def fields(
     is updated; ``work`` is (4, n_v). Returns the Strehl term S.
     """
     cls, qs, src_k, src_r = slot_idx[2], slot_idx[3], slot_idx[4], slot_idx[5]
-    a2, y_gain = slot_const[0], slot_const[1]
+    a2 = slot_const[0]
     n_v = cls.size
     n_pairs = folded.size - n_v
     pe_w, y_w, vd_w, yd_w = work[0], work[1], work[2], work[3]
-    # The gathers in a loop of their own: the arithmetic below then runs on contiguous
-    # arrays and vectorises. w, a^2 and the gain are even, so the filter
-    # w p + (1 - w) a^2 acts on p_e and p_o separately.
-    for j in range(n_v):
-        pk, pr = image[src_k[j]] * inv_scale, image[src_r[j]] * inv_scale
-        w = w_table[cls[j]]
-        pe_w[j] = a2[j] + w * (0.5 * (pk + pr) - a2[j])
-        y_w[j] = w * (0.5 * (pk - pr)) * y_gain[j]
-    s = 0.0
-    for i in range(core.shape[1]):
-        c, ref = core[0, i], core_ref[i]
-        s += (ref + w_table[core[1, i]] * (image[c] * inv_scale - ref)) * ref
-    s /= core_norm
-    s = min(max(s, 0.05), 1.0)
+    _filtered_parts(image, inv_scale, w_table, cls, src_k, src_r, a2, slot_const[1], pe_w, y_w)
+    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
     v_out = folded[:n_v]
     if have_div:
@@ -304,6 +292,169 @@ def fields(
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _filtered_parts(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    cls: np.ndarray,
+    src_k: np.ndarray,
+    src_r: np.ndarray,
+    a2: np.ndarray,
+    y_gain: np.ndarray,
+    pe: np.ndarray,
+    y: np.ndarray,
+) -> None:
+    """The filtered even part p_e and the odd field y = gain p_o at each slot.
+
+    The gathers in a loop of their own: the arithmetic after it then runs on contiguous
+    arrays and vectorises. w, a^2 and the gain are even, so the filter
+    w p + (1 - w) a^2 acts on p_e and p_o separately."""
+    for j in range(cls.size):
+        pk, pr = image[src_k[j]] * inv_scale, image[src_r[j]] * inv_scale
+        w = w_table[cls[j]]
+        pe[j] = a2[j] + w * (0.5 * (pk + pr) - a2[j])
+        y[j] = w * (0.5 * (pk - pr)) * y_gain[j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _strehl(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    core: np.ndarray,
+    core_ref: np.ndarray,
+    core_norm: float,
+) -> float:
+    """The Strehl term S: the filtered core's projection on the reference core."""
+    s = 0.0
+    for i in range(core.shape[1]):
+        c, ref = core[0, i], core_ref[i]
+        s += (ref + w_table[core[1, i]] * (image[c] * inv_scale - ref)) * ref
+    s /= core_norm
+    return min(max(s, 0.05), 1.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def fields_cells(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    cell_src: np.ndarray,
+    cell_const: np.ndarray,
+    core: np.ndarray,
+    core_ref: np.ndarray,
+    core_norm: float,
+    quad: np.ndarray,
+    have_div: bool,
+    pstate: np.ndarray,
+    work: np.ndarray,
+    blocks: np.ndarray,
+) -> float:
+    """:func:`fields` on the slots laid out by distance cell, written straight into the
+    cells' parity blocks for the pupil-plane projection: ``blocks`` (4 na^2,) float32 =
+    [Vee, Yoe, Voo, Yeo] (modal_kernels.quadrant_transforms' input), each pixel pair
+    counted twice, the axis pixel once, y signed by side.
+
+    Each cell q = |u_y| na + |u_x| has two places, q and na^2 + q: its first pair, k at
+    (+|u_y|, +|u_x|) from the axis (the axis pixel itself at cell 0), and its second,
+    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds the
+    axis pixel with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
+    diversity is at its own cell and its signs are its half's (sy = +1; sx = +1, then
+    -1): no index table, no sign rows, no folded vector. ``cell_src`` (3, 2 na^2) int:
+    [radius class, k and r in ``image``]; ``cell_const`` (3, 2 na^2): [a^2, the gain,
+    a]; ``pstate`` (2, 2 na^2), ``work`` (>= 2, 2 na^2). The same numbers as
+    :func:`fields` then modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
+    a2, a = cell_const[0], cell_const[2]
+    na = quad.shape[1]
+    nb = na * na
+    if cell_src.shape[1] != 2 * nb or blocks.size < 4 * nb:
+        raise ValueError("fields_cells: cell tables or blocks misshapen")
+    pe, y = work[0, : 2 * nb], work[1, : 2 * nb]
+    _filtered_parts(
+        image, inv_scale, w_table, cell_src[0], cell_src[1], cell_src[2], a2, cell_const[1], pe, y
+    )
+    s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
+    pe_prev, v_prev = pstate[0], pstate[1]
+    qf = quad.ravel()
+    ee, eo, oe, oo = qf[:nb], qf[nb : 2 * nb], qf[2 * nb : 3 * nb], qf[3 * nb :]
+    for half in range(2):
+        h = slice(half * nb, (half + 1) * nb)
+        if have_div:
+            sx = 1.0 if half == 0 else -1.0
+            _signed_even_field_cells(
+                pe[h], y[h], ee, eo, oe, oo, sx, a2[h], pe_prev[h], v_prev[h], s
+            )
+        else:
+            _signed_even_field_first(pe[h], y[h], a[h], a2[h], s, v_prev[h])
+            pe_prev[h] = pe[h]
+    v0, v1, y0, y1 = v_prev[:nb], v_prev[nb:], y[:nb], y[nb:]
+    _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
+    _sum_diff(y0, y1, blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
+    # The cells on an axis have one pair (their second place is a filler), the axis
+    # pixel counts once and has no odd part.
+    for q in range(na):
+        for c in (q, q * na):
+            blocks[c] = blocks[2 * nb + c] = 2.0 * v0[c]
+            blocks[nb + c] = blocks[3 * nb + c] = 2.0 * y0[c]
+    blocks[0] = blocks[2 * nb] = v0[0]
+    blocks[nb] = blocks[3 * nb] = 0.0
+    return s
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field_cells(
+    pe: np.ndarray,
+    y: np.ndarray,
+    ee: np.ndarray,
+    eo: np.ndarray,
+    oe: np.ndarray,
+    oo: np.ndarray,
+    sx: float,
+    a2: np.ndarray,
+    pe_prev: np.ndarray,
+    v_prev: np.ndarray,
+    s: float,
+) -> None:
+    """:func:`_signed_even_field` on one place per cell, the diversity read at its own
+    cell (sy = +1, ``sx`` the half's sign); v and p_e replace the last step's in
+    ``v_prev`` and ``pe_prev``."""
+    for j in range(pe.size):
+        d = ee[j] - sx * oo[j]
+        yd = -(sx * eo[j] + oe[j])
+        v = _signed_v(pe[j], y[j], d, yd, a2[j], pe_prev[j], v_prev[j], s)
+        pe_prev[j] = pe[j]
+        v_prev[j] = v
+
+
+@njit(cache=True, nogil=True, inline="never")
+def _sum_diff(x0: np.ndarray, x1: np.ndarray, total: np.ndarray, diff: np.ndarray) -> None:
+    """total = 2 x0 + 2 x1, diff = 2 x0 - 2 x1 (float32 out): a cell's two pairs."""
+    for q in range(x0.size):
+        a, b = 2.0 * x0[q], 2.0 * x1[q]
+        total[q] = a + b
+        diff[q] = a - b
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _signed_v(
+    pe: float,
+    y: float,
+    d: float,
+    yd: float,
+    a2: float,
+    pe_prev: float,
+    v_prev: float,
+    s: float,
+) -> float:
+    """|v| from Eq. 5, its sign from the diversity's even part ``d`` (Eq. 6), or where the
+    diversity has none, from the last even field."""
+    vabs = np.sqrt(abs(pe - (s * a2 + y * y)))
+    num = (pe - pe_prev + d * d + yd * yd - 2.0 * y * yd) * d
+    num = num if abs(d) > 1e-9 else v_prev + d
+    return vabs if num > 0.0 else (-vabs if num < 0.0 else 0.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
 def _signed_even_field(
     pe: np.ndarray,
     y: np.ndarray,
@@ -319,11 +470,7 @@ def _signed_even_field(
     even part, from the last even field. Contiguous arrays only (vectorises); a call of
     its own, so that the compiler sees few arrays to check for overlap."""
     for j in range(v.size):
-        vabs = np.sqrt(abs(pe[j] - (s * a2[j] + y[j] * y[j])))
-        d = vd[j]
-        num = (pe[j] - pe_prev[j] + d * d + yd[j] * yd[j] - 2.0 * y[j] * yd[j]) * d
-        num = num if abs(d) > 1e-9 else v_prev[j] + d
-        v[j] = vabs if num > 0.0 else (-vabs if num < 0.0 else 0.0)
+        v[j] = _signed_v(pe[j], y[j], vd[j], yd[j], a2[j], pe_prev[j], v_prev[j], s)
 
 
 @njit(cache=True, nogil=True, error_model="numpy", inline="never")
@@ -382,6 +529,7 @@ def focal_stages(
     pstate: np.ndarray,
     swork: np.ndarray,
     folded: np.ndarray,
+    blocks: np.ndarray,
     unfold: bool,
 ) -> StepResult:
     """Normalise, filter, transform the diversity and compute the fields (Eqs. 1-9).
@@ -391,23 +539,23 @@ def focal_stages(
     pixel radii (rows 0-2, padded), and [max r_c, r_c step, n peaks, n radii] (row 3).
     ``w_table`` holds the sigmoid weight of each distinct radius, then as many ones (the
     weights of no filter), then :func:`window_table`'s factors. ``fstate`` is
-    (3, fov*fov): [a copy of ``image``, v, y], v and y written only if ``unfold`` (the
-    modal step reads ``folded``).
+    (3, fov*fov): [the engine's normalised image, v, y], v and y written only if
+    ``unfold`` (the modal step reads ``folded``), row 0 never (the engine keeps the
+    camera image the step read, for FastAndFurious.image). With ``blocks`` not empty the
+    fields go to the cells' parity blocks instead (:func:`fields_cells`, ``slot_idx`` and
+    ``slot_const`` then its ``cell_src`` and ``cell_const``).
     The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
-    frame (status != OK) nothing but the image copy has been written.
+    frame (status != OK) nothing has been written.
     """
-    p = fstate[0]
-    for k in range(p.size):
-        p[k] = image[k]  # for FastAndFurious.image
     scale, sigma = flux_noise(image, a2_sum, corner)
     if scale <= 0.0:
         return NO_FLUX, scale, sigma, np.nan, np.nan
     # A frame whose total flux is within a few noise sigmas of zero would set the
     # normalisation, and so the loop gain, at random: reject it (the loop holds).
     noise = sigma if noise_sigma < 0.0 else noise_sigma
-    if scale * a2_sum < min_flux_snr * noise * np.sqrt(p.size):
+    if scale * a2_sum < min_flux_snr * noise * np.sqrt(image.size):
         return LOW_FLUX, scale, sigma, np.nan, np.nan
     n_peaks, n_radii = int(filt[3, 2]), int(filt[3, 3])
     max_rc = filt[3, 0]
@@ -425,21 +573,11 @@ def focal_stages(
         w = w_table[n_radii:]  # a row of ones kept after the sigmoid table
     if have_div:
         diversity_transform(applied, applied_prev, pupil, fwd, dwork, quad)
-    strehl = fields(
-        image,
-        1.0 / scale,
-        w,
-        slot_idx,
-        slot_const,
-        core,
-        core_ref,
-        core_norm,
-        quad,
-        have_div,
-        pstate,
-        swork,
-        folded,
-    )
+    args = (image, 1.0 / scale, w, slot_idx, slot_const, core, core_ref, core_norm, quad)
+    if blocks.size > 0:
+        strehl = fields_cells(*args, have_div, pstate, swork, blocks)
+    else:
+        strehl = fields(*args, have_div, pstate, swork, folded)
     if unfold:
         unfold_fields(folded, slot_idx, fstate[1:])
     return OK, scale, sigma, rc, strehl

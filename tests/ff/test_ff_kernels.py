@@ -308,3 +308,83 @@ def test_commands_are_bitwise_reproducible_across_engines():
         )
     for other in runs[1:]:
         np.testing.assert_array_equal(other, runs[0])
+
+
+@pytest.mark.parametrize("fov, n, ops", [(100, 40, ()), (101, 41, ("transpose", "flip_x"))])
+@pytest.mark.parametrize("have_div", [True, False])
+def test_cell_layout_fields_write_the_gathered_parity_blocks(fov, n, ops, have_div):
+    """The step's fields in the cell layout (a field wider than the pupil grid) give bit
+    for bit what the general fields and the gather into the cells give: the same parity
+    blocks, the same inverse transform, the same state for the next step."""
+    q = 3.3
+    pupil = clear_pupil(n)
+    e = FastAndFurious(FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=q, orientation=ops))
+    assert e._pquad.size > 0
+    rng = np.random.default_rng(6)
+    w = mft_matrix(n, fov, q)
+    for _ in range(3):  # a loop state to start from
+        phase = rng.standard_normal((n, n)) * 0.1
+        frame = np.abs(w @ (pupil * np.exp(1j * phase)) @ w.T) ** 2 * 1e4
+        e.step(frame + rng.normal(0, 1, frame.shape), rng.standard_normal((n, n)) * 0.01)
+    image = frame.ravel()
+    na = e._quad.shape[1]
+    quad = rng.standard_normal(e._quad.shape).astype(np.float32)
+    common = (image, 1.0 / e._image_scale, e.filter.table)
+    rest = (e._core, e._core_ref, e._core_norm, quad, have_div)
+    place = e._cell_place
+
+    pstate_general, folded = e._pstate[:, place].copy(), np.zeros(e._folded.size)
+    work = np.zeros((4, place.size))
+    s_general = kernels.fields(
+        *common, e._slot_idx, e._slot_const, *rest, pstate_general, work, folded
+    )
+    general = np.zeros_like(e._pquad)
+    modal_kernels.pupil_quadrants(
+        folded, e._cell_idx, e._cell_coef, e._inv, np.zeros_like(e._iwork), general
+    )
+    pstate_cells, iwork = e._pstate.copy(), np.zeros_like(e._iwork)
+    s_cells = kernels.fields_cells(
+        *common,
+        e._cell_src,
+        e._cell_const,
+        *rest,
+        pstate_cells,
+        np.zeros_like(e._swork),
+        iwork[: 4 * na * na],
+    )
+    cells = np.zeros_like(e._pquad)
+    modal_kernels.quadrant_transforms(e._inv, iwork, cells)
+    assert s_cells == s_general
+    np.testing.assert_array_equal(pstate_cells[:, place], pstate_general)
+    np.testing.assert_array_equal(cells, general)
+    assert np.abs(cells).max() > 0
+
+
+@pytest.mark.parametrize("fov, n, ops", [(100, 40, ()), (101, 40, ("flip_y", "transpose"))])
+def test_pupil_plane_step_matches_the_reference_step(fov, n, ops):
+    """A field wider than the pupil grid (MITHIC's): the cell-layout fields and the
+    pupil-plane projection give the plain padded-FFT step's commands, with the filter and
+    the diversity (the same tolerance as the focal-plane path's test in tests/test_engine.py)."""
+    from ffloop.ff.reference import ReferenceFF
+
+    q = 3.3
+    pupil = clear_pupil(n)
+    geometry = FFGeometry(pupil=pupil, fov_px=fov, sampling_px_per_lod=q, orientation=ops)
+    engine, ref = FastAndFurious(geometry), ReferenceFF(geometry)
+    assert engine._pquad.size > 0
+    rng = np.random.default_rng(8)
+    w = mft_matrix(n, fov, q)
+    x = np.arange(n) - (n - 1) / 2
+    aberration = 0.4 * np.sin(2 * np.pi * x / n)[:, None] + 0.3 * (x[None, :] / n) ** 2 * 8
+    orient = engine._orient_idx
+    inverse = np.argsort(orient)
+    cmd = np.zeros((n, n))
+    for _ in range(4):
+        field = w @ (pupil * np.exp(1j * (aberration + cmd))) @ w.T
+        img = np.abs(field) ** 2 / engine.a0**2 * 2e3 + rng.normal(0, 1.0, (fov, fov))
+        camera = img.ravel()[inverse].reshape(fov, fov)  # what the oriented camera sees
+        assert np.array_equal(camera.ravel()[orient], img.ravel())
+        c_ref = ref.step(camera, cmd)
+        c_engine = engine.step(camera, cmd).copy()
+        np.testing.assert_allclose(c_engine, c_ref, atol=2e-5 * np.abs(c_ref).max())
+        cmd = c_engine
