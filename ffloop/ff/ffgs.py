@@ -24,11 +24,14 @@ One step here:
 When the GS result is unreliable the step uses F&F's estimate instead and leaves the
 amplitude estimate as it was. Unreliable, measurably: there is no previous image (the first
 step after a reset); the adaptive filter trusts the image less far than the first dark ring
-(``min_trusted_radius_lod``: low S/N, the core alone); or the GS field explains the two
-images no better than F&F's start field did (relative misfit
+(``min_trusted_radius_lod``: low S/N, the core alone; with the filter off, the radius it
+would trust, from F&F's noise estimate); or the GS field explains the two images no better
+than F&F's start field did (relative misfit
 ``sum (w (I - |F|^2))^2 / sum (w I)^2`` over both images, ``w`` the filter's window, not
 below ``max_misfit_ratio`` times the start's); or the diversity has too little even part to
-tell GS's even change from its twin (``min_even_diversity_ratio``).
+tell GS's even change from its twin (``min_even_diversity_ratio``). Once F&F's Strehl
+estimate says the loop has converged (``converged_strehl``), GS's change is weighted by how
+much better it explains the pair, ``1 - misfit_gs / misfit_ff``.
 """
 
 from __future__ import annotations
@@ -69,13 +72,22 @@ class GSSettings:
     min_trusted_radius_lod : float
         GS runs only when F&F's adaptive filter trusts the image out to this radius
         (lambda/D; the default, 1.22, is the first dark ring): with the core alone the two
-        images hold too little to retrieve a field, and GS would fit the noise.
+        images hold too little to retrieve a field, and GS would fit the noise. With the
+        filter off, the radius it would trust is read from F&F's noise estimate instead
+        (the ring peaks of the reference PSF above ``snr_threshold`` times the noise).
     min_even_diversity_ratio : float
         The GS result is used only when the diversity's even part (pupil-weighted RMS) is at
         least this fraction of the even part of the change GS makes to F&F's estimate. An
         image pair tells an even phase from its twin (its opposite) only through the
         diversity's even part: with too little of it, GS grows the even part in whichever
         direction F&F's start had it (docs/paper-results.md). 0 turns the rule off.
+    converged_strehl : float
+        Once F&F's Strehl estimate of the image is at least this, the loop is taken as
+        converged: F&F's estimate is then right to within its own error, and a GS change
+        that explains the pair only a little better is mostly GS fitting what the model
+        does not hold (pixels, sampling, noise), not the bench. The change is weighted by
+        the misfit gain ``1 - misfit_gs / misfit_ff`` (docs/paper-results.md). Below it, and
+        above 1 (off: the estimate saturates at about 1), the whole change is used.
     """
 
     n_gs_iterations: int = 2
@@ -84,6 +96,7 @@ class GSSettings:
     max_misfit_ratio: float = 1.0
     min_trusted_radius_lod: float = 1.22
     min_even_diversity_ratio: float = 0.3
+    converged_strehl: float = 0.95
 
     def validate(self) -> None:
         if not (isinstance(self.n_gs_iterations, int) and 0 <= self.n_gs_iterations <= 50):
@@ -106,6 +119,8 @@ class GSSettings:
             raise ValueError(
                 f"min_even_diversity_ratio must be in [0, 10], got {self.min_even_diversity_ratio}"
             )
+        if not 0.0 <= self.converged_strehl <= 2.0:
+            raise ValueError(f"converged_strehl must be in [0, 2], got {self.converged_strehl}")
 
 
 _GS_KEYS = frozenset(f.name for f in fields(GSSettings))
@@ -132,6 +147,9 @@ class FFGS:
     last_misfit_ff, last_misfit_gs : float
         The last step's relative misfit of the two images by F&F's start field and by the
         GS field (NaN when GS did not run).
+    last_gs_weight : float
+        The weight the last step gave GS's change (1: all of it, less once converged, see
+        ``converged_strehl``; 0 when the estimate is F&F's).
     """
 
     def __init__(
@@ -199,6 +217,7 @@ class FFGS:
         self._command = f64((n, n))
         self._estimate = f64((n, n))
         self._phi_ff = f64((n, n))
+        self._reach_px = 0.0  # how far GS trusts this step's image (px), see _ff_estimate
         self._zeros = f64((n, n))
         self._set_amplitude_smoothing(self.gs.amplitude_smoothing_px)
 
@@ -304,6 +323,7 @@ class FFGS:
         if not self.amplitude_estimate.any():
             self.amplitude_estimate[...] = np.clip(self.pupil, 0.0, 1.0)
         self.last_used_gs = False
+        self.last_gs_weight = 0.0
         self.last_misfit_ff = float("nan")
         self.last_misfit_gs = float("nan")
 
@@ -321,6 +341,19 @@ class FFGS:
         command = ff.step(image, applied)
         np.negative(command, out=self._phi_ff)
         ff.filtered_image(self._image, self._window)
+        if self.settings.filter == "adaptive":
+            self._reach_px = ff.last_cutoff_px
+        else:
+            # No filter for F&F: GS still trusts each pixel as the filter would, from F&F's
+            # noise estimate of this image (unfiltered, it fits the noise of the outer rings).
+            noise = self.settings.noise_sigma
+            noise = ff.last_noise_sigma if noise is None else noise
+            self._reach_px = ff.filter.cutoff_radius_px(ff._image_scale or 1.0, noise)
+            window = ff.filter.window(self._reach_px, self.settings.filter_width_px)
+            self._image -= self.a2
+            self._image *= window
+            self._image += self.a2
+            np.copyto(self._window, window)
         # GS reads them in quadrant layout
         gs_kernels.quadrant_gather(
             self._filtered, self._focal_index, self._focal_weight, self._focal[:2]
@@ -334,6 +367,7 @@ class FFGS:
         self._ff_estimate(image, applied)
         s = self.settings
         self.last_used_gs = False
+        self.last_gs_weight = 0.0
         self.last_misfit_ff = self.last_misfit_gs = float("nan")
         np.copyto(self._estimate, self._phi_ff)
         self.coefficients[:] = self._ff.coefficients
@@ -357,10 +391,9 @@ class FFGS:
         return self._command
 
     def _trusted_far_enough(self) -> bool:
-        """Whether the filter trusts the image out to ``min_trusted_radius_lod``."""
-        if self.settings.filter != "adaptive":
-            return True
-        reach_lod = self._ff.last_cutoff_px / self.geometry.sampling_px_per_lod
+        """Whether the filter trusts the image out to ``min_trusted_radius_lod`` (with the
+        filter off: would trust, from F&F's noise estimate of this image)."""
+        reach_lod = self._reach_px / self.geometry.sampling_px_per_lod
         return bool(reach_lod >= self.gs.min_trusted_radius_lod)
 
     def _gs(
@@ -458,8 +491,25 @@ class FFGS:
             np.copyto(self._estimate, self._phi_ff)
             self.coefficients[:] = self._ff.coefficients
             return
+        if self._ff.last_strehl >= self.gs.converged_strehl:
+            self._weigh_change(1.0 - misfit / misfit_start)
+        else:
+            self.last_gs_weight = 1.0
         self.last_used_gs = True
         self._update_amplitude(sample)
+
+    def _weigh_change(self, weight: float) -> None:
+        """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""
+        weight = min(max(weight, 0.0), 1.0)
+        est = self._estimate
+        est -= self._phi_ff
+        est *= weight
+        est += self._phi_ff
+        c = self.coefficients
+        c -= self._ff.coefficients
+        c *= weight
+        c += self._ff.coefficients
+        self.last_gs_weight = weight
 
     def _even_rms(self, phase: np.ndarray) -> float:
         """Pupil-weighted RMS of the even part of ``phase`` (piston removed); uses
