@@ -15,8 +15,8 @@ One step here:
    really changed between the two images), on the previous one, and keeps the pupil field
    inside the pupil's support. Only the pixels the camera measures are corrected (the
    update is the inverse transform of the focal-plane change, not of a truncated field),
-   and each pixel trusts the image as much as F&F's adaptive filter does: where the filter
-   cuts the noise, the model's own modulus is kept.
+   and each pixel trusts the image as much as F&F's adaptive filter does (or would, with the
+   filter off): where the filter cuts the noise, the model's own modulus is kept.
 3. The retrieved phase is projected on F&F's modes and smoothed as F&F's estimate is; the
    integrator is F&F's (docs/control.md): ``command = (1 - leak) command - gain * estimate``,
    the same reset, resync, piston and global tip-tilt rules.
@@ -150,6 +150,9 @@ class FFGS:
     last_gs_weight : float
         The weight the last step gave GS's change (1: all of it, less once converged, see
         ``converged_strehl``; 0 when the estimate is F&F's).
+    last_trusted_radius_px : float
+        How far GS trusted the last image (focal pixels): the adaptive filter's cut-off,
+        or with the filter off the one it would have had (``min_trusted_radius_lod``).
     """
 
     def __init__(
@@ -217,7 +220,6 @@ class FFGS:
         self._command = f64((n, n))
         self._estimate = f64((n, n))
         self._phi_ff = f64((n, n))
-        self._reach_px = 0.0  # how far GS trusts this step's image (px), see _ff_estimate
         self._zeros = f64((n, n))
         self._set_amplitude_smoothing(self.gs.amplitude_smoothing_px)
 
@@ -326,6 +328,7 @@ class FFGS:
         self.last_gs_weight = 0.0
         self.last_misfit_ff = float("nan")
         self.last_misfit_gs = float("nan")
+        self.last_trusted_radius_px = float("nan")
 
     # F&F's rule on the same two attributes (``_command``, ``_from_applied``): one law.
     resync = FastAndFurious.resync
@@ -342,14 +345,14 @@ class FFGS:
         np.negative(command, out=self._phi_ff)
         ff.filtered_image(self._image, self._window)
         if self.settings.filter == "adaptive":
-            self._reach_px = ff.last_cutoff_px
+            self.last_trusted_radius_px = ff.last_cutoff_px
         else:
             # No filter for F&F: GS still trusts each pixel as the filter would, from F&F's
             # noise estimate of this image (unfiltered, it fits the noise of the outer rings).
             noise = self.settings.noise_sigma
             noise = ff.last_noise_sigma if noise is None else noise
-            self._reach_px = ff.filter.cutoff_radius_px(ff._image_scale or 1.0, noise)
-            window = ff.filter.window(self._reach_px, self.settings.filter_width_px)
+            self.last_trusted_radius_px = ff.filter.cutoff_radius_px(ff._image_scale or 1.0, noise)
+            window = ff.filter.window(self.last_trusted_radius_px, self.settings.filter_width_px)
             self._image -= self.a2
             self._image *= window
             self._image += self.a2
@@ -393,7 +396,7 @@ class FFGS:
     def _trusted_far_enough(self) -> bool:
         """Whether the filter trusts the image out to ``min_trusted_radius_lod`` (with the
         filter off: would trust, from F&F's noise estimate of this image)."""
-        reach_lod = self._reach_px / self.geometry.sampling_px_per_lod
+        reach_lod = self.last_trusted_radius_px / self.geometry.sampling_px_per_lod
         return bool(reach_lod >= self.gs.min_trusted_radius_lod)
 
     def _gs(

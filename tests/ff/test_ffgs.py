@@ -97,17 +97,23 @@ def test_the_gs_steps_lift_the_extreme_low_wind_effect_where_ff_stalls():
     assert strehl[GSSettings().n_gs_iterations] > strehl[0] + 0.05
 
 
-def test_at_low_s_n_it_leaves_the_estimate_to_ff():
+@pytest.mark.parametrize("filt", ["adaptive", "none"])
+def test_at_low_s_n_it_leaves_the_estimate_to_ff(filt):
     """S/N 10: the adaptive filter trusts only the PSF core, too little to retrieve a field
     from; GS would fit the noise (at S/N 20 without this rule the loop fell from 0.75 to
-    0.67 before converging), so every step is F&F's."""
-    cfg = load_config(CONFIGS / "mithic-sim.toml", ['ff.algorithm="ff-gs"', "bench.snr=10"])
+    0.67 before converging), so every step is F&F's. With the filter off the same reach is
+    read from F&F's noise estimate (without it, GS ran at every S/N: Fig. 5 without the
+    filter at S/N 20 ended 2.5 points below F&F, docs/paper-results.md)."""
+    cfg = load_config(
+        CONFIGS / "mithic-sim.toml",
+        ['ff.algorithm="ff-gs"', "bench.snr=10", f'ff.filter="{filt}"'],
+    )
     loop = ClosedLoop(cfg)
     used = []
     for _ in loop.run(6):
         used.append(loop.engine.last_used_gs)
     e = loop.engine
-    assert e.last_cutoff_px / e.geometry.sampling_px_per_lod < e.gs.min_trusted_radius_lod
+    assert e.last_trusted_radius_px / e.geometry.sampling_px_per_lod < e.gs.min_trusted_radius_lod
     assert not any(used)
 
 
@@ -184,6 +190,49 @@ def test_the_first_step_after_a_reset_is_ffs_and_the_next_use_the_image_pair(ima
     assert not ffgs.last_used_gs
 
 
+def test_once_converged_it_keeps_of_gs_change_its_misfit_gain(images):
+    """These frames (0.1 rad per pixel) read as converged (F&F's Strehl estimate ~0.99): GS's
+    change to F&F's estimate is kept in proportion 1 - misfit_gs / misfit_ff, the command
+    lying that far from F&F's towards the whole GS one (the control law is linear in the
+    estimate). Turned off (converged_strehl above 1), all of it is kept."""
+    _, ff = engines(n_gs_iterations=0)
+    _, whole = engines(converged_strehl=2.0)
+    _, weighted = engines(converged_strehl=0.0)
+    first = engines()[0].step(images[0], np.zeros((N, N))).copy()
+    commands = {}
+    for name, engine in (("ff", ff), ("whole", whole), ("weighted", weighted)):
+        engine.step(images[0], np.zeros((N, N)))
+        commands[name] = engine.step(images[1], first).copy()
+    assert whole.last_used_gs and whole.last_gs_weight == 1.0
+    weight = 1.0 - weighted.last_misfit_gs / weighted.last_misfit_ff
+    assert weighted.last_used_gs and 0.0 < weight < 0.9
+    assert weighted.last_gs_weight == pytest.approx(weight, rel=1e-9)
+    assert weighted.last_strehl >= GSSettings().converged_strehl
+    gs_change = commands["whole"] - commands["ff"]
+    assert np.abs(gs_change).max() > 1e-3
+    np.testing.assert_allclose(
+        commands["weighted"] - commands["ff"], weight * gs_change, rtol=0, atol=1e-9
+    )
+
+
+def test_without_the_filter_gs_trusts_the_image_as_the_filter_would(images):
+    """The filter off for F&F: GS still reads each pixel through the window the adaptive
+    filter would have used, its reach from F&F's noise estimate of the same frame (unfiltered,
+    at Fig. 5's S/N 500 GS fitted the outer rings' noise and ended 0.4 point below F&F)."""
+    geometry = FFGeometry(
+        pupil=make_pupil("vlt", N), fov_px=FOV, sampling_px_per_lod=Q, n_zernike=20
+    )
+    adaptive, off = (FFGS(geometry, FFSettings(filter=f)) for f in ("adaptive", "none"))
+    noisy = images[0] + np.random.default_rng(1).normal(0, 30, images[0].shape)
+    for engine in (adaptive, off):
+        engine.step(noisy, np.zeros((N, N)))
+    assert off.last_trusted_radius_px == pytest.approx(adaptive.last_cutoff_px, rel=1e-9)
+    assert 0.0 < off.last_trusted_radius_px < FOV / 2
+    np.testing.assert_allclose(off._window, adaptive._window, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(off._image, adaptive._image, rtol=0, atol=1e-9)
+    assert off._window.min() < 0.01
+
+
 def test_its_settings_are_validated_and_named(images):
     _, ffgs = engines()
     ffgs.update(n_gs_iterations=3, gain=0.5)
@@ -194,6 +243,7 @@ def test_its_settings_are_validated_and_named(images):
         {"max_misfit_ratio": 2.0},
         {"amplitude_smoothing_px": -1.0},
         {"min_trusted_radius_lod": -1.0},
+        {"converged_strehl": -0.1},
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ffgs.update(**bad, gain=0.25)
