@@ -41,7 +41,6 @@ from ffloop.ff import gs_kernels, modal_kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.smoothing import gaussian_matrix
 from ffloop.ff.tiptilt import modal_tip_tilt, zonal_tip_tilt
-from ffloop.optics.fourier import focal_coordinates
 
 __all__ = ["FFGS", "GSSettings"]
 
@@ -162,10 +161,16 @@ class FFGS:
         self._a0 = ff.a0
         self._mats, self._mats_t = self._folded_matrices(n, fov, q, ff.a0)
         nh, na = self._mats.shape[2], self._mats.shape[1]
-        self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, nh, focal=False)
+        self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, focal=False)
         self._pupil_weight = pupil_weight.astype(np.float32)
-        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, na, focal=True)
+        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
         self._focal_weight = focal_weight.astype(np.float32)
+        # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
+        # coordinates are shifted by half a pixel, and the field carries the tilt that
+        # undoes the shift, added to the start's phase.
+        x = (np.arange(n) - (n - 1) / 2) / n
+        shift = 0.0 if fov % 2 else 0.5 / q
+        self._tilt = 2 * np.pi * shift * (x[:, None] + x[None, :])
 
         # The estimate: F&F's modes, projected in the pupil-weighted metric and smoothed
         # as F&F smooths its synthesis; with no basis, the zonal map smoothed alike.
@@ -191,10 +196,10 @@ class FFGS:
 
         f64 = np.zeros
         self.amplitude_estimate = f64((n, n))
-        self._prev_image = f64((fov, fov))  # [filtered image, window] of the previous step
-        self._prev_window = f64((fov, fov))
-        self._filtered = f64((2, fov, fov))  # [filtered image, window] of this step
+        # [filtered image, window] of this step and of the previous one, swapped each step
+        self._filtered, self._prev_filtered = f64((2, fov, fov)), f64((2, fov, fov))
         self._image, self._window = self._filtered
+        self._prev_image, self._prev_window = self._prev_filtered
         self._applied_prev = f64((n, n))
         self._command = f64((n, n))
         self._estimate = f64((n, n))
@@ -214,14 +219,12 @@ class FFGS:
         self._amp_q, self._sample_q = f32(4, nh, nh), f32(4, nh, nh)
         self._support_q = f32(4, nh, nh)
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
-        # [image, window, a^2] of the current and of the previous image
-        self._focal = f32(6, 4, na, na)
-        for k in (2, 5):
-            gs_kernels.quadrant_gather(self.a2, self._focal_index, focal_weight, self._focal[k])
-        self._prime_focal = self._focal.copy()
+        # [w I, w] of the current and of the previous image (gs_kernels.gather_focal), and
+        # the filtered images' fluxes; swapped each step as the natural-layout ones
+        self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
+        self._image_flux = self._prev_image_flux = 0.0
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._angles = f32(2 * n * n)  # [phi_ff, the diversity]
-        self._trig = f32(2, 2 * n * n)  # their cos and sin
+        self._trig = f64(4 * n * n)  # cos, sin of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -239,14 +242,14 @@ class FFGS:
     def _folded_matrices(n: int, fov: int, q: float, a0: float) -> tuple[np.ndarray, np.ndarray]:
         """The folded transforms' matrices (gs_kernels.retrieve's ``mats``, ``mats_t``).
 
-        Along one axis, the forward transform's entry for focal distance ``+a`` and pupil
-        pixel ``j < n / 2`` is ``exp(-2 pi i u_a x_j) / (n sqrt(a0))`` (A its real part, B
-        its imaginary part); the inverse's is ``exp(+2 pi i u_a x_j) sqrt(a0) / q``.
+        Along one axis, the forward transform's entry for focal coordinate ``+u_a`` and
+        pupil pixel ``j < n / 2`` is ``exp(-2 pi i u_a x_j) / (n sqrt(a0))`` (A its real part,
+        B its imaginary part); the inverse's is ``exp(+2 pi i u_a x_j) sqrt(a0) / q``.
         """
         x = (np.arange((n + 1) // 2) - (n - 1) / 2) / n
-        u = focal_coordinates(fov, q)[fov // 2 :]  # distances 0 .. fov // 2 from the axis
-        if u.size < fov // 2 + 1:  # an even grid: the distance fov / 2 has one pixel, below
-            u = np.append(u, (fov // 2) / q)
+        # the focal half indices (gs_kernels.quadrant_index): distances 0 .. fov // 2 from
+        # the axis on an odd frame, half a pixel more on an even one (folded off the axis)
+        u = (np.arange((fov + 1) // 2) + (0.0 if fov % 2 else 0.5)) / q
         arg = 2 * np.pi * np.outer(u, x)
         fwd = np.exp(-1j * arg) / (n * np.sqrt(a0))
         inv = np.exp(1j * arg) * np.sqrt(a0) / q  # (na, nh): the inverse transposed
@@ -322,8 +325,8 @@ class FFGS:
         np.negative(command, out=self._phi_ff)
         ff.filtered_image(self._image, self._window)
         # GS reads them in quadrant layout
-        gs_kernels.quadrant_gather(
-            self._filtered, self._focal_index, self._focal_weight, self._focal[:2]
+        self._image_flux = gs_kernels.gather_focal(
+            self._filtered, self.a2, self._focal_index, self._focal_weight, self._focal
         )
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
@@ -350,9 +353,12 @@ class FFGS:
             self._applied_prev.ravel(),
         )
         self._from_applied = False
-        np.copyto(self._prev_image, self._image)
-        np.copyto(self._prev_window, self._window)
-        np.copyto(self._focal[3:5], self._focal[0:2])
+        # this image is the next step's previous one
+        self._filtered, self._prev_filtered = self._prev_filtered, self._filtered
+        self._image, self._window = self._filtered
+        self._prev_image, self._prev_window = self._prev_filtered
+        self._focal, self._prev_focal = self._prev_focal, self._focal
+        self._prev_image_flux = self._image_flux
         self._have_prev = True
         return self._command
 
@@ -374,32 +380,25 @@ class FFGS:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
         (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
         :meth:`_retrieved` gives the amplitude sample and the change of phase."""
-        n_px = self.n_pupil_px**2
-        angles, trig = self._angles, self._trig
-        # start = exp(i phi_ff); rot = exp(-i delta), delta what the corrector changed.
-        # numpy's float32 sin and cos are vectorised, numba's are not.
-        np.copyto(angles[:n_px], self._phi_ff.ravel(), casting="same_kind")
-        np.subtract(
-            applied.ravel(), self._applied_prev.ravel(), out=angles[n_px:], casting="same_kind"
-        )
-        np.cos(angles, out=trig[0])
-        np.sin(angles, out=trig[1])
         gs_kernels.prepare(
-            trig,
+            self._phi_ff,
+            self._tilt,
+            applied,
+            self._applied_prev,
             self.amplitude_estimate,
             self._pupil_index,
             self._pupil_weight,
+            self._trig,
             self._start,
             self._rot,
             self._amp_q,
         )
-        focal = self._focal
+        focal, flux = self._focal, self._image_flux
         if image is not self._image:  # prime(): the previous image in both places
-            focal = self._prime_focal
-            np.copyto(focal[0:2], self._focal[3:5])
-            np.copyto(focal[3:5], self._focal[3:5])
+            focal, flux = self._prev_focal, self._prev_image_flux
         ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
+            flux,
             self._field,
             self._start,
             self._rot,
@@ -408,6 +407,7 @@ class FFGS:
             self._support_q,
             self._pupil_weight,
             focal,
+            self._prev_focal,
             self._focal_weight,
             self._mats,
             self._mats_t,

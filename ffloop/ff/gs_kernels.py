@@ -1,20 +1,23 @@
 """Compiled Gerchberg-Saxton iterations of FF-GS (ffloop.ff.ffgs), on folded transforms.
 
 The pupil field is complex and has no symmetry, but the transform matrices do: along each
-axis, the row of focal distance ``+a`` and that of ``-a`` are complex conjugates, and so
+axis, the row of focal coordinate ``+u`` and that of ``-u`` are complex conjugates, and so
 are the columns of pupil pixels ``j`` and ``n - 1 - j``. Folding the input into its four
 parity blocks (even/odd along y, even/odd along x) turns each transform into products
 of real (distances x half-pixels) matrices with the blocks, about a quarter of the
 arithmetic of the complex products (:func:`folded_transform`).
 
 Every per-pixel array is therefore kept in *quadrant layout*: ``(4, h, h)``, quadrant
-``q`` holding the pixel at signs ``(SY[q], SX[q])`` of the half index ``(j, i)``: pupil
-pixel ``j`` (sign +1) or ``n - 1 - j`` (sign -1), focal pixel ``c + a`` (+1) or ``c - a``
-(-1), ``c = fov // 2``. A pixel that is its own mirror (an odd grid's centre) has two
-copies, one weighted 0; a focal pixel that does not exist (an even grid's ``c + fov/2``)
-has weight 0 everywhere. The element-wise stages (modulus change, pupil constraint,
-diversity rotation) are fused with the folds and unfolds around the transforms, one pass
-each. Kernels write into the buffers they are handed and allocate nothing.
+``q`` holding the pixel at signs ``(SY[q], SX[q])`` of the half index ``(j, i)``
+(:func:`quadrant_index`). A pixel that is its own mirror (an odd grid's centre) has two
+copies, one weighted 0. An even focal grid has no pixel on the optical axis's mirror
+line, so it is folded about the point half a pixel off the axis, where its pixels pair
+up; the transforms then use the coordinates shifted by half a pixel, and the pupil field
+carries the matching tilt (``ffgs.FFGS``: a phase added to the start field, which
+changes neither the moduli nor ``E conj(start)``). The element-wise stages (modulus
+change, pupil constraint, diversity rotation) are fused with the folds and unfolds
+around the transforms, one pass each. Kernels write into the buffers they are handed and
+allocate nothing.
 """
 
 from __future__ import annotations
@@ -31,11 +34,12 @@ __all__ = [
     "SY",
     "add_modal_change",
     "folded_transform",
-    "misfit_scale",
+    "gather_focal",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
     "retrieve",
+    "sincos",
     "unfold_result",
     "update_amplitude",
     "work_size",
@@ -47,32 +51,33 @@ SX = np.array([1.0, -1.0, 1.0, -1.0])
 SY_, SX_ = tuple(SY), tuple(SX)  # as tuples: constants inside the kernels
 
 
-def quadrant_index(size: int, half: int, focal: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices into a (size, size) grid of the quadrant layout (4, half, half), and
-    the weight of each copy: 1, or 0 for a mirror copy of a self-symmetric pixel and for a
-    pixel off the grid (its index then 0).
+def quadrant_index(size: int, focal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Flat indices into a (size, size) grid of the quadrant layout (4, h, h),
+    ``h = (size + 1) // 2``, and the weight of each copy: 1, or 0 for the mirror copy of a
+    self-symmetric pixel (its index the pixel's).
 
-    Along a ``focal`` axis, half index ``a`` with sign ``s`` is pixel ``size // 2 + s a``
-    (distance ``a`` from the optical axis); along a pupil axis, pixel ``a`` for ``s = +1``
-    and its mirror ``size - 1 - a`` for ``s = -1``.
+    Along a pupil axis, half index ``a`` with sign ``s`` is pixel ``a`` for ``s = +1`` and
+    its mirror ``size - 1 - a`` for ``s = -1``. Along a ``focal`` axis of odd size, pixel
+    ``size // 2 + s a`` (distance ``a`` from the optical axis); of even size, ``size // 2
+    + a`` and its mirror about the point half a pixel below the axis, ``size // 2 - 1 - a``
+    (focal coordinate ``s (a + 1/2)`` pixels from that point).
     """
+    half = (size + 1) // 2
     a = np.arange(half)
     axis = np.empty((2, half), dtype=np.int64)  # [+1, -1]
-    if focal:
+    if focal and size % 2:
         axis[0], axis[1] = size // 2 + a, size // 2 - a
-        dup = np.stack([np.zeros(half, bool), a == 0])
+    elif focal:
+        axis[0], axis[1] = size // 2 + a, size // 2 - 1 - a
     else:
         axis[0], axis[1] = a, size - 1 - a
-        dup = np.stack([np.zeros(half, bool), axis[1] == axis[0]])
-    valid = (axis >= 0) & (axis < size) & ~dup
+    dup = np.stack([np.zeros(half, bool), axis[1] == axis[0]])
     index = np.zeros((4, half, half), dtype=np.int64)
     weight = np.zeros((4, half, half))
     for q in range(4):
         ty, tx = int(SY[q] < 0), int(SX[q] < 0)
-        ok = valid[ty][:, None] & valid[tx][None, :]
-        flat = axis[ty][:, None] * size + axis[tx][None, :]
-        index[q] = np.where(ok, flat, 0)
-        weight[q] = ok
+        index[q] = axis[ty][:, None] * size + axis[tx][None, :]
+        weight[q] = ~dup[ty][:, None] & ~dup[tx][None, :]
     return index, weight
 
 
@@ -91,48 +96,194 @@ def quadrant_gather(
 
 
 @njit(cache=True, nogil=True)
+def gather_focal(
+    filtered: np.ndarray, a2: np.ndarray, index: np.ndarray, weight: np.ndarray, out: np.ndarray
+) -> float:
+    """F&F's filtered image ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov,
+    fov)) as :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na,
+    na), float32. Returns the filtered image's flux."""
+    image, window, ref = filtered[0].ravel(), filtered[1].ravel(), a2.ravel()
+    ix, wt = index.ravel(), weight.ravel()
+    o = out.reshape((2, ix.size))
+    for k in range(ix.size):
+        p = ix[k]
+        o[0, k] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[k]
+        o[1, k] = window[p] * wt[k]
+    flux = 0.0
+    for p in range(image.size):
+        flux += image[p]
+    return flux
+
+
+@njit(cache=True, nogil=True, inline="always")
+def sincos(x: float) -> tuple[float, float]:
+    """(sin x, cos x) in float64 to ~1e-15 for |x| < 1e5: Cody-Waite reduction by pi/2 and
+    fdlibm's kernel polynomials, branch-free so that a loop of it vectorises (numba's own
+    sin and cos are not vectorised here)."""
+    k = np.floor(x * 0.6366197723675814 + 0.5)  # 2 / pi
+    r = (x - k * 1.5707963267341256) - k * 6.077100506506192e-11  # pi/2, in two parts
+    z = r * r
+    s = r + r * z * (
+        -1.66666666666666324348e-01
+        + z
+        * (
+            8.33333333332248946124e-03
+            + z
+            * (
+                -1.98412698298579493134e-04
+                + z
+                * (
+                    2.75573137070700676789e-06
+                    + z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)
+                )
+            )
+        )
+    )
+    c = (
+        1.0
+        - 0.5 * z
+        + z
+        * z
+        * (
+            4.16666666666666019037e-02
+            + z
+            * (
+                -1.38888888888741095749e-03
+                + z
+                * (
+                    2.48015872894767294178e-05
+                    + z
+                    * (
+                        -2.75573143513906633035e-07
+                        + z * (2.08757232129817482790e-09 - z * 1.13596475577881948265e-11)
+                    )
+                )
+            )
+        )
+    )
+    n = int(k) & 3  # the quadrant of x; selects and signs, not a switch: it vectorises
+    swap = (n & 1) == 1
+    sign_s = np.float64(1 - (n & 2))
+    sign_c = np.float64(1 - ((n + 1) & 2))
+    return sign_s * (c if swap else s), sign_c * (s if swap else c)
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def prepare(
+    phi: np.ndarray,
+    tilt: np.ndarray,
+    applied: np.ndarray,
+    applied_prev: np.ndarray,
+    amplitude_estimate: np.ndarray,
+    index: np.ndarray,
+    weight: np.ndarray,
+    trig: np.ndarray,
+    start: np.ndarray,
+    rot: np.ndarray,
+    amplitude: np.ndarray,
+) -> None:
+    """The pupil inputs of :func:`retrieve` in quadrant layout: ``start`` = exp(i (phi +
+    tilt)) (phi: F&F's estimate; tilt: the even focal grid's, see the module docstring),
+    ``rot`` = exp(-i delta) (delta = applied - applied_prev, the diversity) and
+    ``amplitude`` the estimate. Natural-layout inputs are (n, n) float64; ``trig``
+    (4 n n,) float64 is work space."""
+    ph, ti, ap, pp = phi.ravel(), tilt.ravel(), applied.ravel(), applied_prev.ravel()
+    for p in range(ph.size):  # one stream out: the loop vectorises
+        s, c = sincos(ph[p] + ti[p])
+        sd, cd = sincos(ap[p] - pp[p])
+        trig[4 * p], trig[4 * p + 1], trig[4 * p + 2], trig[4 * p + 3] = c, s, cd, sd
+    ix, w = index.ravel(), weight.ravel()
+    st, rt, am = start.reshape((2, ix.size)), rot.reshape((2, ix.size)), amplitude.ravel()
+    est = amplitude_estimate.ravel()
+    for k in range(ix.size):
+        p, wk = 4 * ix[k], w[k]
+        st[0, k], st[1, k] = trig[p] * wk, trig[p + 1] * wk
+        rt[0, k], rt[1, k] = trig[p + 2] * wk, -trig[p + 3] * wk
+        am[k] = est[ix[k]] * wk
+
+
+@njit(cache=True, nogil=True)
 def folded_transform(
-    x_ey: np.ndarray,
-    x_oy: np.ndarray,
+    x: np.ndarray,
     a: np.ndarray,
     b: np.ndarray,
     a_t: np.ndarray,
     b_t: np.ndarray,
-    work: np.ndarray,
+    z: np.ndarray,
     w_e: np.ndarray,
     w_o: np.ndarray,
 ) -> None:
     """The 2-D transform ``T X T^T`` of a complex field folded by parity, float32.
 
     ``T`` along one axis maps the folds of the input, even ``e`` and odd ``o``, to the
-    output at sign ``s``: ``A e + i s B o`` (``a``, ``b``: (n_out, n_in)). The input comes
-    as ``x_ey`` = rows j of [X_ee, X_eo] and ``x_oy`` = rows j of [X_oe, X_oo] (each
-    block real then imaginary part, (n_in, 4 n_in)); writes ``w_e`` = [Q_ee, Q_oe] and
-    ``w_o`` = [Q_eo, Q_oo] ((4, n_out, n_out) each, real then imaginary part), with
+    output at sign ``s``: ``A e + i s B o`` (``a``, ``b``: (n_out, n_in)). The input ``x``
+    is (4, n_in, 2 n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
+    row its real then its imaginary part. Writes ``w_e`` = [Q_ee, Q_oe] and ``w_o`` =
+    [Q_eo, Q_oo], (2, n_out, 2, n_out) each (block, row, real/imaginary part, column),
     ``Q_pq = T_p X_pq T_q^T`` (T_e = A, T_o = B). The output at signs (sy, sx) is
-    ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo``. ``work``: 16 n_out n_in floats.
+    ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo``. ``z``: 8 n_out n_in floats.
+
+    Six products and no copy: grouped by parity along x, the products along y leave,
+    row by row, the inputs of the two products along x.
     """
     n_out, n_in = a.shape
-    m = n_out * n_in
-    y_e = work[: 4 * m].reshape((n_out, 4 * n_in))
-    y_o = work[4 * m : 8 * m].reshape((n_out, 4 * n_in))
-    z_ex = work[8 * m : 12 * m].reshape((4, n_out, n_in))
-    z_ox = work[12 * m : 16 * m].reshape((4, n_out, n_in))
-    np.dot(a, x_ey, y_e)  # along y: the y-even blocks by A, the y-odd ones by B
-    np.dot(b, x_oy, y_o)
-    # Regroup by x parity for the products along x.
-    for r in range(n_out):
-        for c in range(n_in):
-            z_ex[0, r, c] = y_e[r, c]
-            z_ex[1, r, c] = y_e[r, n_in + c]
-            z_ox[0, r, c] = y_e[r, 2 * n_in + c]
-            z_ox[1, r, c] = y_e[r, 3 * n_in + c]
-            z_ex[2, r, c] = y_o[r, c]
-            z_ex[3, r, c] = y_o[r, n_in + c]
-            z_ox[2, r, c] = y_o[r, 2 * n_in + c]
-            z_ox[3, r, c] = y_o[r, 3 * n_in + c]
-    np.dot(z_ex.reshape((4 * n_out, n_in)), a_t, w_e.reshape((4 * n_out, n_out)))
-    np.dot(z_ox.reshape((4 * n_out, n_in)), b_t, w_o.reshape((4 * n_out, n_out)))
+    m = 4 * n_out * n_in
+    z_e = z[:m].reshape((2, n_out, 2 * n_in))  # [A X_ee, B X_oe]
+    z_o = z[m : 2 * m].reshape((2, n_out, 2 * n_in))  # [A X_eo, B X_oo]
+    np.dot(a, x[0], z_e[0])
+    np.dot(b, x[2], z_e[1])
+    np.dot(a, x[1], z_o[0])
+    np.dot(b, x[3], z_o[1])
+    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, w_e.reshape((4 * n_out, n_out)))
+    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, w_o.reshape((4 * n_out, n_out)))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _unfold(
+    eer: float, eei: float, oer: float, oei: float, eor: float, eoi: float, oor: float, ooi: float
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """The four quadrants' (re, im), signs (+,+), (+,-), (-,+), (-,-), of a folded
+    transform's output ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo`` at one half pixel.
+    (Scalars in and out: an array handed to an inlined helper costs reference counting
+    in the loop, which then does not vectorise.)"""
+    p, pm, r, rm = eer - oor, eer + oor, eei - ooi, eei + ooi
+    return (
+        p - eoi - oei,
+        r + eor + oer,
+        pm + eoi - oei,
+        rm - eor + oer,
+        pm - eoi + oei,
+        rm + eor - oer,
+        p + eoi + oei,
+        r - eor - oer,
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fold(
+    r0: float, i0: float, r1: float, i1: float, r2: float, i2: float, r3: float, i3: float
+) -> tuple[float, float, float, float, float, float, float, float]:
+    """The folds (re, im of ee, eo, oe, oo) of the four (weighted) quadrant values of
+    one half pixel: ee = their sum, eo = sum sx, oe = sum sy, oo = sum sy sx."""
+    pr, pi, mr, mi = r0 + r1, i0 + i1, r0 - r1, i0 - i1
+    qr, qi, nr, ni = r2 + r3, i2 + i3, r2 - r3, i2 - i3
+    return pr + qr, pi + qi, mr + nr, mi + ni, pr - qr, pi - qi, mr - nr, mi - ni
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _modulus_change(
+    re: float, im: float, wi: float, w: float, keep: float
+) -> tuple[float, float, float]:
+    """One focal pixel: ``keep d^2`` (``d = I_w - |F|^2 = w I - w |F|^2``, ``keep`` its
+    copy's weight) and the error-reduction change ``keep F (sqrt(I_w) / |F| - 1)``;
+    selects, not branches, so that the loop vectorises."""
+    zero, one, tiny = np.float32(0.0), np.float32(1.0), np.float32(TINY)
+    m2 = re * re + im * im
+    d = wi - w * m2
+    m = np.sqrt(m2)
+    g = np.sqrt(max(m2 + d, zero)) / max(m, tiny) - one
+    g = keep * g if m > tiny else zero
+    return keep * (d * d), re * g, im * g
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -140,65 +291,89 @@ def _focal_pass(
     w_e: np.ndarray,
     w_o: np.ndarray,
     scale: float,
-    image: np.ndarray,
-    window: np.ndarray,
-    a2: np.ndarray,
+    focal: np.ndarray,
     weight: np.ndarray,
     update: bool,
-    change: np.ndarray,
+    x_out: np.ndarray,
+    row: np.ndarray,
 ) -> float:
-    """The focal field F (``scale`` times the transform's), its misfit
-    ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
-    error-reduction change ``dF = F (sqrt(I_w) / |F| - 1)`` into ``change``
-    (2, 4, na, na), real and imaginary parts.
+    """The focal field F (``scale`` times the transform's output ``w_e``, ``w_o``), its
+    misfit ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
+    error-reduction change ``dF = F (sqrt(I_w) / |F| - 1)`` folded into ``x_out``, the
+    inverse transform's input.
 
-    ``image`` is F&F's filtered image ``a^2 + w (I - a^2)`` (``w`` = ``window``), so the
-    target ``I_w = w I + (1 - w) |F|^2 = image - (1 - w) a^2 + (1 - w) |F|^2``: each pixel
-    is trusted as F&F's adaptive filter trusts it, the model keeping its own modulus where
-    the filter calls the image noise. Quadrant layout; ``weight`` 0 drops a copy.
+    ``focal`` is (2, 4, na, na): [w I, w] of the image in quadrant layout
+    (:func:`gather_focal`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
+    trusts each pixel as F&F's adaptive filter does, the model keeping its own modulus
+    where the filter calls the image noise. ``weight`` 0 drops a copy. ``row``: 8 na
+    floats of work space.
     """
-    size = w_e.shape[1] * w_e.shape[2]  # every array has the same layout: flat loops
-    qe, qo = w_e.reshape((4, size)), w_o.reshape((4, size))
-    img, win, ref = image.reshape((4, size)), window.reshape((4, size)), a2.reshape((4, size))
-    wt, dfr, dfi = (
-        weight.reshape((4, size)),
-        change[0].reshape((4, size)),
-        change[1].reshape((4, size)),
-    )
+    na = weight.shape[1]
     c = np.float32(scale)
-    tiny, one, zero = np.float32(TINY), np.float32(1.0), np.float32(0.0)  # float32 throughout
+    wi, win = focal[0], focal[1]
     misfit = 0.0
-    for q in range(4):
-        sy = np.float32(SY_[q])
-        sx = np.float32(SX_[q])
-        ss = sy * sx
-        part = zero  # float32 partial sums of a quarter of the pixels: the loop vectorises
-        for k in range(size):
-            re = qe[0, k] - sx * qo[1, k] - sy * qe[3, k] - ss * qo[2, k]
-            im = qe[1, k] + sx * qo[0, k] + sy * qe[2, k] - ss * qo[3, k]
-            re *= c
-            im *= c
-            m2 = re * re + im * im
-            wq = win[q, k]
-            d = img[q, k] - (one - wq) * ref[q, k] - wq * m2  # I_w - |F|^2
-            keep = wt[q, k]
-            part += keep * (d * d)
-            if update:
-                m = np.sqrt(m2)
-                # selects, not branches: the loop vectorises
-                g = np.sqrt(max(m2 + d, zero)) / max(m, tiny) - one
-                g = keep * g if m > tiny else zero
-                dfr[q, k] = re * g
-                dfi[q, k] = im * g
+    for u in range(na):
+        part = np.float32(0.0)  # float32 partial sums of a row: the loop vectorises
+        # One row, its eight folds interleaved in ``row``: stores into eight rows of
+        # ``x_out`` would need more run-time alias checks than LLVM vectorises with.
+        for v in range(na):
+            r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
+                w_e[0, u, 0, v] * c,
+                w_e[0, u, 1, v] * c,
+                w_e[1, u, 0, v] * c,
+                w_e[1, u, 1, v] * c,
+                w_o[0, u, 0, v] * c,
+                w_o[0, u, 1, v] * c,
+                w_o[1, u, 0, v] * c,
+                w_o[1, u, 1, v] * c,
+            )
+            d0, r0, i0 = _modulus_change(r0, i0, wi[0, u, v], win[0, u, v], weight[0, u, v])
+            d1, r1, i1 = _modulus_change(r1, i1, wi[1, u, v], win[1, u, v], weight[1, u, v])
+            d2, r2, i2 = _modulus_change(r2, i2, wi[2, u, v], win[2, u, v], weight[2, u, v])
+            d3, r3, i3 = _modulus_change(r3, i3, wi[3, u, v], win[3, u, v], weight[3, u, v])
+            part += (d0 + d1) + (d2 + d3)
+            folds = _fold(r0, i0, r1, i1, r2, i2, r3, i3)
+            at = 8 * v
+            row[at], row[at + 1], row[at + 2], row[at + 3] = folds[0], folds[1], folds[2], folds[3]
+            row[at + 4], row[at + 5], row[at + 6], row[at + 7] = (
+                folds[4],
+                folds[5],
+                folds[6],
+                folds[7],
+            )
         misfit += float(part)
+        if update:
+            _scatter_row(row, x_out, u)
     return misfit
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _scatter_row(row: np.ndarray, x_out: np.ndarray, j: int) -> None:
+    """Row ``j`` of :func:`folded_transform`'s input from its eight folds interleaved."""
+    h = x_out.shape[1]
+    for p in range(4):
+        for c in range(2):
+            for i in range(h):
+                x_out[p, j, c * h + i] = row[8 * i + 2 * p + c]
+
+
+@njit(cache=True, nogil=True)
+def _blocks(d_e: np.ndarray, d_o: np.ndarray, out: np.ndarray) -> None:
+    """A transform's output as flat blocks, ``out`` (8, h, h) = [Q_ee, Q_oe, Q_eo, Q_oo],
+    each real then imaginary part, for :func:`_pupil_pass`'s flat loops."""
+    h = out.shape[1]
+    for g in range(2):
+        for j in range(h):
+            for c in range(2):
+                for i in range(h):
+                    out[2 * g + c, j, i] = d_e[g, j, c, i]
+                for i in range(h):
+                    out[4 + 2 * g + c, j, i] = d_o[g, j, c, i]
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def _pupil_pass(
-    w_e: np.ndarray,
-    w_o: np.ndarray,
-    update: bool,
+    blocks: np.ndarray,
     constrain: bool,
     field: np.ndarray,
     support: np.ndarray,
@@ -207,100 +382,112 @@ def _pupil_pass(
     rot: np.ndarray,
     rot_sign: float,
 ) -> None:
-    """The pupil field's update and rotation, in place (quadrant layout; ``field`` and
-    ``rot`` are (2, 4, nh, nh): real and imaginary parts):
+    """The pupil field's update, in place (quadrant layout; ``field`` and ``rot`` are
+    (2, 4, nh, nh): real and imaginary parts): ``E = (E + dE) on the support`` (``dE``
+    the inverse transform's output as :func:`_blocks`), then with ``constrain`` its
+    modulus saved in ``sample`` and replaced by ``amplitude`` (the pupil constraint);
+    then ``E *= rot`` (``rot_sign`` -1: by its conjugate).
 
-    with ``update``, ``E = (E + dE) on the support`` (``dE`` the inverse transform in
-    ``w_e``, ``w_o``), then with ``constrain`` its modulus saved in ``sample`` and
-    replaced by ``amplitude`` (the pupil constraint); then ``E *= rot`` (``rot_sign`` -1:
-    by its conjugate).
+    One quadrant at a time, flat: long loops over few streams, which LLVM vectorises
+    (the folds, with eight output streams, are a pass of their own).
     """
-    size = field.shape[2] * field.shape[3]  # every array has the same layout: flat loops
-    de, do = w_e.reshape((4, size)), w_o.reshape((4, size))
+    size = support.shape[1] * support.shape[2]
+    d = blocks.reshape((8, size))
     f_re, f_im = field[0].reshape((4, size)), field[1].reshape((4, size))
     r_re, r_im = rot[0].reshape((4, size)), rot[1].reshape((4, size))
-    sup, amp, smp = (
-        support.reshape((4, size)),
-        amplitude.reshape((4, size)),
-        sample.reshape((4, size)),
-    )
+    sup, amp = support.reshape((4, size)), amplitude.reshape((4, size))
+    smp = sample.reshape((4, size))
     rs = np.float32(rot_sign)
-    tiny = np.float32(TINY)
+    tiny, zero = np.float32(TINY), np.float32(0.0)
     for q in range(4):
-        sy = np.float32(SY_[q])
-        sx = np.float32(SX_[q])
+        sy, sx = np.float32(SY_[q]), np.float32(SX_[q])
         ss = sy * sx
         for k in range(size):
-            er, ei = f_re[q, k], f_im[q, k]
-            if update:
-                dr = de[0, k] - sx * do[1, k] - sy * de[3, k] - ss * do[2, k]
-                di = de[1, k] + sx * do[0, k] + sy * de[2, k] - ss * do[3, k]
-                inside = sup[q, k]  # 0 or 1
-                er = (er + dr) * inside
-                ei = (ei + di) * inside
-                if constrain:
-                    m = np.sqrt(er * er + ei * ei)
-                    smp[q, k] = m
-                    a = amp[q, k] * inside
-                    g = a / max(m, tiny)
-                    big = m > tiny
-                    er = er * g if big else a
-                    ei = ei * g if big else np.float32(0.0)
+            # Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo
+            dr = d[0, k] - sx * d[5, k] - sy * d[3, k] - ss * d[6, k]
+            di = d[1, k] + sx * d[4, k] + sy * d[2, k] - ss * d[7, k]
+            inside = sup[q, k]  # 0 or 1
+            er = (f_re[q, k] + dr) * inside
+            ei = (f_im[q, k] + di) * inside
+            if constrain:
+                m = np.sqrt(er * er + ei * ei)
+                smp[q, k] = m
+                a = amp[q, k] * inside
+                g = a / max(m, tiny)
+                big = m > tiny
+                er = er * g if big else a
+                ei = ei * g if big else zero
             cr, ci = r_re[q, k], rs * r_im[q, k]
             f_re[q, k] = er * cr - ei * ci
             f_im[q, k] = er * ci + ei * cr
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _fold(field: np.ndarray, weight: np.ndarray, x_ey: np.ndarray, x_oy: np.ndarray) -> None:
-    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input:
-    ee = sum over the quadrants, eo = sum sx, oe = sum sy, oo = sum sy sx (weighted)."""
-    half = field.shape[2]
-    f_re, f_im = field[0], field[1]
-    for j in range(half):
-        for i in range(half):
-            r0, i0 = weight[0, j, i] * f_re[0, j, i], weight[0, j, i] * f_im[0, j, i]
-            r1, i1 = weight[1, j, i] * f_re[1, j, i], weight[1, j, i] * f_im[1, j, i]
-            r2, i2 = weight[2, j, i] * f_re[2, j, i], weight[2, j, i] * f_im[2, j, i]
-            r3, i3 = weight[3, j, i] * f_re[3, j, i], weight[3, j, i] * f_im[3, j, i]
-            x_ey[j, i] = (r0 + r1) + (r2 + r3)
-            x_ey[j, half + i] = (i0 + i1) + (i2 + i3)
-            x_ey[j, 2 * half + i] = (r0 - r1) + (r2 - r3)
-            x_ey[j, 3 * half + i] = (i0 - i1) + (i2 - i3)
-            x_oy[j, i] = (r0 + r1) - (r2 + r3)
-            x_oy[j, half + i] = (i0 + i1) - (i2 + i3)
-            x_oy[j, 2 * half + i] = (r0 - r1) - (r2 - r3)
-            x_oy[j, 3 * half + i] = (i0 - i1) - (i2 - i3)
+def _fold_field(
+    field: np.ndarray, weight: np.ndarray, rotate: bool, rot: np.ndarray, x_out: np.ndarray
+) -> None:
+    """Fold a quadrant-layout field (2, 4, h, h), weighted, and with ``rotate`` times
+    ``rot``, into :func:`folded_transform`'s input."""
+    h = weight.shape[1]
+    f_re, f_im, c_re, c_im = field[0], field[1], rot[0], rot[1]
+    one, zero = np.float32(1.0), np.float32(0.0)
+    for j in range(h):
+        for i in range(h):
+            w0, w1, w2, w3 = weight[0, j, i], weight[1, j, i], weight[2, j, i], weight[3, j, i]
+            a0, b0, a1, b1 = f_re[0, j, i], f_im[0, j, i], f_re[1, j, i], f_im[1, j, i]
+            a2, b2, a3, b3 = f_re[2, j, i], f_im[2, j, i], f_re[3, j, i], f_im[3, j, i]
+            if rotate:
+                c0, s0, c1, s1 = c_re[0, j, i], c_im[0, j, i], c_re[1, j, i], c_im[1, j, i]
+                c2, s2, c3, s3 = c_re[2, j, i], c_im[2, j, i], c_re[3, j, i], c_im[3, j, i]
+            else:
+                c0 = c1 = c2 = c3 = one
+                s0 = s1 = s2 = s3 = zero
+            eer, eei, eor, eoi, oer, oei, oor, ooi = _fold(
+                w0 * (a0 * c0 - b0 * s0), w0 * (a0 * s0 + b0 * c0),
+                w1 * (a1 * c1 - b1 * s1), w1 * (a1 * s1 + b1 * c1),
+                w2 * (a2 * c2 - b2 * s2), w2 * (a2 * s2 + b2 * c2),
+                w3 * (a3 * c3 - b3 * s3), w3 * (a3 * s3 + b3 * c3),
+            )  # fmt: skip
+            x_out[0, j, i], x_out[0, j, h + i] = eer, eei
+            x_out[1, j, i], x_out[1, j, h + i] = eor, eoi
+            x_out[2, j, i], x_out[2, j, h + i] = oer, oei
+            x_out[3, j, i], x_out[3, j, h + i] = oor, ooi
 
 
 @njit(cache=True, nogil=True, fastmath=True)
 def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
     """sum |F|^2 over the focal pixels of a transform's output."""
-    half = w_e.shape[1]
+    na = weight.shape[1]
     flux = 0.0
-    for q in range(4):
-        sy = np.float32(SY_[q])
-        sx = np.float32(SX_[q])
-        ss = sy * sx
-        for j in range(half):
-            row = 0.0
-            for i in range(half):
-                re = w_e[0, j, i] - sx * w_o[1, j, i] - sy * w_e[3, j, i] - ss * w_o[2, j, i]
-                im = w_e[1, j, i] + sx * w_o[0, j, i] + sy * w_e[2, j, i] - ss * w_o[3, j, i]
-                row += weight[q, j, i] * (re * re + im * im)
-            flux += row
+    for u in range(na):
+        row = np.float32(0.0)
+        for v in range(na):
+            r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
+                w_e[0, u, 0, v],
+                w_e[0, u, 1, v],
+                w_e[1, u, 0, v],
+                w_e[1, u, 1, v],
+                w_o[0, u, 0, v],
+                w_o[0, u, 1, v],
+                w_o[1, u, 0, v],
+                w_o[1, u, 1, v],
+            )
+            row += weight[0, u, v] * (r0 * r0 + i0 * i0) + weight[1, u, v] * (r1 * r1 + i1 * i1)
+            row += weight[2, u, v] * (r2 * r2 + i2 * i2) + weight[3, u, v] * (r3 * r3 + i3 * i3)
+        flux += float(row)
     return flux
 
 
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 16 * nh * nh + 24 * na * na + 16 * na * nh
+    return 24 * nh * nh + 16 * na * na + 8 * na * nh + 8 * max(na, nh)
 
 
 @njit(cache=True, nogil=True)
 def retrieve(
     n_iter: int,
+    image_flux: float,
     field: np.ndarray,
     start: np.ndarray,
     rot: np.ndarray,
@@ -309,6 +496,7 @@ def retrieve(
     support: np.ndarray,
     pupil_weight: np.ndarray,
     focal: np.ndarray,
+    focal_prev: np.ndarray,
     focal_weight: np.ndarray,
     mats: np.ndarray,
     mats_t: np.ndarray,
@@ -316,93 +504,92 @@ def retrieve(
 ) -> tuple[bool, float, float, float]:
     """The GS iterations from ``start`` (the pupil field ``A exp(i phi_ff)``); returns
     (ran, misfit of the start field, misfit of the retrieved one, the misfits' scale
-    :func:`misfit_scale`) over both images.
+    ``sum (w I)^2``) over both images.
 
     Each iteration corrects the field against the current image, then, through
     ``rot = exp(-i delta)`` (the known diversity), against the previous one, keeping it on
     the pupil's support and, after the previous image, its modulus at the amplitude
-    estimate; a last pass only measures. ``ran`` is False when the model or the image has
-    no flux. ``start`` is scaled to the image's flux and ``amplitude`` set to its modulus;
-    ``field`` ends as the retrieved field, ``sample`` holds its modulus before the last
-    constraint.
+    estimate; a last pass only measures. ``ran`` is False when the model or the image
+    (``image_flux``, the current filtered image's) has no flux. ``start`` is scaled to the
+    image's flux and ``amplitude`` with it; ``field`` ends as the retrieved field,
+    ``sample`` holds its modulus before the last constraint.
 
     Pupil arrays are in quadrant layout, (4, nh, nh), float32: ``field``, ``start`` and
     ``rot`` as (2, 4, nh, nh), real and imaginary parts; ``amplitude``, ``sample``,
-    ``support`` (0 or 1), ``pupil_weight``. ``focal`` is (6, 4, na, na) float32: [image,
-    window, a^2] of the current image, then of the previous one (F&F's filtered images
-    and windows); ``focal_weight`` (4, na, na). ``mats`` (4, na, nh) = [A, B] of the
-    forward transform, then of the inverse transposed; ``mats_t`` their transposes
-    (4, nh, na); ``work``: float32, :func:`work_size` floats.
+    ``support`` (0 or 1), ``pupil_weight``. ``focal`` and ``focal_prev`` are the current
+    and the previous image as :func:`gather_focal` leaves them; ``focal_weight``
+    (4, na, na). ``mats`` (4, na, nh) = [A, B] of the forward transform, then of the
+    inverse transposed; ``mats_t`` their transposes (4, nh, na); ``work``: float32,
+    :func:`work_size` floats.
     """
     nh, na = mats_t.shape[1], mats_t.shape[2]
     a_f, b_f, ai_t, bi_t = mats[0], mats[1], mats[2], mats[3]
     af_t, bf_t, a_i, b_i = mats_t[0], mats_t[1], mats_t[2], mats_t[3]
-    p4, f4 = 4 * nh * nh, 4 * na * na
-    px_ey = work[:p4].reshape((nh, 4 * nh))
-    px_oy = work[p4 : 2 * p4].reshape((nh, 4 * nh))
-    pd_e = work[2 * p4 : 3 * p4].reshape((4, nh, nh))
-    pd_o = work[3 * p4 : 4 * p4].reshape((4, nh, nh))
-    off = 4 * p4
-    fg_ey = work[off : off + f4].reshape((na, 4 * na))
-    fg_oy = work[off + f4 : off + 2 * f4].reshape((na, 4 * na))
-    fq_e = work[off + 2 * f4 : off + 3 * f4].reshape((4, na, na))
-    fq_o = work[off + 3 * f4 : off + 4 * f4].reshape((4, na, na))
-    twork = work[off + 4 * f4 : off + 4 * f4 + 16 * na * nh]
-    off += 4 * f4 + 16 * na * nh
-    change = work[off : off + 2 * f4].reshape((2, 4, na, na))
-    image, window, a2 = focal[0], focal[1], focal[2]
-    image_p, window_p, a2_p = focal[3], focal[4], focal[5]
+    p8, f8 = 8 * nh * nh, 8 * na * na
+    x_p = work[:p8].reshape((4, nh, 2 * nh))  # a forward transform's input
+    x_f = work[p8 : p8 + f8].reshape((4, na, 2 * na))  # an inverse transform's input
+    off = p8 + f8
+    q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
+    q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
+    off += f8
+    d_e = work[off : off + p8 // 2].reshape((2, nh, 2, nh))  # an inverse transform's output
+    d_o = work[off + p8 // 2 : off + p8].reshape((2, nh, 2, nh))
+    off += p8
+    z = work[off : off + 8 * na * nh]
+    off += 8 * na * nh
+    row = work[off : off + 8 * max(na, nh)]
+    off += 8 * max(na, nh)
+    d_b = work[off : off + p8].reshape((8, nh, nh))
 
-    st, am = start.reshape((2, p4)), amplitude.ravel()
+    p4 = 4 * nh * nh
+    st, am, fl = start.reshape((2, p4)), amplitude.ravel(), field.reshape((2, p4))
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
         st[0, k] *= am[k]
         st[1, k] *= am[k]
-    _fold(start, pupil_weight, px_ey, px_oy)
-    folded_transform(px_ey, px_oy, a_f, b_f, af_t, bf_t, twork, fq_e, fq_o)
-    model_flux = _model_flux(fq_e, fq_o, focal_weight)
-    image_flux = 0.0
-    im_flat = image.ravel()
-    for k in range(f4):
-        image_flux += im_flat[k]
+    _fold_field(start, pupil_weight, False, rot, x_p)
+    folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+    model_flux = _model_flux(q_e, q_o, focal_weight)
     if not (model_flux > 0.0 and image_flux > 0.0):
         return False, 0.0, 0.0, 0.0
     # The image is normalised to the assumed pupil's flux: scale the model to it.
     scale = math.sqrt(image_flux / model_flux)
-    fl = field.reshape((2, p4))
     s32 = np.float32(scale)
     for k in range(p4):
-        er, ei = st[0, k] * s32, st[1, k] * s32
-        st[0, k], st[1, k] = er, ei
-        fl[0, k], fl[1, k] = er, ei
-        am[k] = math.sqrt(er * er + ei * ei)
+        st[0, k] *= s32
+        st[1, k] *= s32
+        fl[0, k], fl[1, k] = st[0, k], st[1, k]
+        am[k] *= s32
     misfit_start = misfit = 0.0
     for it in range(n_iter + 1):
         update = it < n_iter  # the last pass only measures the retrieved field
         if it > 0:
-            folded_transform(px_ey, px_oy, a_f, b_f, af_t, bf_t, twork, fq_e, fq_o)
+            folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
-        misfit = _focal_pass(
-            fq_e, fq_o, focal_scale, image, window, a2, focal_weight, update, change
-        )
+        misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row)
         if update:
-            _fold(change, focal_weight, fg_ey, fg_oy)
-            folded_transform(fg_ey, fg_oy, a_i, b_i, ai_t, bi_t, twork, pd_e, pd_o)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_e, d_o)
         # Then the previous image, through the diversity: E exp(-i delta).
-        _pupil_pass(pd_e, pd_o, update, False, field, support, amplitude, sample, rot, 1.0)
-        _fold(field, pupil_weight, px_ey, px_oy)
-        folded_transform(px_ey, px_oy, a_f, b_f, af_t, bf_t, twork, fq_e, fq_o)
-        misfit += _focal_pass(
-            fq_e, fq_o, 1.0, image_p, window_p, a2_p, focal_weight, update, change
-        )
         if update:
-            _fold(change, focal_weight, fg_ey, fg_oy)
-            folded_transform(fg_ey, fg_oy, a_i, b_i, ai_t, bi_t, twork, pd_e, pd_o)
-        _pupil_pass(pd_e, pd_o, update, True, field, support, amplitude, sample, rot, -1.0)
+            _blocks(d_e, d_o, d_b)
+            _pupil_pass(d_b, False, field, support, amplitude, sample, rot, 1.0)
+            _fold_field(field, pupil_weight, False, rot, x_p)
+        else:  # the measuring pass: E stays the retrieved field
+            _fold_field(field, pupil_weight, True, rot, x_p)
+        folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+        misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row)
         if update:
-            _fold(field, pupil_weight, px_ey, px_oy)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_e, d_o)
+            _blocks(d_e, d_o, d_b)
+            _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
+            _fold_field(field, pupil_weight, False, rot, x_p)
         if it == 0:
             misfit_start = misfit
-    return True, misfit_start, misfit, misfit_scale(focal, focal_weight)
+    signal = 0.0
+    for f in (focal, focal_prev):
+        wi, w = f[0].ravel(), focal_weight.ravel()
+        for k in range(w.size):
+            signal += w[k] * np.float64(wi[k]) ** 2
+    return True, misfit_start, misfit, signal
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -428,46 +615,6 @@ def unfold_result(
             product[0, p] = fr * sr + fi * si
             product[1, p] = fi * sr - fr * si
             amp[p] = smp[k]
-
-
-@njit(cache=True, nogil=True)
-def prepare(
-    trig: np.ndarray,
-    amplitude_estimate: np.ndarray,
-    index: np.ndarray,
-    weight: np.ndarray,
-    start: np.ndarray,
-    rot: np.ndarray,
-    amplitude: np.ndarray,
-) -> None:
-    """The pupil inputs of :func:`retrieve` in quadrant layout, from ``trig`` = [cos, sin]
-    of [phi_ff, delta] ((2, 2 n*n)): ``start`` = exp(i phi_ff), ``rot`` = exp(-i delta),
-    ``amplitude`` the estimate."""
-    ix, w = index.ravel(), weight.ravel()
-    st, rt, am = start.reshape((2, ix.size)), rot.reshape((2, ix.size)), amplitude.ravel()
-    est = amplitude_estimate.ravel()
-    n_px = est.size
-    for k in range(ix.size):
-        p, wk = ix[k], w[k]
-        st[0, k] = trig[0, p] * wk
-        st[1, k] = trig[1, p] * wk
-        rt[0, k] = trig[0, n_px + p] * wk
-        rt[1, k] = -trig[1, n_px + p] * wk
-        am[k] = est[p] * wk
-
-
-@njit(cache=True, nogil=True)
-def misfit_scale(focal: np.ndarray, weight: np.ndarray) -> float:
-    """``sum (w I)^2`` over both images of ``focal`` (:func:`retrieve`'s): the misfit's
-    scale. ``w I = image - (1 - w) a^2`` (the filtered image's definition)."""
-    total = 0.0
-    for base in (0, 3):
-        image, window, a2 = focal[base].ravel(), focal[base + 1].ravel(), focal[base + 2].ravel()
-        w = weight.ravel()
-        for k in range(w.size):
-            d = np.float64(image[k]) - (1.0 - np.float64(window[k])) * np.float64(a2[k])
-            total += w[k] * d * d
-    return total
 
 
 @njit(cache=True, nogil=True)
