@@ -165,6 +165,7 @@ class FFGS:
         self._pupil_weight = pupil_weight.astype(np.float32)
         self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
         self._focal_weight = focal_weight.astype(np.float32)
+        self._focal_axis = gs_kernels.axis_map(fov, focal=True)
         # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
         # coordinates are shifted by half a pixel, and the field carries the tilt that
         # undoes the shift, added to the start's phase.
@@ -219,7 +220,7 @@ class FFGS:
         self._amp_q, self._sample_q = f32(4, nh, nh), f32(4, nh, nh)
         self._support_q = f32(4, nh, nh)
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
-        # [w I, w] of the current and of the previous image (gs_kernels.gather_focal), and
+        # [w I, w] of the current and of the previous image (gs_kernels.take_ff), and
         # the filtered images' fluxes; swapped each step as the natural-layout ones
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
         self._image_flux = self._prev_image_flux = 0.0
@@ -316,17 +317,23 @@ class FFGS:
     # -- the step ------------------------------------------------------------------
 
     def _ff_estimate(self, image: np.ndarray, applied: np.ndarray) -> None:
-        """Run the inner F&F step; leaves its estimate in ``_phi_ff`` and its filtered
-        image and window in ``_image`` and ``_window`` (raises ValueError, changing
-        nothing here, for an image F&F refuses)."""
+        """Run the inner F&F step; leaves its estimate in ``_phi_ff`` and ``_estimate``
+        and its filtered image and window in ``_image`` and ``_window`` (raises
+        ValueError, changing nothing here, for an image F&F refuses)."""
         ff = self._ff
         ff.resync(self._zeros)
         command = ff.step(image, applied)
-        np.negative(command, out=self._phi_ff)
         ff.filtered_image(self._image, self._window)
-        # GS reads them in quadrant layout
-        self._image_flux = gs_kernels.gather_focal(
-            self._filtered, self.a2, self._focal_index, self._focal_weight, self._focal
+        # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
+        self._image_flux = gs_kernels.take_ff(
+            command,
+            self._filtered,
+            self.a2,
+            self._focal_axis,
+            self._focal_weight,
+            self._phi_ff,
+            self._estimate,
+            self._focal,
         )
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
@@ -338,7 +345,6 @@ class FFGS:
         s = self.settings
         self.last_used_gs = False
         self.last_misfit_ff = self.last_misfit_gs = float("nan")
-        np.copyto(self._estimate, self._phi_ff)
         self.coefficients[:] = self._ff.coefficients
         if self._have_prev and self.gs.n_gs_iterations > 0 and self._trusted_far_enough():
             self._retrieve(applied, self._image, self._window)

@@ -33,13 +33,15 @@ __all__ = [
     "SX",
     "SY",
     "add_modal_change",
+    "axis_map",
+    "folded_inverse",
     "folded_transform",
-    "gather_focal",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
     "retrieve",
     "sincos",
+    "take_ff",
     "unfold_result",
     "update_amplitude",
     "work_size",
@@ -51,26 +53,30 @@ SX = np.array([1.0, -1.0, 1.0, -1.0])
 SY_, SX_ = tuple(SY), tuple(SX)  # as tuples: constants inside the kernels
 
 
+def axis_map(size: int, focal: bool) -> np.ndarray:
+    """Where the half indices of one axis of a (size, size) grid fall: [[start, step]] for
+    sign +1, then -1; half index ``a`` with sign ``s`` is pixel ``start_s + step_s a``.
+
+    Along a pupil axis, pixel ``a`` for ``s = +1`` and its mirror ``size - 1 - a`` for
+    ``s = -1``. Along a ``focal`` axis of odd size, pixel ``size // 2 + s a`` (distance
+    ``a`` from the optical axis); of even size, ``size // 2 + a`` and its mirror about the
+    point half a pixel below the axis, ``size // 2 - 1 - a`` (focal coordinate
+    ``s (a + 1/2)`` pixels from that point).
+    """
+    c = size // 2
+    if not focal:
+        return np.array([[0, 1], [size - 1, -1]], dtype=np.int64)
+    return np.array([[c, 1], [c if size % 2 else c - 1, -1]], dtype=np.int64)
+
+
 def quadrant_index(size: int, focal: bool) -> tuple[np.ndarray, np.ndarray]:
     """Flat indices into a (size, size) grid of the quadrant layout (4, h, h),
-    ``h = (size + 1) // 2``, and the weight of each copy: 1, or 0 for the mirror copy of a
-    self-symmetric pixel (its index the pixel's).
-
-    Along a pupil axis, half index ``a`` with sign ``s`` is pixel ``a`` for ``s = +1`` and
-    its mirror ``size - 1 - a`` for ``s = -1``. Along a ``focal`` axis of odd size, pixel
-    ``size // 2 + s a`` (distance ``a`` from the optical axis); of even size, ``size // 2
-    + a`` and its mirror about the point half a pixel below the axis, ``size // 2 - 1 - a``
-    (focal coordinate ``s (a + 1/2)`` pixels from that point).
-    """
+    ``h = (size + 1) // 2`` (:func:`axis_map`), and the weight of each copy: 1, or 0 for
+    the mirror copy of a self-symmetric pixel (its index the pixel's)."""
     half = (size + 1) // 2
     a = np.arange(half)
-    axis = np.empty((2, half), dtype=np.int64)  # [+1, -1]
-    if focal and size % 2:
-        axis[0], axis[1] = size // 2 + a, size // 2 - a
-    elif focal:
-        axis[0], axis[1] = size // 2 + a, size // 2 - 1 - a
-    else:
-        axis[0], axis[1] = a, size - 1 - a
+    m = axis_map(size, focal)
+    axis = m[:, :1] + m[:, 1:] * a  # [+1, -1]
     dup = np.stack([np.zeros(half, bool), axis[1] == axis[0]])
     index = np.zeros((4, half, half), dtype=np.int64)
     weight = np.zeros((4, half, half))
@@ -95,20 +101,45 @@ def quadrant_gather(
             o[a, k] = s[a, ix[k]] * w[k]
 
 
-@njit(cache=True, nogil=True)
-def gather_focal(
-    filtered: np.ndarray, a2: np.ndarray, index: np.ndarray, weight: np.ndarray, out: np.ndarray
+@njit(cache=True, nogil=True, fastmath=True)
+def take_ff(
+    command: np.ndarray,
+    filtered: np.ndarray,
+    a2: np.ndarray,
+    axis: np.ndarray,
+    weight: np.ndarray,
+    phi: np.ndarray,
+    estimate: np.ndarray,
+    out: np.ndarray,
 ) -> float:
-    """F&F's filtered image ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov,
-    fov)) as :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na,
-    na), float32. Returns the filtered image's flux."""
+    """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
+    from zero with unit gain), copied into ``estimate`` too, and its filtered image
+    ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov, fov)) as
+    :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na, na),
+    float32 (``axis``: the frame's :func:`axis_map`, ``weight`` its copies'). Returns
+    the filtered image's flux."""
+    c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
+    for k in range(c.size):
+        ph[k] = -c[k]
+        es[k] = -c[k]
     image, window, ref = filtered[0].ravel(), filtered[1].ravel(), a2.ravel()
-    ix, wt = index.ravel(), weight.ravel()
-    o = out.reshape((2, ix.size))
-    for k in range(ix.size):
-        p = ix[k]
-        o[0, k] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[k]
-        o[1, k] = window[p] * wt[k]
+    size = filtered.shape[1]
+    for q in range(4):  # row by row: reads along a row (or back along it) vectorise
+        r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
+        c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
+        o_wi, o_w, wt = out[0, q], out[1, q], weight[q]
+        for u in range(wt.shape[0]):
+            base = (r0 + r_step * u) * size + c0
+            if c_step > 0:
+                for v in range(wt.shape[1]):
+                    p = base + v
+                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
+                    o_w[u, v] = window[p] * wt[u, v]
+            else:
+                for v in range(wt.shape[1]):
+                    p = base - v
+                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
+                    o_w[u, v] = window[p] * wt[u, v]
     flux = 0.0
     for p in range(image.size):
         flux += image[p]
@@ -238,6 +269,34 @@ def folded_transform(
     np.dot(z_o.reshape((4 * n_out, n_in)), b_t, w_o.reshape((4 * n_out, n_out)))
 
 
+@njit(cache=True, nogil=True)
+def folded_inverse(
+    x: np.ndarray,
+    a: np.ndarray,
+    b: np.ndarray,
+    a_t: np.ndarray,
+    b_t: np.ndarray,
+    z: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """:func:`folded_transform` with the input and output blocks flat: ``x`` (4, 2, n_in,
+    n_in) = [X_ee, X_eo, X_oe, X_oo], each real then imaginary part; ``out`` (8, n_out,
+    n_out) = [Q_ee, Q_oe, Q_eo, Q_oo], each real then imaginary part (what
+    :func:`_pupil_pass` reads). Ten products: eight along y, one per block and part, so
+    that their outputs are in the order the two along x leave flat."""
+    n_out, n_in = a.shape
+    m = 4 * n_out * n_in
+    z_e = z[:m].reshape((2, 2, n_out, n_in))  # [A X_ee, B X_oe], each part
+    z_o = z[m : 2 * m].reshape((2, 2, n_out, n_in))  # [A X_eo, B X_oo]
+    for c in range(2):
+        np.dot(a, x[0, c], z_e[0, c])
+        np.dot(b, x[2, c], z_e[1, c])
+        np.dot(a, x[1, c], z_o[0, c])
+        np.dot(b, x[3, c], z_o[1, c])
+    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, out[:4].reshape((4 * n_out, n_out)))
+    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, out[4:].reshape((4 * n_out, n_out)))
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _unfold(
     eer: float, eei: float, oer: float, oei: float, eor: float, eoi: float, oor: float, ooi: float
@@ -300,10 +359,10 @@ def _focal_pass(
     """The focal field F (``scale`` times the transform's output ``w_e``, ``w_o``), its
     misfit ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
     error-reduction change ``dF = F (sqrt(I_w) / |F| - 1)`` folded into ``x_out``, the
-    inverse transform's input.
+    inverse transform's input (:func:`folded_inverse`).
 
     ``focal`` is (2, 4, na, na): [w I, w] of the image in quadrant layout
-    (:func:`gather_focal`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
+    (:func:`take_ff`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
     trusts each pixel as F&F's adaptive filter does, the model keeping its own modulus
     where the filter calls the image noise. ``weight`` 0 drops a copy. ``row``: 8 na
     floats of work space.
@@ -342,33 +401,12 @@ def _focal_pass(
                 folds[7],
             )
         misfit += float(part)
-        if update:
-            _scatter_row(row, x_out, u)
+        if update:  # into the inverse transform's input (:func:`folded_inverse`)
+            for p in range(4):
+                for part_im in range(2):
+                    for v in range(na):
+                        x_out[p, part_im, u, v] = row[8 * v + 2 * p + part_im]
     return misfit
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _scatter_row(row: np.ndarray, x_out: np.ndarray, j: int) -> None:
-    """Row ``j`` of :func:`folded_transform`'s input from its eight folds interleaved."""
-    h = x_out.shape[1]
-    for p in range(4):
-        for c in range(2):
-            for i in range(h):
-                x_out[p, j, c * h + i] = row[8 * i + 2 * p + c]
-
-
-@njit(cache=True, nogil=True)
-def _blocks(d_e: np.ndarray, d_o: np.ndarray, out: np.ndarray) -> None:
-    """A transform's output as flat blocks, ``out`` (8, h, h) = [Q_ee, Q_oe, Q_eo, Q_oo],
-    each real then imaginary part, for :func:`_pupil_pass`'s flat loops."""
-    h = out.shape[1]
-    for g in range(2):
-        for j in range(h):
-            for c in range(2):
-                for i in range(h):
-                    out[2 * g + c, j, i] = d_e[g, j, c, i]
-                for i in range(h):
-                    out[4 + 2 * g + c, j, i] = d_o[g, j, c, i]
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -384,7 +422,7 @@ def _pupil_pass(
 ) -> None:
     """The pupil field's update, in place (quadrant layout; ``field`` and ``rot`` are
     (2, 4, nh, nh): real and imaginary parts): ``E = (E + dE) on the support`` (``dE``
-    the inverse transform's output as :func:`_blocks`), then with ``constrain`` its
+    the inverse transform's output as :func:`folded_inverse` leaves it), then with ``constrain`` its
     modulus saved in ``sample`` and replaced by ``amplitude`` (the pupil constraint);
     then ``E *= rot`` (``rot_sign`` -1: by its conjugate).
 
@@ -481,7 +519,7 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 24 * nh * nh + 16 * na * na + 8 * na * nh + 8 * max(na, nh)
+    return 16 * nh * nh + 16 * na * na + 8 * na * nh + 8 * na
 
 
 @njit(cache=True, nogil=True)
@@ -517,7 +555,7 @@ def retrieve(
     Pupil arrays are in quadrant layout, (4, nh, nh), float32: ``field``, ``start`` and
     ``rot`` as (2, 4, nh, nh), real and imaginary parts; ``amplitude``, ``sample``,
     ``support`` (0 or 1), ``pupil_weight``. ``focal`` and ``focal_prev`` are the current
-    and the previous image as :func:`gather_focal` leaves them; ``focal_weight``
+    and the previous image as :func:`take_ff` leaves them; ``focal_weight``
     (4, na, na). ``mats`` (4, na, nh) = [A, B] of the forward transform, then of the
     inverse transposed; ``mats_t`` their transposes (4, nh, na); ``work``: float32,
     :func:`work_size` floats.
@@ -527,20 +565,16 @@ def retrieve(
     af_t, bf_t, a_i, b_i = mats_t[0], mats_t[1], mats_t[2], mats_t[3]
     p8, f8 = 8 * nh * nh, 8 * na * na
     x_p = work[:p8].reshape((4, nh, 2 * nh))  # a forward transform's input
-    x_f = work[p8 : p8 + f8].reshape((4, na, 2 * na))  # an inverse transform's input
+    x_f = work[p8 : p8 + f8].reshape((4, 2, na, na))  # an inverse transform's input
     off = p8 + f8
     q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
     q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
     off += f8
-    d_e = work[off : off + p8 // 2].reshape((2, nh, 2, nh))  # an inverse transform's output
-    d_o = work[off + p8 // 2 : off + p8].reshape((2, nh, 2, nh))
+    d_b = work[off : off + p8].reshape((8, nh, nh))  # an inverse transform's output
     off += p8
     z = work[off : off + 8 * na * nh]
     off += 8 * na * nh
-    row = work[off : off + 8 * max(na, nh)]
-    off += 8 * max(na, nh)
-    d_b = work[off : off + p8].reshape((8, nh, nh))
-
+    row = work[off : off + 8 * na]
     p4 = 4 * nh * nh
     st, am, fl = start.reshape((2, p4)), amplitude.ravel(), field.reshape((2, p4))
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
@@ -567,10 +601,9 @@ def retrieve(
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
         misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row)
         if update:
-            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_e, d_o)
+            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
         # Then the previous image, through the diversity: E exp(-i delta).
         if update:
-            _blocks(d_e, d_o, d_b)
             _pupil_pass(d_b, False, field, support, amplitude, sample, rot, 1.0)
             _fold_field(field, pupil_weight, False, rot, x_p)
         else:  # the measuring pass: E stays the retrieved field
@@ -578,8 +611,7 @@ def retrieve(
         folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
         misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row)
         if update:
-            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_e, d_o)
-            _blocks(d_e, d_o, d_b)
+            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
             _fold_field(field, pupil_weight, False, rot, x_p)
         if it == 0:
