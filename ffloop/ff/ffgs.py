@@ -163,7 +163,8 @@ class FFGS:
         nh, na = self._mats.shape[2], self._mats.shape[1]
         self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, focal=False)
         self._pupil_weight = pupil_weight.astype(np.float32)
-        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
+        self._pupil_axis = gs_kernels.axis_map(n, focal=False)
+        focal_weight = gs_kernels.quadrant_index(fov, focal=True)[1]
         self._focal_weight = focal_weight.astype(np.float32)
         self._focal_axis = gs_kernels.axis_map(fov, focal=True)
         # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
@@ -225,7 +226,7 @@ class FFGS:
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
         self._image_flux = self._prev_image_flux = 0.0
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f64(4 * n * n)  # cos, sin of phi_ff and of the diversity
+        self._trig = f32(6, n * n)  # cos, sin of phi_ff and of the diversity, the angles
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -392,7 +393,7 @@ class FFGS:
             applied,
             self._applied_prev,
             self.amplitude_estimate,
-            self._pupil_index,
+            self._pupil_axis,
             self._pupil_weight,
             self._trig,
             self._start,

@@ -148,54 +148,20 @@ def take_ff(
 
 @njit(cache=True, nogil=True, inline="always")
 def sincos(x: float) -> tuple[float, float]:
-    """(sin x, cos x) in float64 to ~1e-15 for |x| < 1e5: Cody-Waite reduction by pi/2 and
-    fdlibm's kernel polynomials, branch-free so that a loop of it vectorises (numba's own
-    sin and cos are not vectorised here)."""
-    k = np.floor(x * 0.6366197723675814 + 0.5)  # 2 / pi
-    r = (x - k * 1.5707963267341256) - k * 6.077100506506192e-11  # pi/2, in two parts
+    """(sin x, cos x) of a float32 ``x`` in float32 (to ~1e-7 for |x| < 1e3): reduction
+    by pi/2 in two parts and Cephes' sinf/cosf polynomials, branch-free so that a loop of
+    it vectorises (numba's own sin and cos are not vectorised here)."""
+    k = np.floor(x * np.float32(0.63661975) + np.float32(0.5))  # 2 / pi
+    r = (x - k * np.float32(1.5707964)) + k * np.float32(4.371139e-08)  # pi/2 in two parts
     z = r * r
-    s = r + r * z * (
-        -1.66666666666666324348e-01
-        + z
-        * (
-            8.33333333332248946124e-03
-            + z
-            * (
-                -1.98412698298579493134e-04
-                + z
-                * (
-                    2.75573137070700676789e-06
-                    + z * (-2.50507602534068634195e-08 + z * 1.58969099521155010221e-10)
-                )
-            )
-        )
-    )
-    c = (
-        1.0
-        - 0.5 * z
-        + z
-        * z
-        * (
-            4.16666666666666019037e-02
-            + z
-            * (
-                -1.38888888888741095749e-03
-                + z
-                * (
-                    2.48015872894767294178e-05
-                    + z
-                    * (
-                        -2.75573143513906633035e-07
-                        + z * (2.08757232129817482790e-09 - z * 1.13596475577881948265e-11)
-                    )
-                )
-            )
-        )
-    )
-    n = int(k) & 3  # the quadrant of x; selects and signs, not a switch: it vectorises
+    s = (np.float32(-1.9515296e-04) * z + np.float32(8.332161e-03)) * z - np.float32(0.16666655)
+    s = s * z * r + r
+    c = (np.float32(2.4433157e-05) * z - np.float32(1.3887316e-03)) * z + np.float32(0.041666646)
+    c = c * z * z - np.float32(0.5) * z + np.float32(1.0)
+    n = int(k) & 3
     swap = (n & 1) == 1
-    sign_s = np.float64(1 - (n & 2))
-    sign_c = np.float64(1 - ((n + 1) & 2))
+    sign_s = np.float32(1 - (n & 2))
+    sign_c = np.float32(1 - ((n + 1) & 2))
     return sign_s * (c if swap else s), sign_c * (s if swap else c)
 
 
@@ -206,7 +172,7 @@ def prepare(
     applied: np.ndarray,
     applied_prev: np.ndarray,
     amplitude_estimate: np.ndarray,
-    index: np.ndarray,
+    axis: np.ndarray,
     weight: np.ndarray,
     trig: np.ndarray,
     start: np.ndarray,
@@ -216,21 +182,34 @@ def prepare(
     """The pupil inputs of :func:`retrieve` in quadrant layout: ``start`` = exp(i (phi +
     tilt)) (phi: F&F's estimate; tilt: the even focal grid's, see the module docstring),
     ``rot`` = exp(-i delta) (delta = applied - applied_prev, the diversity) and
-    ``amplitude`` the estimate. Natural-layout inputs are (n, n) float64; ``trig``
-    (4 n n,) float64 is work space."""
+    ``amplitude`` the estimate. Natural-layout inputs are (n, n) float64; ``axis`` is the
+    pupil's :func:`axis_map`, ``weight`` its copies'; ``trig`` (6, n n) float32 is work
+    space. In single precision, as GS computes."""
     ph, ti, ap, pp = phi.ravel(), tilt.ravel(), applied.ravel(), applied_prev.ravel()
-    for p in range(ph.size):  # one stream out: the loop vectorises
-        s, c = sincos(ph[p] + ti[p])
-        sd, cd = sincos(ap[p] - pp[p])
-        trig[4 * p], trig[4 * p + 1], trig[4 * p + 2], trig[4 * p + 3] = c, s, cd, sd
-    ix, w = index.ravel(), weight.ravel()
-    st, rt, am = start.reshape((2, ix.size)), rot.reshape((2, ix.size)), amplitude.ravel()
+    n_px = ph.size
+    for p in range(n_px):  # the angles in float32, then their sines: both loops vectorise
+        trig[4, p] = np.float32(ph[p] + ti[p])
+        trig[5, p] = np.float32(ap[p] - pp[p])
+    for p in range(n_px):
+        trig[1, p], trig[0, p] = sincos(trig[4, p])
+    for p in range(n_px):
+        trig[3, p], trig[2, p] = sincos(trig[5, p])
     est = amplitude_estimate.ravel()
-    for k in range(ix.size):
-        p, wk = 4 * ix[k], w[k]
-        st[0, k], st[1, k] = trig[p] * wk, trig[p + 1] * wk
-        rt[0, k], rt[1, k] = trig[p + 2] * wk, -trig[p + 3] * wk
-        am[k] = est[ix[k]] * wk
+    size = phi.shape[1]
+    for q in range(4):  # row by row: reads along a row (or back along it)
+        r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
+        c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
+        wt = weight[q]
+        for j in range(wt.shape[0]):
+            base = (r0 + r_step * j) * size + c0
+            for i in range(wt.shape[1]):
+                p = base + c_step * i
+                w = wt[j, i]
+                start[0, q, j, i] = trig[0, p] * w
+                start[1, q, j, i] = trig[1, p] * w
+                rot[0, q, j, i] = trig[2, p] * w
+                rot[1, q, j, i] = -trig[3, p] * w
+                amplitude[q, j, i] = est[p] * w
 
 
 @njit(cache=True, nogil=True)
