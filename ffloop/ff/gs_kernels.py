@@ -319,9 +319,10 @@ def _modulus_change(
     m2 = re * re + im * im
     d = wi - w * m2
     m = np.sqrt(m2)
-    g = np.sqrt(max(m2 + d, zero)) / max(m, tiny) - one
+    target = m2 + d  # I_w
+    g = np.sqrt(target if target > zero else zero) / (m if m > tiny else tiny) - one
     g = keep * g if m > tiny else zero
-    return keep * (d * d), re * g, im * g
+    return keep * (d * d), re * g, im * g  # type: ignore[return-value]
 
 
 @njit(cache=True, nogil=True, fastmath=True)
