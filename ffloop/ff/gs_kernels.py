@@ -347,6 +347,8 @@ def _focal_pass(
     where the filter calls the image noise. ``weight`` 0 drops a copy. ``row``: 8 na
     floats of work space.
     """
+    if not update:
+        return _focal_misfit(w_e, w_o, scale, focal, weight)
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
@@ -381,11 +383,43 @@ def _focal_pass(
                 folds[7],
             )
         misfit += float(part)
-        if update:  # into the inverse transform's input (:func:`folded_inverse`)
-            for p in range(4):
-                for part_im in range(2):
-                    for v in range(na):
-                        x_out[p, part_im, u, v] = row[8 * v + 2 * p + part_im]
+        for p in range(4):  # into the inverse transform's input (:func:`folded_inverse`)
+            for part_im in range(2):
+                for v in range(na):
+                    x_out[p, part_im, u, v] = row[8 * v + 2 * p + part_im]
+    return misfit
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def _focal_misfit(
+    w_e: np.ndarray, w_o: np.ndarray, scale: float, focal: np.ndarray, weight: np.ndarray
+) -> float:
+    """:func:`_focal_pass`'s misfit alone (the measuring pass)."""
+    na = weight.shape[1]
+    c = np.float32(scale)
+    wi, win = focal[0], focal[1]
+    misfit = 0.0
+    for u in range(na):
+        part = np.float32(0.0)
+        for v in range(na):
+            r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
+                w_e[0, u, 0, v] * c,
+                w_e[0, u, 1, v] * c,
+                w_e[1, u, 0, v] * c,
+                w_e[1, u, 1, v] * c,
+                w_o[0, u, 0, v] * c,
+                w_o[0, u, 1, v] * c,
+                w_o[1, u, 0, v] * c,
+                w_o[1, u, 1, v] * c,
+            )
+            d0 = wi[0, u, v] - win[0, u, v] * (r0 * r0 + i0 * i0)
+            d1 = wi[1, u, v] - win[1, u, v] * (r1 * r1 + i1 * i1)
+            d2 = wi[2, u, v] - win[2, u, v] * (r2 * r2 + i2 * i2)
+            d3 = wi[3, u, v] - win[3, u, v] * (r3 * r3 + i3 * i3)
+            part += (weight[0, u, v] * (d0 * d0) + weight[1, u, v] * (d1 * d1)) + (
+                weight[2, u, v] * (d2 * d2) + weight[3, u, v] * (d3 * d3)
+            )
+        misfit += float(part)
     return misfit
 
 
