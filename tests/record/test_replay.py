@@ -82,9 +82,10 @@ def test_another_gain_changes_the_corrections_but_not_the_estimates(rec):
     for step, recorded in zip(result.steps, data.steps, strict=True):
         # The loop integrates its own command: the first step from the applied one.
         base = data.diversity(recorded, (40, 40)) if previous is None else data.correction(previous)
-        update = data.correction(recorded) - base
+        update = data.correction(recorded) - (1.0 - baseline.ff.leak) * base
         previous = recorded
-        # command = base - g * estimate: half the gain leaves half the update undone.
+        # command = (1 - leak) base - g * estimate: half the gain leaves half of g * estimate
+        # undone.
         assert step.trial_vs_recorded_rad == pytest.approx(
             0.5 * residual_rms(update, pupil), rel=1e-9
         )
