@@ -218,6 +218,10 @@ class FFConfig(LoopParameters):
     # RMS 1 on the full disc), plus an optional map (FITS or .npz, rad or nm; ffloop.ff.target).
     target_modes_nm: dict[Annotated[int, Field(ge=2, le=300)], Finite] = Field(default_factory=dict)
     target_file: str | None = Field(None, min_length=1)
+    # The lock-in that holds it (ffloop.ff.target.TargetSettings): the dither along the
+    # target's even direction, nm RMS at the camera's wavelength, and its integrator's gain.
+    target_dither_nm: float = Field(5.0, gt=0, le=50)
+    target_gain: float = Field(0.002, gt=0, le=1)
 
 
 class Config(Strict):

@@ -14,7 +14,7 @@ from ffloop.config import Config, ConfigError
 from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
-from ffloop.ff.target import target_map_rad, with_target
+from ffloop.ff.target import TargetSettings, target_map_rad, with_target
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
 
@@ -25,6 +25,8 @@ __all__ = [
     "ff_geometry",
     "ff_settings",
     "ff_target_rad",
+    "ff_target_settings",
+    "ff_wavelength_nm",
     "gs_settings",
 ]
 
@@ -55,7 +57,8 @@ def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engin
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
         engine = configured(build_engine(algorithm, geometry, settings), cfg)
         try:
-            return with_target(engine, ff_target_rad(cfg, geometry.pupil))
+            target = ff_target_rad(cfg, geometry.pupil)
+            return with_target(engine, target, ff_target_settings(cfg))
         except ValueError as exc:
             raise ConfigError(f"ff.target: {exc}") from None
 
@@ -103,11 +106,21 @@ def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
     f = cfg.ff
     if not f.target_modes_nm and f.target_file is None:
         return None
-    wavelength_nm = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
     try:
-        return target_map_rad(f.target_modes_nm, f.target_file, wavelength_nm, pupil)
+        return target_map_rad(f.target_modes_nm, f.target_file, ff_wavelength_nm(cfg), pupil)
     except ValueError as exc:
         raise ConfigError(f"ff.target: {exc}") from None
+
+
+def ff_target_settings(cfg: Config) -> TargetSettings:
+    """The lock-in that holds the target: ``ff.target_dither_nm`` and ``ff.target_gain``."""
+    nm_to_rad = 2 * np.pi / ff_wavelength_nm(cfg)
+    return TargetSettings(dither_rad=cfg.ff.target_dither_nm * nm_to_rad, gain=cfg.ff.target_gain)
+
+
+def ff_wavelength_nm(cfg: Config) -> float:
+    """The wavelength F&F's radians are at: the camera's ``wavelength_nm``, else the bench's."""
+    return float(getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm)
 
 
 def ff_engine(

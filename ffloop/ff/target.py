@@ -76,6 +76,7 @@ def even_odd(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 MIN_EVEN_RAD = 1e-9  # rad RMS
+CROSS_STEP_RAD = 0.02  # rad RMS of another even mode, to take its cross term with t
 MAX_ODD_RAD = 1e-3  # rad RMS: 0.25 nm at 1536 nm, what rounding of a map leaves
 
 
@@ -170,22 +171,41 @@ class TargetedEngine:
         """The lock-in's weight and gain from the engine's model of the optics."""
         d, ct = self.target_settings.dither_rad, self.c_target
 
-        def difference(c: float) -> np.ndarray:
-            change: np.ndarray = self._model_image((c + d) * t_map)
-            change -= self._model_image((c - d) * t_map)
-            return change
+        def difference(phase: np.ndarray) -> np.ndarray:
+            change: np.ndarray = self._model_image(phase + d * t_map)
+            change -= self._model_image(phase - d * t_map)
+            return change.ravel()
 
         # Exactly even, and nothing on the pixels without a mirror (an even grid's first row
         # and column): the odd part of the image, first order in every odd mode and in
         # the tip-tilt jitter, then falls out of the reading.
         fov = self.engine.fov_px
-        signature = difference(ct).ravel()
         reflect = point_reflect_index((fov, fov))
-        signature = 0.5 * (signature + signature[reflect])
+        edge = np.zeros(fov * fov, dtype=bool)
         if fov % 2 == 0:
-            edge = np.zeros((fov, fov), dtype=bool)
-            edge[0, :] = edge[:, 0] = True
-            signature[edge.ravel()] = 0.0
+            edge.reshape(fov, fov)[0, :] = edge.reshape(fov, fov)[:, 0] = True
+
+        def even_part(signature: np.ndarray) -> np.ndarray:
+            even = 0.5 * (signature + signature[reflect])
+            even[edge] = 0.0
+            return even
+
+        at_target = ct * t_map
+        signature = even_part(difference(at_target))
+        # Blind to the other even modes: the dither's reading of t also has a cross term
+        # with any other even mode m, 4 d a_m q_tm, so the loop's even residual (tens of nm
+        # at S/N 50) would move the zero of the reading off the target (by 7 nm of focus
+        # on the SPHERE bench, docs/control.md). The weight is made orthogonal to those
+        # cross terms at the target.
+        cross = np.array(
+            [
+                even_part(difference(at_target + CROSS_STEP_RAD * m) - difference(at_target))
+                for m in self._other_even_maps()
+            ]
+        )
+        if len(cross):
+            q, _ = np.linalg.qr(cross.T)
+            signature -= q @ (q.T @ signature)
         self._weight = signature / np.linalg.norm(signature)
         # The same weight on the camera's pixel order, so a frame is read without reordering.
         self._camera_weight = np.empty_like(self._weight)
@@ -193,10 +213,28 @@ class TargetedEngine:
             self._weight
         )
         self._a2_sum = float(self.engine.a2.sum())
-        self.reading_at_target = float(self._weight @ difference(ct).ravel())
+        self.reading_at_target = float(self._weight @ difference(at_target))
         h = max(0.05 * max(ct, d), 1e-4)
-        up, down = difference(ct + h).ravel(), difference(ct - h).ravel()
+        up, down = difference((ct + h) * t_map), difference((ct - h) * t_map)
         self.reading_slope = float(self._weight @ (up - down)) / (2 * h)
+
+    def _other_even_maps(self) -> list[np.ndarray]:
+        """Maps (RMS 1) of the even directions of the modes orthogonal to ``t``."""
+        e = self.engine
+        assert e.basis is not None
+        n = e.n_pupil_px
+        basis = e.basis.reshape(len(e.basis), -1)
+        mirrored = e.basis[:, ::-1, ::-1].reshape(len(e.basis), -1)
+        # Point reflection in the modes (pupil-orthonormal): eigenvalue +1 is even.
+        reflection = (basis * e.pupil.ravel()) @ mirrored.T
+        values, vectors = np.linalg.eigh(0.5 * (reflection + reflection.T))
+        even = vectors[:, values > 0.5]
+        even -= np.outer(self.t, self.t @ even)
+        directions, sizes, _ = np.linalg.svd(even, full_matrices=False)
+        return [
+            (direction @ basis).reshape(n, n) / self._rms_per_coefficient
+            for direction in directions[:, sizes > 0.5].T
+        ]
 
     # -- the Engine protocol, passed through --------------------------------------
 
@@ -278,9 +316,11 @@ class TargetedEngine:
         self.u -= min(max(step, -ts.dither_rad), ts.dither_rad)
 
 
-def with_target(engine: Engine, target_rad: np.ndarray | None) -> Engine:
+def with_target(
+    engine: Engine, target_rad: np.ndarray | None, settings: TargetSettings | None = None
+) -> Engine:
     """``engine`` converging to ``target_rad``, or ``engine`` itself for a flat target."""
-    return engine if target_rad is None else TargetedEngine(engine, target_rad)
+    return engine if target_rad is None else TargetedEngine(engine, target_rad, settings)
 
 
 # -- the target from the configuration -------------------------------------------------

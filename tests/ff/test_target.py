@@ -200,3 +200,42 @@ def test_a_target_needs_a_modal_basis():
 def test_lock_in_settings_are_validated():
     with pytest.raises(ValueError, match="dither"):
         TargetSettings(dither_rad=0.0).validate()
+
+
+def _lock_in_reading_nm(engine: TargetedEngine, pupil: np.ndarray, other: np.ndarray) -> float:
+    """The lock-in's reading of the focus from a + and a - dither frame, noiseless, the
+    residual being the target plus ``other`` (rad)."""
+    mft = mft_matrix(N, FOV, Q)
+    peak = float(np.abs(mft @ pupil @ mft.T).max() ** 2)
+    target = engine.c_target * engine._t_synth
+    applied = np.zeros((N, N))
+    for sign in (1.0, -1.0):  # the dither of the command before the first step is +d
+        phase = target + other + sign * engine.target_settings.dither_rad * engine._t_synth
+        image = np.abs(mft @ (pupil * np.exp(1j * phase)) @ mft.T) ** 2 / peak
+        applied = engine.step(image, applied).copy()
+    return engine.c_estimate / NM
+
+
+@pytest.mark.parametrize("noll", [6, 11, 12, 22])
+def test_the_lock_in_is_blind_to_the_other_even_modes(noll):
+    """At the 20 nm focus target, another even mode (astigmatism, spherical...) must not
+    move the lock-in's reading of the focus to first order. Through the cross term of the
+    dither with that mode, +-15 nm of spherical (Noll 11) moved it by -+1.9 nm with the plain
+    signature weight, and the loop's even residual then held the focus off the target (the
+    reading's zero at 7 nm of focus on the SPHERE bench, docs/control.md). The first-order
+    part is the half difference of the readings with +a and -a (the a^2 parts cancel)."""
+    pupil = make_pupil("vlt", N)
+    geometry = FFGeometry(pupil=pupil, fov_px=FOV, sampling_px_per_lod=Q)
+    target = 20.0 * NM * zernike(4, N) * (pupil > 0)
+    engines = [TargetedEngine(FastAndFurious(geometry), target) for _ in range(2)]
+    # The mode in the engine's modes, without its part along the focus (on the obstructed
+    # pupil spherical has one): that part is focus, which the reading should see.
+    basis = engines[0].basis.reshape(len(engines[0].basis), -1)
+    coefficients = basis @ (pupil * 15.0 * NM * zernike(noll, N)).ravel()
+    coefficients -= engines[0].t * (engines[0].t @ coefficients)
+    other = (coefficients @ basis).reshape(N, N)
+    readings = [
+        _lock_in_reading_nm(engine, pupil, sign * other)
+        for engine, sign in zip(engines, (1.0, -1.0), strict=True)
+    ]
+    assert abs(readings[0] - readings[1]) / 2 < 0.2
