@@ -8,7 +8,9 @@ every other mode flat), and held by a lock-in: a known dither ``+d t``, ``-d t``
 frames, and the image difference between a ``+d`` and a ``-d`` frame projected on the model's
 signature of ``t``. For ``p(c) = p0 + c^2 q`` (``c`` the residual's coefficient along ``t``),
 ``p(c+d) - p(c-d) = 4 c d q``: the reading is linear in ``c``, odd, zero at a flat ``t``
-whatever the halo, and its gain comes from the model at the target. The coefficient ``u`` the
+whatever the halo, and its gain comes from the model at the target. Any other even mode ``m``
+adds a cross term ``4 d a_m q_tm``; the weight is orthogonal to those of the engine's modes,
+so the loop's even residual does not move the reading's zero. The coefficient ``u`` the
 wrapper puts on ``t`` integrates slowly toward the target.
 
 The wrapper goes around any :class:`ffloop.ff.engines.Engine` with a modal basis, through the
@@ -47,7 +49,8 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TargetSettings:
-    """The lock-in's parameters."""
+    """The lock-in's parameters; ``ff.target_dither_nm`` and ``ff.target_gain`` give the
+    first two (:func:`ffloop.ff.configure.ff_target_settings`)."""
 
     dither_rad: float = 0.02  # probe amplitude along t, pupil RMS (5 nm at 1536 nm)
     # The integrator of u averages the readings: its gain falls as 1 / (frames read) from
@@ -186,7 +189,7 @@ class TargetedEngine:
             edge.reshape(fov, fov)[0, :] = edge.reshape(fov, fov)[:, 0] = True
 
         def even_part(signature: np.ndarray) -> np.ndarray:
-            even = 0.5 * (signature + signature[reflect])
+            even: np.ndarray = 0.5 * (signature + signature[reflect])
             even[edge] = 0.0
             return even
 

@@ -185,11 +185,23 @@ def test_a_bad_target_file_is_refused_with_its_reason(tmp_path, make, message):
         ("ff.target_modes_nm.4=nan", "finite"),
         ("ff.target_modes_nm.4=2000", "holds targets up to"),
         ("ff.target_file=/nonexistent/target.fits", "does not exist"),
+        ("ff.target_dither_nm=0", "greater than 0"),
+        ("ff.target_gain=1.5", "less than or equal to 1"),
     ],
 )
 def test_bad_target_settings_are_refused(override, message):
     with pytest.raises(ConfigError, match=message):
         ff_engine(load_config(DTTS, [override]))
+
+
+def test_the_lock_in_settings_come_from_the_configuration():
+    engine = ff_engine(
+        load_config(
+            DTTS, ["ff.target_modes_nm.4=20", "ff.target_dither_nm=8", "ff.target_gain=0.01"]
+        )
+    )
+    assert engine.target_settings.dither_rad == pytest.approx(8.0 * NM)
+    assert engine.target_settings.gain == 0.01
 
 
 def test_a_target_needs_a_modal_basis():
