@@ -220,7 +220,7 @@ class FFConfig(LoopParameters):
     target_file: str | None = Field(None, min_length=1)
     # The lock-in that holds it (ffloop.ff.target.TargetSettings): the dither along the
     # target's even direction, nm RMS at the camera's wavelength, and its integrator's gain.
-    target_dither_nm: float = Field(5.0, gt=0, le=50)
+    target_dither_nm: float = Field(10.0, gt=0, le=50)
     target_gain: float = Field(0.002, gt=0, le=1)
 
 

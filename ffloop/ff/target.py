@@ -52,7 +52,7 @@ class TargetSettings:
     """The lock-in's parameters; ``ff.target_dither_nm`` and ``ff.target_gain`` give the
     first two (:func:`ffloop.ff.configure.ff_target_settings`)."""
 
-    dither_rad: float = 0.02  # probe amplitude along t, pupil RMS (5 nm at 1536 nm)
+    dither_rad: float = 0.04  # probe amplitude along t, pupil RMS (10 nm at 1536 nm)
     # The integrator of u averages the readings: its gain falls as 1 / (frames read) from
     # 1 / start_frames down to ``gain``, where it stays to follow a slow drift.
     gain: float = 0.002
