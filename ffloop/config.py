@@ -214,14 +214,14 @@ class FFConfig(LoopParameters):
     reference_offset_px: tuple[float, float] = (0.0, 0.0)
     orientation: tuple[Literal["flip_x", "flip_y", "transpose"], ...] = ()
     gs: GSConfig = Field(default_factory=GSConfig)
+    # The lock-in that holds a non-flat target (ffloop.ff.target.TargetSettings): its dither
+    # along the target's even direction, nm RMS at the F&F wavelength, and its gain.
+    target_dither_nm: float = Field(10.0, gt=0, le=50)
+    target_gain: float = Field(0.002, gt=0, le=1)
     # A non-flat target (docs/control.md): Noll index -> nm RMS (Noll-normalised Zernike,
     # RMS 1 on the full disc), plus an optional map (FITS or .npz, rad or nm; ffloop.ff.target).
     target_modes_nm: dict[Annotated[int, Field(ge=2, le=300)], Finite] = Field(default_factory=dict)
     target_file: str | None = Field(None, min_length=1)
-    # The lock-in that holds it (ffloop.ff.target.TargetSettings): the dither along the
-    # target's even direction, nm RMS at the camera's wavelength, and its integrator's gain.
-    target_dither_nm: float = Field(10.0, gt=0, le=50)
-    target_gain: float = Field(0.002, gt=0, le=1)
 
 
 class Config(Strict):

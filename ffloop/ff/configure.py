@@ -26,7 +26,6 @@ __all__ = [
     "ff_settings",
     "ff_target_rad",
     "ff_target_settings",
-    "ff_wavelength_nm",
     "gs_settings",
 ]
 
@@ -100,6 +99,12 @@ def ff_geometry(
     )
 
 
+def ff_wavelength_nm(cfg: Config) -> float:
+    """The F&F wavelength: the camera's ``wavelength_nm``, else the bench's."""
+    wavelength_nm: float = getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm
+    return wavelength_nm
+
+
 def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
     """``ff.target_modes_nm`` and ``ff.target_file`` on the F&F grid of ``pupil``, rad at
     the F&F wavelength (the camera's ``wavelength_nm``, else the bench's); None: flat."""
@@ -116,11 +121,6 @@ def ff_target_settings(cfg: Config) -> TargetSettings:
     """The lock-in that holds the target: ``ff.target_dither_nm`` and ``ff.target_gain``."""
     nm_to_rad = 2 * np.pi / ff_wavelength_nm(cfg)
     return TargetSettings(dither_rad=cfg.ff.target_dither_nm * nm_to_rad, gain=cfg.ff.target_gain)
-
-
-def ff_wavelength_nm(cfg: Config) -> float:
-    """The wavelength F&F's radians are at: the camera's ``wavelength_nm``, else the bench's."""
-    return float(getattr(cfg.camera, "wavelength_nm", None) or cfg.bench.wavelength_nm)
 
 
 def ff_engine(

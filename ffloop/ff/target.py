@@ -72,6 +72,9 @@ class TargetSettings:
             raise ValueError(f"target settle_frames must be >= 0, got {self.settle_frames}")
 
 
+CROSS_STEP_RAD = 0.02  # rad RMS of another even mode, to take its cross term with t
+
+
 def even_odd(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Even and odd parts of a pupil map under point reflection through its centre."""
     mirror = phase[::-1, ::-1]
@@ -79,7 +82,6 @@ def even_odd(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 MIN_EVEN_RAD = 1e-9  # rad RMS
-CROSS_STEP_RAD = 0.02  # rad RMS of another even mode, to take its cross term with t
 MAX_ODD_RAD = 1e-3  # rad RMS: 0.25 nm at 1536 nm, what rounding of a map leaves
 
 
@@ -170,57 +172,6 @@ class TargetedEngine:
         p *= float(e.a2.sum()) / float(p.sum())
         return p
 
-    def _calibrate(self, t_map: np.ndarray) -> None:
-        """The lock-in's weight and gain from the engine's model of the optics."""
-        d, ct = self.target_settings.dither_rad, self.c_target
-
-        def difference(phase: np.ndarray) -> np.ndarray:
-            change: np.ndarray = self._model_image(phase + d * t_map)
-            change -= self._model_image(phase - d * t_map)
-            return change.ravel()
-
-        # Exactly even, and nothing on the pixels without a mirror (an even grid's first row
-        # and column): the odd part of the image, first order in every odd mode and in
-        # the tip-tilt jitter, then falls out of the reading.
-        fov = self.engine.fov_px
-        reflect = point_reflect_index((fov, fov))
-        edge = np.zeros(fov * fov, dtype=bool)
-        if fov % 2 == 0:
-            edge.reshape(fov, fov)[0, :] = edge.reshape(fov, fov)[:, 0] = True
-
-        def even_part(signature: np.ndarray) -> np.ndarray:
-            even: np.ndarray = 0.5 * (signature + signature[reflect])
-            even[edge] = 0.0
-            return even
-
-        at_target = ct * t_map
-        signature = even_part(difference(at_target))
-        # Blind to the other even modes: the dither's reading of t also has a cross term
-        # with any other even mode m, 4 d a_m q_tm, so the loop's even residual (tens of nm
-        # at S/N 50) would move the zero of the reading off the target (by 7 nm of focus
-        # on the SPHERE bench, docs/control.md). The weight is made orthogonal to those
-        # cross terms at the target.
-        cross = np.array(
-            [
-                even_part(difference(at_target + CROSS_STEP_RAD * m) - difference(at_target))
-                for m in self._other_even_maps()
-            ]
-        )
-        if len(cross):
-            q, _ = np.linalg.qr(cross.T)
-            signature -= q @ (q.T @ signature)
-        self._weight = signature / np.linalg.norm(signature)
-        # The same weight on the camera's pixel order, so a frame is read without reordering.
-        self._camera_weight = np.empty_like(self._weight)
-        self._camera_weight[orientation_index((fov, fov), self.engine.geometry.orientation)] = (
-            self._weight
-        )
-        self._a2_sum = float(self.engine.a2.sum())
-        self.reading_at_target = float(self._weight @ difference(at_target))
-        h = max(0.05 * max(ct, d), 1e-4)
-        up, down = difference((ct + h) * t_map), difference((ct - h) * t_map)
-        self.reading_slope = float(self._weight @ (up - down)) / (2 * h)
-
     def _other_even_maps(self) -> list[np.ndarray]:
         """Maps (RMS 1) of the even directions of the modes orthogonal to ``t``."""
         e = self.engine
@@ -238,6 +189,54 @@ class TargetedEngine:
             (direction @ basis).reshape(n, n) / self._rms_per_coefficient
             for direction in directions[:, sizes > 0.5].T
         ]
+
+    def _calibrate(self, t_map: np.ndarray) -> None:
+        """The lock-in's weight and gain from the engine's model of the optics."""
+        d, ct = self.target_settings.dither_rad, self.c_target
+
+        def difference(c: float, other: np.ndarray | float = 0.0) -> np.ndarray:
+            change: np.ndarray = self._model_image((c + d) * t_map + other)
+            change -= self._model_image((c - d) * t_map + other)
+            return change
+
+        # Exactly even, and nothing on the pixels without a mirror (an even grid's first row
+        # and column): the odd part of the image, first order in every odd mode and in
+        # the tip-tilt jitter, then falls out of the reading.
+        fov = self.engine.fov_px
+        reflect = point_reflect_index((fov, fov))
+        edge = np.zeros(fov * fov, dtype=bool)
+        if fov % 2 == 0:
+            edge.reshape(fov, fov)[0, :] = edge.reshape(fov, fov)[:, 0] = True
+
+        def even_part(signature: np.ndarray) -> np.ndarray:
+            even: np.ndarray = 0.5 * (signature + signature[reflect])
+            even[edge] = 0.0
+            return even
+
+        signature = even_part(difference(ct).ravel())
+        # Blind to the other even modes: the dither's reading of t also has a cross term
+        # with any other even mode m, 4 d a_m q_tm, so the loop's even residual (tens of nm
+        # at S/N 50) would move the zero of the reading off the target (by 7 nm of focus
+        # on the SPHERE bench, docs/control.md). The weight is made orthogonal to those
+        # cross terms at the target.
+        cross = [
+            even_part((difference(ct, CROSS_STEP_RAD * m) - difference(ct)).ravel())
+            for m in self._other_even_maps()
+        ]
+        if cross:
+            q, _ = np.linalg.qr(np.array(cross).T)
+            signature -= q @ (q.T @ signature)
+        self._weight = signature / np.linalg.norm(signature)
+        # The same weight on the camera's pixel order, so a frame is read without reordering.
+        self._camera_weight = np.empty_like(self._weight)
+        self._camera_weight[orientation_index((fov, fov), self.engine.geometry.orientation)] = (
+            self._weight
+        )
+        self._a2_sum = float(self.engine.a2.sum())
+        self.reading_at_target = float(self._weight @ difference(ct).ravel())
+        h = max(0.05 * max(ct, d), 1e-4)
+        up, down = difference(ct + h).ravel(), difference(ct - h).ravel()
+        self.reading_slope = float(self._weight @ (up - down)) / (2 * h)
 
     # -- the Engine protocol, passed through --------------------------------------
 
