@@ -57,10 +57,9 @@ def configured():
 def test_the_configured_focus_target_is_reached_and_held(configured):
     """``ff.target_modes_nm.4 = 20`` builds an engine whose loop takes the focus from -15 nm
     to 20 nm and holds it. Tolerance 4 nm on the mean over iterations 100-300: the means of
-    frame pairs (one + and one - dither) scatter by 1.7 nm there, and the other even modes
-    drift at a non-flat point (docs/control.md), which biases the lock-in by 1-3 nm by
-    iteration 300 (22.2 nm on this seed). An engine that ignores the target holds the focus
-    near 0 nm, 20 nm off: five times the tolerance."""
+    frame pairs (one + and one - dither) scatter by 1.6 nm there, and the focus still rises
+    from 15 nm (iterations 50-100) to 21.5 nm (250-300) on this seed. An engine that ignores
+    the target holds the focus near 0 nm, 20 nm off: five times the tolerance."""
     engine, pupil = configured
     assert isinstance(engine, TargetedEngine)
     focus = _run(engine, pupil, 300)
@@ -232,7 +231,7 @@ def _lock_in_reading_nm(engine: TargetedEngine, pupil: np.ndarray, other: np.nda
 def test_the_lock_in_is_blind_to_the_other_even_modes(noll):
     """At the 20 nm focus target, another even mode (astigmatism, spherical...) must not
     move the lock-in's reading of the focus to first order. Through the cross term of the
-    dither with that mode, +-15 nm of spherical (Noll 11) moved it by -+1.9 nm with the plain
+    dither with that mode, +-15 nm of spherical (Noll 11) moved it by -+2.7 nm with the plain
     signature weight, and the loop's even residual then held the focus off the target (the
     reading's zero at 7 nm of focus on the SPHERE bench, docs/control.md). The first-order
     part is the half difference of the readings with +a and -a (the a^2 parts cancel)."""
