@@ -15,7 +15,7 @@ from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.ff.probe import with_probe
-from ffloop.ff.target import target_map_rad, with_target
+from ffloop.ff.target import TargetSettings, target_map_rad, with_target
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
 
@@ -26,6 +26,7 @@ __all__ = [
     "ff_geometry",
     "ff_settings",
     "ff_target_rad",
+    "ff_target_settings",
     "gs_settings",
 ]
 
@@ -62,7 +63,8 @@ def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engin
         except ValueError as exc:
             raise ConfigError(f"ff.probe_rms_nm: {exc}") from None
         try:
-            return with_target(engine, ff_target_rad(cfg, geometry.pupil))
+            target = ff_target_rad(cfg, geometry.pupil)
+            return with_target(engine, target, ff_target_settings(cfg))
         except ValueError as exc:
             raise ConfigError(f"ff.target: {exc}") from None
 
@@ -125,6 +127,12 @@ def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
         return target_map_rad(f.target_modes_nm, f.target_file, ff_wavelength_nm(cfg), pupil)
     except ValueError as exc:
         raise ConfigError(f"ff.target: {exc}") from None
+
+
+def ff_target_settings(cfg: Config) -> TargetSettings:
+    """The lock-in that holds the target: ``ff.target_dither_nm`` and ``ff.target_gain``."""
+    nm_to_rad = 2 * np.pi / ff_wavelength_nm(cfg)
+    return TargetSettings(dither_rad=cfg.ff.target_dither_nm * nm_to_rad, gain=cfg.ff.target_gain)
 
 
 def ff_engine(

@@ -8,7 +8,9 @@ every other mode flat), and held by a lock-in: a known dither ``+d t``, ``-d t``
 frames, and the image difference between a ``+d`` and a ``-d`` frame projected on the model's
 signature of ``t``. For ``p(c) = p0 + c^2 q`` (``c`` the residual's coefficient along ``t``),
 ``p(c+d) - p(c-d) = 4 c d q``: the reading is linear in ``c``, odd, zero at a flat ``t``
-whatever the halo, and its gain comes from the model at the target. The coefficient ``u`` the
+whatever the halo, and its gain comes from the model at the target. Any other even mode ``m``
+adds a cross term ``4 d a_m q_tm``; the weight is orthogonal to those of the engine's modes,
+so the loop's even residual does not move the reading's zero. The coefficient ``u`` the
 wrapper puts on ``t`` integrates slowly toward the target.
 
 The wrapper goes around any :class:`ffloop.ff.engines.Engine` with a modal basis, through the
@@ -47,9 +49,10 @@ __all__ = [
 
 @dataclass(frozen=True)
 class TargetSettings:
-    """The lock-in's parameters."""
+    """The lock-in's parameters; ``ff.target_dither_nm`` and ``ff.target_gain`` give the
+    first two (:func:`ffloop.ff.configure.ff_target_settings`)."""
 
-    dither_rad: float = 0.02  # probe amplitude along t, pupil RMS (5 nm at 1536 nm)
+    dither_rad: float = 0.04  # probe amplitude along t, pupil RMS (10 nm at 1536 nm)
     # The integrator of u averages the readings: its gain falls as 1 / (frames read) from
     # 1 / start_frames down to ``gain``, where it stays to follow a slow drift.
     gain: float = 0.002
@@ -67,6 +70,9 @@ class TargetSettings:
             raise ValueError(f"target start_frames must be >= 1, got {self.start_frames}")
         if self.settle_frames < 0:
             raise ValueError(f"target settle_frames must be >= 0, got {self.settle_frames}")
+
+
+CROSS_STEP_RAD = 0.02  # rad RMS of another even mode, to take its cross term with t
 
 
 def even_odd(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -153,26 +159,60 @@ class TargetedEngine(EngineWrapper):
         p *= float(e.a2.sum()) / float(p.sum())
         return p
 
+    def _other_even_maps(self) -> list[np.ndarray]:
+        """Maps (RMS 1) of the even directions of the modes orthogonal to ``t``."""
+        e = self.engine
+        assert e.basis is not None
+        n = e.n_pupil_px
+        basis = e.basis.reshape(len(e.basis), -1)
+        mirrored = e.basis[:, ::-1, ::-1].reshape(len(e.basis), -1)
+        # Point reflection in the modes (pupil-orthonormal): eigenvalue +1 is even.
+        reflection = (basis * e.pupil.ravel()) @ mirrored.T
+        values, vectors = np.linalg.eigh(0.5 * (reflection + reflection.T))
+        even = vectors[:, values > 0.5]
+        even -= np.outer(self.t, self.t @ even)
+        directions, sizes, _ = np.linalg.svd(even, full_matrices=False)
+        return [
+            (direction @ basis).reshape(n, n) / self._rms_per_coefficient
+            for direction in directions[:, sizes > 0.5].T
+        ]
+
     def _calibrate(self, t_map: np.ndarray) -> None:
         """The lock-in's weight and gain from the engine's model of the optics."""
         d, ct = self.target_settings.dither_rad, self.c_target
 
-        def difference(c: float) -> np.ndarray:
-            change: np.ndarray = self._model_image((c + d) * t_map)
-            change -= self._model_image((c - d) * t_map)
+        def difference(c: float, other: np.ndarray | float = 0.0) -> np.ndarray:
+            change: np.ndarray = self._model_image((c + d) * t_map + other)
+            change -= self._model_image((c - d) * t_map + other)
             return change
 
         # Exactly even, and nothing on the pixels without a mirror (an even grid's first row
         # and column): the odd part of the image, first order in every odd mode and in
         # the tip-tilt jitter, then falls out of the reading.
         fov = self.engine.fov_px
-        signature = difference(ct).ravel()
         reflect = point_reflect_index((fov, fov))
-        signature = 0.5 * (signature + signature[reflect])
+        edge = np.zeros(fov * fov, dtype=bool)
         if fov % 2 == 0:
-            edge = np.zeros((fov, fov), dtype=bool)
-            edge[0, :] = edge[:, 0] = True
-            signature[edge.ravel()] = 0.0
+            edge.reshape(fov, fov)[0, :] = edge.reshape(fov, fov)[:, 0] = True
+
+        def even_part(signature: np.ndarray) -> np.ndarray:
+            even: np.ndarray = 0.5 * (signature + signature[reflect])
+            even[edge] = 0.0
+            return even
+
+        signature = even_part(difference(ct).ravel())
+        # Blind to the other even modes: the dither's reading of t also has a cross term
+        # with any other even mode m, 4 d a_m q_tm, so the loop's even residual (tens of nm
+        # at S/N 50) would move the zero of the reading off the target (by 7 nm of focus
+        # on the SPHERE bench, docs/control.md). The weight is made orthogonal to those
+        # cross terms at the target.
+        cross = [
+            even_part((difference(ct, CROSS_STEP_RAD * m) - difference(ct)).ravel())
+            for m in self._other_even_maps()
+        ]
+        if cross:
+            q, _ = np.linalg.qr(np.array(cross).T)
+            signature -= q @ (q.T @ signature)
         self._weight = signature / np.linalg.norm(signature)
         # The same weight on the camera's pixel order, so a frame is read without reordering.
         self._camera_weight = np.empty_like(self._weight)
@@ -244,9 +284,11 @@ class TargetedEngine(EngineWrapper):
         self.u -= min(max(step, -ts.dither_rad), ts.dither_rad)
 
 
-def with_target(engine: Engine, target_rad: np.ndarray | None) -> Engine:
+def with_target(
+    engine: Engine, target_rad: np.ndarray | None, settings: TargetSettings | None = None
+) -> Engine:
     """``engine`` converging to ``target_rad``, or ``engine`` itself for a flat target."""
-    return engine if target_rad is None else TargetedEngine(engine, target_rad)
+    return engine if target_rad is None else TargetedEngine(engine, target_rad, settings)
 
 
 # -- the target from the configuration -------------------------------------------------
