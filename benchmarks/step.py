@@ -165,8 +165,8 @@ def stage_times(engine: FastAndFurious, frames, commands, repeats: int) -> dict:
             f.table,
             f.table_key,
         ),
-        "diversity MFT": lambda k: kernels.diversity_transform(
-            applied, e._applied_prev_flat, e._pupil_flat, e._fwd, e._dwork, e._quad
+        "diversity MFT": lambda k: kernels.diversity_transform_t(
+            applied, e._applied_prev_flat, e._pupil_flat, e._fwd_t, e._dwork, e._quad
         ),
         "fields (Eqs. 4-8)": fields,
         # In the pupil plane it includes the fields' inverse transform.

@@ -108,9 +108,11 @@ class FastAndFurious:
         # of v, and float32 halves the transform's data and doubles its SIMD width.
         # Only the distances |u| some slot has: an even grid's unpaired first row and
         # column (|u| = fov / 2) have none, and 16 rows suit the SIMD width better than 17.
+        # Stored transposed, (2, nh, na): kernels.diversity_transform_t.
         na = (fov + 1) // 2
-        self._fwd = np.ascontiguousarray(np.stack(mft_folded(n, fov, q))[:, :na]) / np.sqrt(self.a0)
-        nh = self._fwd.shape[2]
+        fwd = np.stack(mft_folded(n, fov, q))[:, :na] / np.sqrt(self.a0)
+        self._fwd_t = np.ascontiguousarray(fwd.transpose(0, 2, 1))
+        nh = self._fwd_t.shape[1]
         self._quad = np.zeros((4, na, na))
         self._dwork = np.zeros(kernels.diversity_work_size(n, na, nh))
         self.a = a / self.a0
@@ -229,9 +231,9 @@ class FastAndFurious:
             # where the fields have fewer values (pupil_plane: [T_ee, T_oo] from v,
             # [T_eo, T_oe] from y, modal_kernels.pupil_quadrants).
             if pupil_plane:
-                self._inv = np.ascontiguousarray(
-                    np.stack([iy.real, iy.imag])[:, :nh, c : c + na], dtype=np.float32
-                )
+                inv = np.stack([iy.real, iy.imag])[:, :nh, c : c + na]  # (2, nh, na)
+                # Stored transposed, (2, na, nh): modal_kernels.quadrant_transforms.
+                self._inv = np.ascontiguousarray(inv.transpose(0, 2, 1), dtype=np.float32)
                 self._iwork = np.zeros(4 * na * (na + nh), dtype=np.float32)
                 self._pquad = np.zeros((4, nh, nh), dtype=np.float32)
                 self._cell_idx, self._cell_coef = self._cell_tables(na)
@@ -303,7 +305,7 @@ class FastAndFurious:
             "w_key": (f, "table_key"),
             "applied_prev": (self, "_applied_prev"),
             "pupil": (self, "pupil"),
-            "fwd": (self, "_fwd"),
+            "fwd_t": (self, "_fwd_t"),
             "dwork": (self, "_dwork"),
             "quad": (self, "_quad"),
             "slot_const": (self, "_slot_const"),
@@ -609,7 +611,7 @@ class FastAndFurious:
                 applied,
                 self._applied_prev_flat,
                 self._pupil_flat,
-                self._fwd,
+                self._fwd_t,
                 self._dwork,
                 self._quad,
                 self._slot_idx,

@@ -197,7 +197,42 @@ def diversity_transform(
     Re = EE - sy sx OO, Im = sx EO + sy OE. ``work`` holds >= :func:`diversity_work_size`
     floats. ``fwd``, ``work`` and ``quad`` are all float64 or all float32 (the modal step).
     """
-    na, nh = fwd.shape[1], fwd.shape[2]
+    re, im = fwd[0], fwd[1]
+    _diversity_mft(applied, applied_prev, pupil, re, im, re.T, im.T, work, quad)
+
+
+@njit(cache=True, nogil=True)
+def diversity_transform_t(
+    applied: np.ndarray,
+    applied_prev: np.ndarray,
+    pupil: np.ndarray,
+    fwd_t: np.ndarray,
+    work: np.ndarray,
+    quad: np.ndarray,
+) -> None:
+    """:func:`diversity_transform` with the MFT axis stored transposed, ``fwd_t``
+    (2, nh, na) (the engine's): OpenBLAS is slower when the right operand is a
+    transposed view (the along-x products) than when the left one is (the along-y
+    products), so each product gets its operands the fast way. The same numbers."""
+    re_t, im_t = fwd_t[0], fwd_t[1]
+    _diversity_mft(applied, applied_prev, pupil, re_t.T, im_t.T, re_t, im_t, work, quad)
+
+
+@njit(cache=True, nogil=True)
+def _diversity_mft(
+    applied: np.ndarray,
+    applied_prev: np.ndarray,
+    pupil: np.ndarray,
+    re: np.ndarray,
+    im: np.ndarray,
+    re_t: np.ndarray,
+    im_t: np.ndarray,
+    work: np.ndarray,
+    quad: np.ndarray,
+) -> None:
+    """The diversity's folds and products, ``re``/``im`` (na, nh) and their transposes
+    (either may be the view of the other)."""
+    na, nh = re.shape[0], re.shape[1]
     n = int(np.sqrt(applied.size))
     if work.size < n * n + 4 * nh * (nh + na):
         raise ValueError("diversity_transform: work array too small")
@@ -222,9 +257,8 @@ def diversity_transform(
             blocks[1, j, i] = ep - ep2  # Deo
             blocks[1, nh + j, i] = om - om2  # Doo
     half = work[n * n + 4 * nh * nh : n * n + 4 * nh * (nh + na)].reshape((2, 2 * nh, na))
-    re, im = fwd[0], fwd[1]
-    np.dot(blocks[0], re.T, half[0])  # along x: cosine part of the x-even blocks
-    np.dot(blocks[1], im.T, half[1])  # sine part of the x-odd blocks
+    np.dot(blocks[0], re_t, half[0])  # along x: cosine part of the x-even blocks
+    np.dot(blocks[1], im_t, half[1])  # sine part of the x-odd blocks
     np.dot(re, half[0, :nh], quad[0])  # EE
     np.dot(re, half[1, :nh], quad[1])  # EO
     np.dot(im, half[0, nh:], quad[2])  # OE
@@ -517,7 +551,7 @@ def focal_stages(
     applied: np.ndarray,
     applied_prev: np.ndarray,
     pupil: np.ndarray,
-    fwd: np.ndarray,
+    fwd_t: np.ndarray,
     dwork: np.ndarray,
     quad: np.ndarray,
     slot_idx: np.ndarray,
@@ -544,7 +578,8 @@ def focal_stages(
     camera image the step read, for FastAndFurious.image). With ``blocks`` not empty the
     fields go to the cells' parity blocks instead (:func:`fields_cells`, ``slot_idx`` and
     ``slot_const`` then its ``cell_src`` and ``cell_const``).
-    The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'.
+    The slot arrays, ``pstate`` and ``swork`` are :func:`fields`'; ``fwd_t`` is
+    :func:`diversity_transform_t`'s.
     ``noise_sigma`` < 0 means: estimate it from the corners.
     Returns (status, flux scale, corner noise sigma, r_c, Strehl term); on a rejected
     frame (status != OK) nothing has been written.
@@ -572,7 +607,7 @@ def focal_stages(
     else:
         w = w_table[n_radii:]  # a row of ones kept after the sigmoid table
     if have_div:
-        diversity_transform(applied, applied_prev, pupil, fwd, dwork, quad)
+        diversity_transform_t(applied, applied_prev, pupil, fwd_t, dwork, quad)
     args = (image, 1.0 / scale, w, slot_idx, slot_const, core, core_ref, core_norm, quad)
     if blocks.size > 0:
         strehl = fields_cells(*args, have_div, pstate, swork, blocks)

@@ -130,13 +130,13 @@ def pupil_quadrants(
     for y, and ``cell_coef`` (8, na*na) float32 their weights [Vee, Voo, Yoe, Yeo], two
     rows each (the engine's ``_cell_tables``: a pair counts for two pixels, signed by
     side; a missing slot weighs 0). A gather, not a scatter into the cells: each cell is
-    written once and the loop vectorises. ``inv`` (2, nh, na) float32 holds the real
-    (even) and imaginary (odd) parts of one inverse MFT axis for the pupil half j < nh
-    and the distances. Writes ``out`` (4, nh, nh) = [T_ee, T_oo (from v), T_eo, T_oe
+    written once and the loop vectorises. ``inv`` (2, na, nh) float32 holds the real
+    (even) and imaginary (odd) parts of one inverse MFT axis for the distances and the
+    pupil half j < nh, transposed (see :func:`quadrant_transforms`). Writes ``out`` (4, nh, nh) = [T_ee, T_oo (from v), T_eo, T_oe
     (from y)]; the map at the pupil pixel (sy j, sx i), mirrors counted by sign, is
     T_ee - sy sx T_oo + sx T_eo + sy T_oe. ``work`` is float32, >= 4 na (na + nh).
     """
-    na, nh = inv.shape[2], inv.shape[1]
+    na, nh = inv.shape[1], inv.shape[2]
     nb = na * na
     if work.size < 4 * na * (na + nh) or cell_idx.shape[1] != nb:
         raise ValueError("pupil_quadrants: work array too small or cell tables misshapen")
@@ -158,14 +158,17 @@ def pupil_quadrants(
 def quadrant_transforms(inv: np.ndarray, work: np.ndarray, out: np.ndarray) -> None:
     """:func:`pupil_quadrants`' folded inverse MFT of the cells' parity blocks, which
     ``work`` starts with: (2, 2 na, na) = [[Vee; Yoe], [Voo; Yeo]] (the step's fields
-    write them there, kernels.fields_cells)."""
-    na, nh = inv.shape[2], inv.shape[1]
+    write them there, kernels.fields_cells). ``inv`` is stored transposed, (2, na, nh):
+    OpenBLAS is slower when the right operand is a transposed view (the first products)
+    than when the left one is (the second), so each gets its operands the fast way."""
+    na, nh = inv.shape[1], inv.shape[2]
     nb = na * na
     blocks = work[: 4 * nb].reshape((2, 2 * na, na))
     half = work[4 * nb : 4 * nb + 4 * na * nh].reshape((2, 2 * na, nh))
-    re, im = inv[0], inv[1]
-    np.dot(blocks[0], re.T, half[0])
-    np.dot(blocks[1], im.T, half[1])
+    re_t, im_t = inv[0], inv[1]
+    re, im = re_t.T, im_t.T
+    np.dot(blocks[0], re_t, half[0])
+    np.dot(blocks[1], im_t, half[1])
     np.dot(re, half[0, :na], out[0])  # T_ee
     np.dot(im, half[1, :na], out[1])  # T_oo
     np.dot(re, half[1, na:], out[2])  # T_eo
@@ -296,7 +299,7 @@ F64_SLOTS = (
 )
 I32_SLOTS = ("corner", "slot_idx", "cell_src", "core", "cols", "cell_idx")
 F32_SLOTS = (
-    "fwd",
+    "fwd_t",
     "dwork",
     "quad",
     "cell_coef",
@@ -334,7 +337,7 @@ CORNER, SLOT_IDX, CELL_SRC, CORE, COLS, CELL_IDX = range(
     len(F64_SLOTS), len(F64_SLOTS) + len(I32_SLOTS)
 )
 (
-    FWD,
+    FWD_T,
     DWORK,
     QUAD,
     CELL_COEF,
@@ -442,7 +445,7 @@ def step_modal(
         applied,
         _flat(f64, layout, APPLIED_PREV),
         _flat(f64, layout, PUPIL),
-        _cube(f32, layout, FWD),
+        _cube(f32, layout, FWD_T),
         _flat(f32, layout, DWORK),
         quad,
         _mat(i32, layout, CELL_SRC if cells else SLOT_IDX),
