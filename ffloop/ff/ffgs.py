@@ -228,6 +228,8 @@ class FFGS:
         self._estimate = f64((n, n))
         self._phi_ff = f64((n, n))
         self._zeros = f64((n, n))
+        self._estimate_flat, self._command_flat = self._estimate.ravel(), self._command.ravel()
+        self._applied_prev_flat = self._applied_prev.ravel()
         self._set_amplitude_smoothing(self.gs.amplitude_smoothing_px)
 
         # Work arrays: the GS iterations' in quadrant layout (gs_kernels), float32.
@@ -247,7 +249,7 @@ class FFGS:
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
         self._image_flux = self._prev_image_flux = 0.0
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f32(6, n * n)  # cos, sin of phi_ff and of the diversity, the angles
+        self._trig = f32(2, 4 * nh * nh)  # the angles of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -345,7 +347,8 @@ class FFGS:
         and its filtered image and window in ``_image`` and ``_window`` (raises
         ValueError, changing nothing here, for an image F&F refuses)."""
         ff = self._ff
-        ff.resync(self._zeros)
+        if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
+            ff.resync(self._zeros)
         command = ff.step(image, applied)
         ff.filtered_image(self._image, self._window)
         if self.settings.filter == "adaptive":
@@ -389,12 +392,12 @@ class FFGS:
         # F&F's control law, the one kernel (it also keeps ``applied`` for the diversity).
         modal_kernels.integrate(
             applied.ravel(),
-            self._estimate.ravel(),
+            self._estimate_flat,
             float(s.gain),
             float(s.leak),
             self._from_applied,
-            self._command.ravel(),
-            self._applied_prev.ravel(),
+            self._command_flat,
+            self._applied_prev_flat,
         )
         self._from_applied = False
         # this image is the next step's previous one

@@ -113,7 +113,8 @@ def take_ff(
     out: np.ndarray,
 ) -> float:
     """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
-    from zero with unit gain), copied into ``estimate`` too, and its filtered image
+    from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
+    what the next inner step integrates from), and its filtered image
     ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov, fov)) as
     :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na, na),
     float32 (``axis``: the frame's :func:`axis_map`, ``weight`` its copies'). Returns
@@ -122,6 +123,7 @@ def take_ff(
     for k in range(c.size):
         ph[k] = -c[k]
         es[k] = -c[k]
+        c[k] = 0.0
     image, window, ref = filtered[0].ravel(), filtered[1].ravel(), a2.ravel()
     size = filtered.shape[1]
     for q in range(4):  # row by row: reads along a row (or back along it) vectorise
@@ -183,33 +185,46 @@ def prepare(
     tilt)) (phi: F&F's estimate; tilt: the even focal grid's, see the module docstring),
     ``rot`` = exp(-i delta) (delta = applied - applied_prev, the diversity) and
     ``amplitude`` the estimate. Natural-layout inputs are (n, n) float64; ``axis`` is the
-    pupil's :func:`axis_map`, ``weight`` its copies'; ``trig`` (6, n n) float32 is work
-    space. In single precision, as GS computes."""
+    pupil's :func:`axis_map`, ``weight`` its copies'; ``trig`` (2, 4 h h) float32 is work
+    space (the two angles in quadrant layout). In single precision, as GS computes."""
     ph, ti, ap, pp = phi.ravel(), tilt.ravel(), applied.ravel(), applied_prev.ravel()
-    n_px = ph.size
-    for p in range(n_px):  # the angles in float32, then their sines: both loops vectorise
-        trig[4, p] = np.float32(ph[p] + ti[p])
-        trig[5, p] = np.float32(ap[p] - pp[p])
-    for p in range(n_px):
-        trig[1, p], trig[0, p] = sincos(trig[4, p])
-    for p in range(n_px):
-        trig[3, p], trig[2, p] = sincos(trig[5, p])
     est = amplitude_estimate.ravel()
     size = phi.shape[1]
+    h = weight.shape[1]
+    # The gather writes the two angles (float32) and the amplitude alone, row by row with
+    # a constant step; the sines then run over the flat quadrant layout, two output
+    # streams each: all loops vectorise (five streams in one gather stayed scalar).
+    angle, delta, amp = trig[0], trig[1], amplitude.ravel()
     for q in range(4):  # row by row: reads along a row (or back along it)
         r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
         c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
         wt = weight[q]
-        for j in range(wt.shape[0]):
+        for j in range(h):
             base = (r0 + r_step * j) * size + c0
-            for i in range(wt.shape[1]):
-                p = base + c_step * i
-                w = wt[j, i]
-                start[0, q, j, i] = trig[0, p] * w
-                start[1, q, j, i] = trig[1, p] * w
-                rot[0, q, j, i] = trig[2, p] * w
-                rot[1, q, j, i] = -trig[3, p] * w
-                amplitude[q, j, i] = est[p] * w
+            k0 = (q * h + j) * h
+            if c_step > 0:  # a constant step: the row's reads vectorise
+                for i in range(h):
+                    p = base + i
+                    angle[k0 + i] = np.float32(ph[p] + ti[p])
+                    delta[k0 + i] = np.float32(ap[p] - pp[p])
+                    amp[k0 + i] = est[p] * wt[j, i]
+            else:
+                for i in range(h):
+                    p = base - i
+                    angle[k0 + i] = np.float32(ph[p] + ti[p])
+                    delta[k0 + i] = np.float32(ap[p] - pp[p])
+                    amp[k0 + i] = est[p] * wt[j, i]
+    w = weight.ravel()
+    s_re, s_im = start[0].ravel(), start[1].ravel()
+    r_re, r_im = rot[0].ravel(), rot[1].ravel()
+    for k in range(w.size):
+        s, c = sincos(angle[k])
+        s_re[k] = c * w[k]
+        s_im[k] = s * w[k]
+    for k in range(w.size):
+        s, c = sincos(delta[k])
+        r_re[k] = c * w[k]
+        r_im[k] = -s * w[k]
 
 
 @njit(cache=True, nogil=True)
