@@ -247,7 +247,7 @@ class FFGS:
         # [w I, w] of the current and of the previous image (gs_kernels.take_ff), and
         # the filtered images' fluxes; swapped each step as the natural-layout ones
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
-        self._image_flux = self._prev_image_flux = 0.0
+        self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
         self._gs_work = f32(gs_kernels.work_size(nh, na))
         self._trig = f32(2, 4 * nh * nh)  # the angles of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
@@ -365,7 +365,7 @@ class FFGS:
             self._image += self.a2
             np.copyto(self._window, window)
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
-        self._image_flux = gs_kernels.take_ff(
+        self._image_stats = gs_kernels.take_ff(
             command,
             self._filtered,
             self.a2,
@@ -405,7 +405,7 @@ class FFGS:
         self._image, self._window = self._filtered
         self._prev_image, self._prev_window = self._prev_filtered
         self._focal, self._prev_focal = self._prev_focal, self._focal
-        self._prev_image_flux = self._image_flux
+        self._prev_image_stats = self._image_stats
         self._have_prev = True
         return self._command
 
@@ -439,12 +439,13 @@ class FFGS:
             self._rot,
             self._amp_q,
         )
-        focal, flux = self._focal, self._image_flux
+        focal, (flux, signal) = self._focal, self._image_stats
         if image is not self._image:  # prime(): the previous image in both places
-            focal, flux = self._prev_focal, self._prev_image_flux
+            focal, (flux, signal) = self._prev_focal, self._prev_image_stats
         ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
             flux,
+            signal + self._prev_image_stats[1],
             self._field,
             self._start,
             self._rot,

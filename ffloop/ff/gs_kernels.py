@@ -111,14 +111,15 @@ def take_ff(
     phi: np.ndarray,
     estimate: np.ndarray,
     out: np.ndarray,
-) -> float:
+) -> tuple[float, float]:
     """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
     from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
     what the next inner step integrates from), and its filtered image
     ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov, fov)) as
     :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na, na),
     float32 (``axis``: the frame's :func:`axis_map`, ``weight`` its copies'). Returns
-    the filtered image's flux."""
+    the filtered image's flux and ``sum (w I)^2`` (its part of :func:`retrieve`'s
+    misfit scale)."""
     c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
     for k in range(c.size):
         ph[k] = -c[k]
@@ -145,7 +146,11 @@ def take_ff(
     flux = 0.0
     for p in range(image.size):
         flux += image[p]
-    return flux
+    signal = 0.0
+    o_wi, wt = out[0].ravel(), weight.ravel()
+    for k in range(wt.size):
+        signal += wt[k] * np.float64(o_wi[k]) ** 2
+    return flux, signal
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -242,25 +247,28 @@ def folded_transform(
 
     ``T`` along one axis maps the folds of the input, even ``e`` and odd ``o``, to the
     output at sign ``s``: ``A e + i s B o`` (``a``, ``b``: (n_out, n_in)). The input ``x``
-    is (4, n_in, 2 n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
-    row its real then its imaginary part. Writes ``w_e`` = [Q_ee, Q_oe] and ``w_o`` =
-    [Q_eo, Q_oo], (2, n_out, 2, n_out) each (block, row, real/imaginary part, column),
-    ``Q_pq = T_p X_pq T_q^T`` (T_e = A, T_o = B). The output at signs (sy, sx) is
-    ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo``. ``z``: 8 n_out n_in floats.
+    is (4, n_in, 2 k n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
+    row the real then the imaginary part of each of ``k`` fields side by side. Writes
+    ``w_e`` = [Q_ee, Q_oe] and ``w_o`` = [Q_eo, Q_oo], (2, n_out, 2 k, n_out) each (block,
+    row, field and real/imaginary part, column), ``Q_pq = T_p X_pq T_q^T`` (T_e = A,
+    T_o = B). The output at signs (sy, sx) is ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx
+    Q_oo``. ``z``: 8 k n_out n_in floats.
 
     Six products and no copy: grouped by parity along x, the products along y leave,
     row by row, the inputs of the two products along x.
     """
     n_out, n_in = a.shape
-    m = 4 * n_out * n_in
-    z_e = z[:m].reshape((2, n_out, 2 * n_in))  # [A X_ee, B X_oe]
-    z_o = z[m : 2 * m].reshape((2, n_out, 2 * n_in))  # [A X_eo, B X_oo]
+    width = x.shape[2]  # 2 k n_in
+    m = 2 * n_out * width
+    rows = m // n_in
+    z_e = z[:m].reshape((2, n_out, width))  # [A X_ee, B X_oe]
+    z_o = z[m : 2 * m].reshape((2, n_out, width))  # [A X_eo, B X_oo]
     np.dot(a, x[0], z_e[0])
     np.dot(b, x[2], z_e[1])
     np.dot(a, x[1], z_o[0])
     np.dot(b, x[3], z_o[1])
-    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, w_e.reshape((4 * n_out, n_out)))
-    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, w_o.reshape((4 * n_out, n_out)))
+    np.dot(z_e.reshape((rows, n_in)), a_t, w_e.reshape((rows, n_out)))
+    np.dot(z_o.reshape((rows, n_in)), b_t, w_o.reshape((rows, n_out)))
 
 
 @njit(cache=True, nogil=True)
@@ -548,13 +556,14 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 16 * nh * nh + 16 * na * na + 8 * na * nh + 8 * na
+    return 32 * nh * nh + 24 * na * na + 16 * na * nh + 8 * na
 
 
 @njit(cache=True, nogil=True)
 def retrieve(
     n_iter: int,
     image_flux: float,
+    signal: float,
     field: np.ndarray,
     start: np.ndarray,
     rot: np.ndarray,
@@ -571,7 +580,7 @@ def retrieve(
 ) -> tuple[bool, float, float, float]:
     """The GS iterations from ``start`` (the pupil field ``A exp(i phi_ff)``); returns
     (ran, misfit of the start field, misfit of the retrieved one, the misfits' scale
-    ``sum (w I)^2``) over both images.
+    ``signal``, ``sum (w I)^2`` over both images as :func:`take_ff` gives it).
 
     Each iteration corrects the field against the current image, then, through
     ``rot = exp(-i delta)`` (the known diversity), against the previous one, keeping it on
@@ -598,11 +607,16 @@ def retrieve(
     off = p8 + f8
     q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
     q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
-    off += f8
+    # the measuring pass's two forward transforms as one: input and output twice as wide
+    q2_e = work[off : off + f8].reshape((2, na, 4, na))
+    q2_o = work[off + f8 : off + 2 * f8].reshape((2, na, 4, na))
+    off += 2 * f8
     d_b = work[off : off + p8].reshape((8, nh, nh))  # an inverse transform's output
     off += p8
-    z = work[off : off + 8 * na * nh]
-    off += 8 * na * nh
+    x_2 = work[off : off + 2 * p8].reshape((4, nh, 4 * nh))
+    off += 2 * p8
+    z = work[off : off + 16 * na * nh]
+    off += 16 * na * nh
     row = work[off : off + 8 * na]
     p4 = 4 * nh * nh
     st, am, fl = start.reshape((2, p4)), amplitude.ravel(), field.reshape((2, p4))
@@ -625,6 +639,14 @@ def retrieve(
     misfit_start = misfit = 0.0
     for it in range(n_iter + 1):
         update = it < n_iter  # the last pass only measures the retrieved field
+        if not update and it > 0:
+            # E and E exp(-i delta) do not depend on each other here: one product
+            _fold_field(field, pupil_weight, False, rot, x_2[:, :, : 2 * nh])
+            _fold_field(field, pupil_weight, True, rot, x_2[:, :, 2 * nh :])
+            folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
+            misfit = _focal_misfit(q2_e[:, :, :2], q2_o[:, :, :2], 1.0, focal, focal_weight)
+            misfit += _focal_misfit(q2_e[:, :, 2:], q2_o[:, :, 2:], 1.0, focal_prev, focal_weight)
+            break
         if it > 0:
             folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
@@ -642,14 +664,10 @@ def retrieve(
         if update:
             folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
-            _fold_field(field, pupil_weight, False, rot, x_p)
+            if it + 1 < n_iter:  # (the measuring pass folds its own)
+                _fold_field(field, pupil_weight, False, rot, x_p)
         if it == 0:
             misfit_start = misfit
-    signal = 0.0
-    for f in (focal, focal_prev):
-        wi, w = f[0].ravel(), focal_weight.ravel()
-        for k in range(w.size):
-            signal += w[k] * np.float64(wi[k]) ** 2
     return True, misfit_start, misfit, signal
 
 
