@@ -249,7 +249,7 @@ class FFGS:
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
         self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f32(2, 4 * nh * nh)  # the angles of phi_ff and of the diversity
+        self._trig = f32(4, 4 * nh * nh)  # the angles of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)

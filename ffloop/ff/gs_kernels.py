@@ -190,16 +190,21 @@ def prepare(
     tilt)) (phi: F&F's estimate; tilt: the even focal grid's, see the module docstring),
     ``rot`` = exp(-i delta) (delta = applied - applied_prev, the diversity) and
     ``amplitude`` the estimate. Natural-layout inputs are (n, n) float64; ``axis`` is the
-    pupil's :func:`axis_map`, ``weight`` its copies'; ``trig`` (2, 4 h h) float32 is work
-    space (the two angles in quadrant layout). In single precision, as GS computes."""
+    pupil's :func:`axis_map`, ``weight`` its copies'; ``trig`` (4, 4 h h) float32 is work
+    space (the two angles in quadrant, then in natural layout). In single precision, as
+    GS computes."""
     ph, ti, ap, pp = phi.ravel(), tilt.ravel(), applied.ravel(), applied_prev.ravel()
     est = amplitude_estimate.ravel()
     size = phi.shape[1]
     h = weight.shape[1]
-    # The gather writes the two angles (float32) and the amplitude alone, row by row with
-    # a constant step; the sines then run over the flat quadrant layout, two output
-    # streams each: all loops vectorise (five streams in one gather stayed scalar).
+    # The angles in float32 first (flat, vectorised), so that the gather reads three
+    # streams and writes three; the sines then run over the flat quadrant layout, two
+    # output streams each, and vectorise (five streams in one gather stayed scalar).
     angle, delta, amp = trig[0], trig[1], amplitude.ravel()
+    angle_n, delta_n = trig[2], trig[3]
+    for p in range(ph.size):
+        angle_n[p] = np.float32(ph[p] + ti[p])
+        delta_n[p] = np.float32(ap[p] - pp[p])
     for q in range(4):  # row by row: reads along a row (or back along it)
         r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
         c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
@@ -207,18 +212,11 @@ def prepare(
         for j in range(h):
             base = (r0 + r_step * j) * size + c0
             k0 = (q * h + j) * h
-            if c_step > 0:  # a constant step: the row's reads vectorise
-                for i in range(h):
-                    p = base + i
-                    angle[k0 + i] = np.float32(ph[p] + ti[p])
-                    delta[k0 + i] = np.float32(ap[p] - pp[p])
-                    amp[k0 + i] = est[p] * wt[j, i]
-            else:
-                for i in range(h):
-                    p = base - i
-                    angle[k0 + i] = np.float32(ph[p] + ti[p])
-                    delta[k0 + i] = np.float32(ap[p] - pp[p])
-                    amp[k0 + i] = est[p] * wt[j, i]
+            for i in range(h):
+                p = base + c_step * i
+                angle[k0 + i] = angle_n[p]
+                delta[k0 + i] = delta_n[p]
+                amp[k0 + i] = est[p] * wt[j, i]
     w = weight.ravel()
     s_re, s_im = start[0].ravel(), start[1].ravel()
     r_re, r_im = rot[0].ravel(), rot[1].ravel()
