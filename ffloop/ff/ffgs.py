@@ -228,6 +228,8 @@ class FFGS:
         self._estimate = f64((n, n))
         self._phi_ff = f64((n, n))
         self._zeros = f64((n, n))
+        self._estimate_flat, self._command_flat = self._estimate.ravel(), self._command.ravel()
+        self._applied_prev_flat = self._applied_prev.ravel()
         self._set_amplitude_smoothing(self.gs.amplitude_smoothing_px)
 
         # Work arrays: the GS iterations' in quadrant layout (gs_kernels), float32.
@@ -245,9 +247,9 @@ class FFGS:
         # [w I, w] of the current and of the previous image (gs_kernels.take_ff), and
         # the filtered images' fluxes; swapped each step as the natural-layout ones
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
-        self._image_flux = self._prev_image_flux = 0.0
+        self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f32(6, n * n)  # cos, sin of phi_ff and of the diversity, the angles
+        self._trig = f32(4, 4 * nh * nh)  # the angles of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -345,7 +347,8 @@ class FFGS:
         and its filtered image and window in ``_image`` and ``_window`` (raises
         ValueError, changing nothing here, for an image F&F refuses)."""
         ff = self._ff
-        ff.resync(self._zeros)
+        if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
+            ff.resync(self._zeros)
         command = ff.step(image, applied)
         ff.filtered_image(self._image, self._window)
         if self.settings.filter == "adaptive":
@@ -362,7 +365,7 @@ class FFGS:
             self._image += self.a2
             np.copyto(self._window, window)
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
-        self._image_flux = gs_kernels.take_ff(
+        self._image_stats = gs_kernels.take_ff(
             command,
             self._filtered,
             self.a2,
@@ -389,12 +392,12 @@ class FFGS:
         # F&F's control law, the one kernel (it also keeps ``applied`` for the diversity).
         modal_kernels.integrate(
             applied.ravel(),
-            self._estimate.ravel(),
+            self._estimate_flat,
             float(s.gain),
             float(s.leak),
             self._from_applied,
-            self._command.ravel(),
-            self._applied_prev.ravel(),
+            self._command_flat,
+            self._applied_prev_flat,
         )
         self._from_applied = False
         # this image is the next step's previous one
@@ -402,7 +405,7 @@ class FFGS:
         self._image, self._window = self._filtered
         self._prev_image, self._prev_window = self._prev_filtered
         self._focal, self._prev_focal = self._prev_focal, self._focal
-        self._prev_image_flux = self._image_flux
+        self._prev_image_stats = self._image_stats
         self._have_prev = True
         return self._command
 
@@ -436,12 +439,13 @@ class FFGS:
             self._rot,
             self._amp_q,
         )
-        focal, flux = self._focal, self._image_flux
+        focal, (flux, signal) = self._focal, self._image_stats
         if image is not self._image:  # prime(): the previous image in both places
-            focal, flux = self._prev_focal, self._prev_image_flux
+            focal, (flux, signal) = self._prev_focal, self._prev_image_stats
         ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
             flux,
+            signal + self._prev_image_stats[1],
             self._field,
             self._start,
             self._rot,
