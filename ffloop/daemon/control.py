@@ -168,7 +168,7 @@ class ControlNode(Node):
                 on_check=self._on_check,
             )
 
-    def start(self, timeout_s: float = 30.0) -> None:
+    def start(self, timeout_s: float = 120.0) -> None:
         """Load the saved settings, start the relay and the command server, then the node
         checks (which re-send the settings to each node as it answers)."""
         if self.store is not None:

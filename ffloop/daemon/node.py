@@ -88,8 +88,11 @@ class Node(abc.ABC):
 
     # -- lifetime ---------------------------------------------------------------------------
 
-    def start(self, timeout_s: float = 30.0) -> None:
+    def start(self, timeout_s: float = 120.0) -> None:
         """Run the loop thread, wait until its sockets are set up, then serve commands.
+
+        The set-up includes the worker's warm-up step, which compiles the engine's kernels on
+        a fresh installation (no numba cache yet): tens of seconds on a loaded machine.
 
         Raises
         ------
