@@ -121,6 +121,12 @@ class TestMilkCamera(CameraContract):
     @contextlib.contextmanager
     def no_frames(self, camera: Any) -> Iterator[None]:
         with self.writer.paused():
+            # a frame written before the pause and not read yet (a loaded machine reads late)
+            # would answer the next read: take it first
+            out = np.empty(camera.shape, camera.dtype)
+            with contextlib.suppress(FrameTimeout):
+                while True:
+                    camera.read_into(out, 0.05)
             yield
 
     def check_frame(self, out: np.ndarray, meta: Any) -> None:

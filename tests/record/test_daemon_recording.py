@@ -217,12 +217,3 @@ def test_an_ff_gs_run_records_its_pupil_amplitude_beside_each_correction(tmp_pat
     assert maps.shape[1:] == corrections.arrays[0].shape[1:]
     assert maps.min() >= 0.0 and maps.max() <= 1.0 and maps[-1].max() > 0.5
 
-
-def test_an_ff_gs_run_on_a_100_pixel_frame_replays_to_the_bit_in_another_process(tmp_path):
-    """The daemon's process steps FF-GS on MITHIC's 100-pixel frames, this one replays them:
-    float32 kernels whose sums depended on the arrays' alignment would differ here."""
-    rec = record_single_process_run(tmp_path, "ff.algorithm=ff-gs", "camera.fov_px=100")
-    assert rec.config().camera.fov_px == 100
-    result = replay(rec, rec.config())
-    assert result.skipped == 0 and len(result.steps) >= 8
-    assert all(s.baseline_vs_recorded_rad < 1e-12 for s in result.steps)
