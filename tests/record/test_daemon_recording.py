@@ -216,4 +216,3 @@ def test_an_ff_gs_run_records_its_pupil_amplitude_beside_each_correction(tmp_pat
     maps = amplitude.arrays[0]
     assert maps.shape[1:] == corrections.arrays[0].shape[1:]
     assert maps.min() >= 0.0 and maps.max() <= 1.0 and maps[-1].max() > 0.5
-
