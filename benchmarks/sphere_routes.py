@@ -38,14 +38,14 @@ import ffloop.ff.configure as configure
 import ffloop.simulate as simulate
 from ffloop.config import Config, load_config
 from ffloop.ff.engine import FastAndFurious
-from ffloop.ff.settings import dm_smoothing_fwhm_px
-from ffloop.ff.smoothing import gaussian_filter
+from ffloop.ff.probe import smoothed_modes
 from ffloop.ff.tiptilt import modal_tip_tilt
+from ffloop.ff.wrapper import EngineWrapper
 
 WEAK_RESPONSE = 0.1  # a mode F&F sees less than this per step at S/N 50 (mode_split response)
 
 
-class ModalLaw:
+class ModalLaw(EngineWrapper):
     """An F&F engine whose integrator has a gain multiplier and a leak per mode.
 
     The wrapped engine steps as usual (``command = (1 - leak) command - gain * estimate``);
@@ -59,20 +59,12 @@ class ModalLaw:
         basis = engine.basis
         assert basis is not None
         n_modes, n = basis.shape[0], basis.shape[1]
-        g = engine.geometry
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
-        sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
-        self.synth = np.stack([gaussian_filter(m, sigma, mode="constant") for m in basis]).reshape(
-            n_modes, -1
-        )
+        self.synth = smoothed_modes(engine).reshape(n_modes, -1)
         self.free_q, _ = modal_tip_tilt(basis, engine.pupil, self.synth)
         self.to_modes = np.linalg.pinv(self.synth.T)
         self.gain_mult, self.leak = gain_mult, leak
         self._base: np.ndarray | None = None
         self._out = np.zeros((n, n))
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.engine, name)
 
     def reset(self) -> None:
         self._base = None
@@ -81,12 +73,6 @@ class ModalLaw:
     def resync(self, command_rad: np.ndarray | None = None) -> None:
         self._base = None if command_rad is None else np.array(command_rad, dtype=float)
         self.engine.resync(command_rad)
-
-    def update(self, **changes: Any) -> None:
-        self.engine.update(**changes)
-
-    def prime(self, applied_rad: np.ndarray) -> None:
-        self.engine.prime(applied_rad)
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         e = self.engine

@@ -36,7 +36,7 @@ from ffloop.ff.settings import (  # the engine's inputs, importable from here as
     FFSettings,
     dm_smoothing_fwhm_px,
 )
-from ffloop.ff.smoothing import gaussian_filter, gaussian_matrix  # scipy.ndimage's numbers
+from ffloop.ff.smoothing import fwhm_to_sigma, gaussian_matrix, smooth_maps
 from ffloop.ff.tiptilt import modal_tip_tilt, zonal_tip_tilt
 from ffloop.optics.fourier import (
     focal_coordinates,
@@ -150,7 +150,7 @@ class FastAndFurious:
         self._core = np.stack(
             [self._orient_idx[self._core_idx], f.radius_class.ravel()[self._core_idx]]
         )
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
+        fwhm = g.synthesis_fwhm_px
         self.basis = modal_basis(g.basis, n, self.pupil, g.n_zernike, g.pupil_rotation_deg)
         # The fields are computed once per pixel pair (v is even, y odd): on one slot per
         # pair, then one per self-symmetric pixel, each slot with its pixels, radius
@@ -222,7 +222,6 @@ class FastAndFurious:
 
         # Reconstruction: modal projection of FT^-1[v - i y] and smoothed synthesis.
         self.smoothing_fwhm_px = fwhm
-        sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
         inv_scale = self.a0
         self._correction = np.zeros(n * n)
         if self.basis is not None:
@@ -251,7 +250,7 @@ class FastAndFurious:
                 lo, hi = self._pair_lo, self._pair_hi
                 proj_v = np.hstack([pv[:, lo] + pv[:, hi], pv[:, self._self_idx]])
                 proj_y = py[:, lo] - py[:, hi]
-            smoothed = np.stack([self._smooth(b, sigma) for b in self.basis])
+            smoothed = smooth_maps(self.basis, fwhm)
             # The plain synthesis matrix, for ReferenceFF; the step uses its parity factors.
             self._synth = np.ascontiguousarray(smoothed.reshape(n_modes, -1), dtype=np.float32)
             self.coefficients: np.ndarray = np.zeros(n_modes, dtype=np.float32)
@@ -273,7 +272,7 @@ class FastAndFurious:
             self._map = self._correction.reshape(n, n)
             self._mask = (self.pupil > 0).astype(float)
             self._pupil_sum = float(self.pupil.sum())
-            self._gauss = gaussian_matrix(n, sigma)
+            self._gauss = gaussian_matrix(n, fwhm_to_sigma(fwhm))
             self._gauss_t = np.ascontiguousarray(self._gauss.T)
             self.coefficients = np.zeros(0)
             self._iwork = np.zeros(0, dtype=np.float32)
@@ -447,10 +446,6 @@ class FastAndFurious:
             self._cell_const[1, self._cell_place] = self._slot_const[1]
         self._epsilon = epsilon
 
-    @staticmethod
-    def _smooth(x: np.ndarray, sigma: float) -> np.ndarray:
-        return gaussian_filter(x, sigma, mode="constant") if sigma > 0 else x.copy()
-
     def update(self, **changes: object) -> None:
         """Change run-time settings (gain, leak, epsilon, filter, ...), validated first."""
         trial = FFSettings(**{**self.settings.__dict__, **changes})
@@ -547,6 +542,12 @@ class FastAndFurious:
         w = self.filter.table[self.filter.radius_class]
         filtered: np.ndarray = self.a2 + w * (p - self.a2)
         return filtered
+
+    @property
+    def last_flux_scale(self) -> float:
+        """The last stepped image's flux over the reference's (what the adaptive filter's
+        reach is read from, with ``last_noise_sigma``); nan before a step."""
+        return float("nan") if self._image_scale is None else self._image_scale
 
     def filtered_image(self, image_out: np.ndarray, window_out: np.ndarray) -> None:
         """:attr:`image` and the filter's window of the last step (ones with no filter)

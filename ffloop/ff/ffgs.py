@@ -42,7 +42,7 @@ import numpy as np
 
 from ffloop.ff import gs_kernels, modal_kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
-from ffloop.ff.smoothing import gaussian_matrix
+from ffloop.ff.smoothing import fwhm_to_sigma, gaussian_matrix
 from ffloop.ff.tiptilt import modal_tip_tilt, zonal_tip_tilt
 
 __all__ = ["FFGS", "GSSettings"]
@@ -197,7 +197,7 @@ class FFGS:
 
         # The estimate: F&F's modes, projected in the pupil-weighted metric and smoothed
         # as F&F smooths its synthesis; with no basis, the zonal map smoothed alike.
-        sigma = ff.smoothing_fwhm_px / (2 * np.sqrt(2 * np.log(2)))
+        sigma = fwhm_to_sigma(ff.smoothing_fwhm_px)
         self._gauss = gaussian_matrix(n, sigma)
         self._gauss_t = np.ascontiguousarray(self._gauss.T)
         w = self.pupil.ravel()
@@ -358,7 +358,7 @@ class FFGS:
             # noise estimate of this image (unfiltered, it fits the noise of the outer rings).
             noise = self.settings.noise_sigma
             noise = ff.last_noise_sigma if noise is None else noise
-            self.last_trusted_radius_px = ff.filter.cutoff_radius_px(ff._image_scale or 1.0, noise)
+            self.last_trusted_radius_px = ff.filter.cutoff_radius_px(ff.last_flux_scale, noise)
             window = ff.filter.window(self.last_trusted_radius_px, self.settings.filter_width_px)
             self._image -= self.a2
             self._image *= window

@@ -30,8 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from ffloop.ff.engines import Engine
-from ffloop.ff.settings import dm_smoothing_fwhm_px
-from ffloop.ff.smoothing import gaussian_filter
+from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
 from ffloop.optics.fourier import mft_matrix
 
@@ -63,12 +62,7 @@ def smoothed_modes(engine: Engine) -> np.ndarray:
     coefficients ``c`` is ``c @ smoothed_modes`` (over the first axis)."""
     if engine.basis is None:
         raise ValueError("a probe needs a modal basis (ff.basis is 'none')")
-    n, g = engine.n_pupil_px, engine.geometry
-    fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
-    sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
-    if sigma <= 0:
-        return np.array(engine.basis, dtype=float)
-    return np.stack([gaussian_filter(b, sigma, mode="constant") for b in engine.basis])
+    return smooth_maps(engine.basis, engine.geometry.synthesis_fwhm_px)
 
 
 def probe_patterns(engine: Engine, n_patterns: int) -> np.ndarray:

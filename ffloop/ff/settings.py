@@ -81,6 +81,14 @@ class FFGeometry:
     # at run time (field tracking turns the spiders); None: a given array, fixed.
     pupil_kind: str | None = None
 
+    @property
+    def synthesis_fwhm_px(self) -> float:
+        """FWHM (pupil pixels) of the smoothing of the modes' synthesis: ``smoothing_fwhm_px``,
+        or two thirds of the DM pitch when it is None."""
+        if self.smoothing_fwhm_px is None:
+            return dm_smoothing_fwhm_px(self.pupil.shape[0])
+        return self.smoothing_fwhm_px
+
     def rotated(self, rotation_deg: float) -> FFGeometry:
         """The same geometry with the pupil and its segments turned to ``rotation_deg``."""
         if self.pupil_kind is None:

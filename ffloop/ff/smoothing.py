@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["gaussian_filter", "gaussian_kernel", "gaussian_matrix"]
+__all__ = ["fwhm_to_sigma", "gaussian_filter", "gaussian_kernel", "gaussian_matrix", "smooth_maps"]
 
 
 def gaussian_kernel(sigma: float, truncate: float = 4.0) -> np.ndarray:
@@ -82,3 +82,19 @@ def gaussian_matrix(n: int, sigma: float) -> np.ndarray:
     if sigma <= 0:
         return np.eye(n)
     return np.stack([gaussian_filter(row, sigma, mode="constant") for row in np.eye(n)]).T
+
+
+def fwhm_to_sigma(fwhm_px: float) -> float:
+    """A Gaussian's standard deviation from its full width at half maximum."""
+    return float(fwhm_px / (2 * np.sqrt(2 * np.log(2))))
+
+
+def smooth_maps(maps: np.ndarray, fwhm_px: float) -> np.ndarray:
+    """Maps (k, n, n) smoothed as an engine smooths its modes' synthesis (a Gaussian of
+    ``fwhm_px``, zeros beyond the edges; ``FFGeometry.synthesis_fwhm_px``): a new array,
+    a copy for a width of 0."""
+    sigma = fwhm_to_sigma(fwhm_px)
+    a = np.asarray(maps, dtype=float)
+    if not sigma > 0:
+        return a.copy()
+    return np.stack([gaussian_filter(m, sigma, mode="constant") for m in a])

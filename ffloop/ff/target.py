@@ -31,8 +31,7 @@ import numpy as np
 
 from ffloop.ff.engines import Engine
 from ffloop.ff.frame import orientation_index
-from ffloop.ff.settings import dm_smoothing_fwhm_px
-from ffloop.ff.smoothing import gaussian_filter
+from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
 from ffloop.optics.fourier import mft_matrix, point_reflect_index
 from ffloop.optics.modes import zernike
@@ -135,11 +134,8 @@ class TargetedEngine(EngineWrapper):
         self.t = even_c / norm if self.has_even else even_c
         self.c_target = norm * self._rms_per_coefficient
         g = engine.geometry
-        fwhm = dm_smoothing_fwhm_px(n) if g.smoothing_fwhm_px is None else g.smoothing_fwhm_px
-        sigma = fwhm / (2 * np.sqrt(2 * np.log(2)))
-        smooth = (lambda m: gaussian_filter(m, sigma, mode="constant")) if sigma > 0 else np.copy
         t_map = (self.t @ basis).reshape(n, n) / self._rms_per_coefficient  # RMS 1
-        self._t_synth = smooth(t_map)  # as the engine synthesises its modes
+        self._t_synth = smooth_maps(t_map[None], g.synthesis_fwhm_px)[0]  # as the engine
         self._mft = mft_matrix(n, engine.fov_px, g.sampling_px_per_lod)
         if self.has_even:
             self._calibrate(t_map)
