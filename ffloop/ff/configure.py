@@ -15,7 +15,13 @@ from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.ff.probe import with_probe
-from ffloop.ff.target import TargetSettings, target_map_rad, with_target
+from ffloop.ff.target import (
+    TargetSettings,
+    target_map_rad,
+    target_on_pupil,
+    target_phase_rad,
+    with_target,
+)
 from ffloop.optics.pupils import make_pupil
 from ffloop.params import engine_values
 
@@ -55,16 +61,24 @@ def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engin
     (``[ff.gs]``), its even probe (``ff.probe_rms_nm``) and the target it holds
     (:func:`ff_target_rad`)."""
 
+    f = cfg.ff
+    wavelength_nm = ff_wavelength_nm(cfg)
+    try:  # read once: the pupil it is put on may turn between builds, the file does not
+        phase = target_phase_rad(f.target_modes_nm, f.target_file, wavelength_nm, f.pupil_px)
+    except ValueError as exc:
+        raise ConfigError(f"ff.target: {exc}") from None
+    probe_rad, target_settings = ff_probe_rad(cfg), ff_target_settings(cfg)
+
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
         engine = configured(build_engine(algorithm, geometry, settings), cfg)
         try:
-            f = cfg.ff
-            engine = with_probe(engine, ff_probe_rad(cfg), f.probe_patterns, f.probe_steps)
+            engine = with_probe(engine, probe_rad, f.probe_patterns, f.probe_steps)
         except ValueError as exc:
             raise ConfigError(f"ff.probe_rms_nm: {exc}") from None
         try:
-            target = ff_target_rad(cfg, geometry.pupil)
-            return with_target(engine, target, ff_target_settings(cfg))
+            pupil = geometry.pupil
+            target = None if phase is None else target_on_pupil(phase, pupil, wavelength_nm)
+            return with_target(engine, target, target_settings)
         except ValueError as exc:
             raise ConfigError(f"ff.target: {exc}") from None
 

@@ -42,6 +42,8 @@ __all__ = [
     "even_odd",
     "load_target_file",
     "target_map_rad",
+    "target_on_pupil",
+    "target_phase_rad",
     "with_target",
 ]
 
@@ -307,19 +309,36 @@ def target_map_rad(
     add up; piston and what lies outside the pupil are dropped. ``ValueError`` names what
     is wrong.
     """
-    n = pupil.shape[0]
-    target = np.zeros((n, n))
+    phase = target_phase_rad(modes_nm, path, wavelength_nm, pupil.shape[0])
+    return None if phase is None else target_on_pupil(phase, pupil, wavelength_nm)
+
+
+def target_phase_rad(
+    modes_nm: Mapping[int, float], path: str | Path | None, wavelength_nm: float, n_px: int
+) -> np.ndarray | None:
+    """The configured modes and file added up on the (n_px, n_px) F&F grid, rad at
+    ``wavelength_nm``, before any pupil (:func:`target_on_pupil`); None when flat. Reads the
+    file: a loop that rebuilds its engine (a turning pupil) reads it once."""
+    target = np.zeros((n_px, n_px))
     nm_to_rad = 2 * np.pi / wavelength_nm
     for j, nm in modes_nm.items():
         if j < 2:
             raise ValueError(f"target mode Noll {j}: piston (1) has no effect on the image")
         if not np.isfinite(nm):
             raise ValueError(f"target mode Noll {j}: {nm} nm is not finite")
-        target += nm * nm_to_rad * zernike(j, n)
+        target += nm * nm_to_rad * zernike(j, n_px)
     if path is not None:
-        target += load_target_file(path, wavelength_nm, n)
-    if not np.any(target):
-        return None
+        target += load_target_file(path, wavelength_nm, n_px)
+    return target if np.any(target) else None
+
+
+def target_on_pupil(phase_rad: np.ndarray, pupil: np.ndarray, wavelength_nm: float) -> np.ndarray:
+    """``phase_rad`` inside ``pupil`` with its pupil-weighted piston removed (a new array);
+    ``ValueError`` for more than F&F holds."""
+    target = np.array(phase_rad, dtype=float)
+    if target.shape != pupil.shape:
+        raise ValueError(f"target is on a {target.shape} grid, the pupil on {pupil.shape}")
+    nm_to_rad = 2 * np.pi / wavelength_nm
     inside = pupil > 0
     target[~inside] = 0.0
     weight = pupil[inside]
