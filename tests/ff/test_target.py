@@ -8,7 +8,7 @@ import pytest
 from astropy.io import fits
 
 from ffloop.config import ConfigError, load_config
-from ffloop.ff.configure import ff_engine
+from ffloop.ff.configure import engine_factory, ff_engine, ff_geometry, ff_settings
 from ffloop.ff.engine import FastAndFurious, FFGeometry
 from ffloop.ff.target import TargetedEngine, TargetSettings, load_target_file, target_map_rad
 from ffloop.optics.fourier import mft_matrix
@@ -153,6 +153,21 @@ def test_a_fits_target_in_rad_or_nm(tmp_path):
         path = tmp_path / f"t_{unit}.fits"
         hdu.writeto(path)
         np.testing.assert_allclose(load_target_file(path, WAVELENGTH_NM, N), phase, atol=1e-12)
+
+
+def test_a_target_file_is_read_once_for_every_engine_the_loop_builds(tmp_path):
+    """A turning pupil rebuilds the engine as the loop runs: the target it holds is the file
+    as it was at start, put on each new pupil, not the file read again."""
+    path = tmp_path / "ncpe.npz"
+    np.savez(path, phase=20.0 * zernike(4, N), unit="nm")
+    cfg = load_config(DTTS, [f"ff.target_file={path}"])
+    build = engine_factory(cfg)
+    geometry, settings = ff_geometry(cfg), ff_settings(cfg)
+    first = build("ff", geometry, settings)
+    path.unlink()  # gone, or changed, while the loop runs
+    turned = build("ff", geometry.rotated(10.0), settings)
+    assert isinstance(turned, TargetedEngine) and isinstance(first, TargetedEngine)
+    assert turned.c_target == pytest.approx(first.c_target, rel=1e-3)
 
 
 @pytest.mark.parametrize(
