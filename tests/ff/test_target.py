@@ -265,3 +265,10 @@ def test_the_lock_in_is_blind_to_the_other_even_modes(noll):
         for engine, sign in zip(engines, (1.0, -1.0), strict=True)
     ]
     assert abs(readings[0] - readings[1]) / 2 < 0.2
+
+
+def test_the_lock_in_gain_of_an_engine_built_alone_is_the_configuration_s():
+    # ffloop.ff does not import the configuration model: the default is held equal here
+    from ffloop.config import FFConfig
+
+    assert TargetSettings().gain == FFConfig.model_fields["target_gain"].default
