@@ -180,10 +180,9 @@ class FFGS:
         # fraction of a radian, far above float32's resolution.
         q = geometry.sampling_px_per_lod
         self._a0 = ff.a0
-        self._mats, self._mats_t = self._folded_matrices(n, fov, q, ff.a0)
-        nh, na = self._mats.shape[2], self._mats.shape[1]
+        self._mats = self._folded_matrices(n, fov, q, ff.a0)
+        nh, na = (n + 1) // 2, (fov + 1) // 2
         self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, focal=False)
-        self._pupil_weight = pupil_weight.astype(np.float32)
         self._pupil_axis = gs_kernels.axis_map(n, focal=False)
         focal_weight = gs_kernels.quadrant_index(fov, focal=True)[1]
         self._focal_weight = focal_weight.astype(np.float32)
@@ -193,7 +192,7 @@ class FFGS:
         # undoes the shift, added to the start's phase.
         x = (np.arange(n) - (n - 1) / 2) / n
         shift = 0.0 if fov % 2 else 0.5 / q
-        self._tilt = 2 * np.pi * shift * (x[:, None] + x[None, :])
+        tilt = 2 * np.pi * shift * (x[:, None] + x[None, :])
 
         # The estimate: F&F's modes, projected in the pupil-weighted metric and smoothed
         # as F&F smooths its synthesis; with no basis, the zonal map smoothed alike.
@@ -218,15 +217,18 @@ class FFGS:
         self._pupil_w = w / w.sum()
 
         f64 = np.zeros
-        self.amplitude_estimate = f64((n, n))
+        # gs_kernels.retrieve's pupil-grid inputs, packed (views below)
+        self._natural = f64((gs_kernels.NATURAL_PLANES, n, n))
+        self._phi_ff = self._natural[gs_kernels.PHI]
+        self._natural[gs_kernels.TILT] = tilt
+        self._applied_prev = self._natural[gs_kernels.APPLIED_PREV]
+        self.amplitude_estimate = self._natural[gs_kernels.AMPLITUDE_ESTIMATE]
         # [filtered image, window] of this step and of the previous one, swapped each step
         self._filtered, self._prev_filtered = f64((2, fov, fov)), f64((2, fov, fov))
         self._image, self._window = self._filtered
         self._prev_image, self._prev_window = self._prev_filtered
-        self._applied_prev = f64((n, n))
         self._command = f64((n, n))
         self._estimate = f64((n, n))
-        self._phi_ff = f64((n, n))
         self._zeros = f64((n, n))
         self._estimate_flat, self._command_flat = self._estimate.ravel(), self._command.ravel()
         self._applied_prev_flat = self._applied_prev.ravel()
@@ -236,20 +238,23 @@ class FFGS:
         def f32(*shape: int) -> np.ndarray:
             return np.zeros(shape, dtype=np.float32)
 
-        self._field, self._start, self._rot = (
-            f32(2, 4, nh, nh),
-            f32(2, 4, nh, nh),
-            f32(2, 4, nh, nh),
+        # Its pupil side, packed as gs_kernels.retrieve takes it (views below).
+        k = gs_kernels
+        self._pupil_q = f32(k.PUPIL_PLANES, 4, nh, nh)
+        self._field, self._start = (
+            self._pupil_q[k.FIELD : k.FIELD + 2],
+            self._pupil_q[k.START : k.START + 2],
         )
-        self._amp_q, self._sample_q = f32(4, nh, nh), f32(4, nh, nh)
-        self._support_q = f32(4, nh, nh)
+        self._rot = self._pupil_q[k.ROT : k.ROT + 2]
+        self._amp_q, self._sample_q = self._pupil_q[k.AMPLITUDE], self._pupil_q[k.SAMPLE]
+        self._support_q, self._pupil_weight = self._pupil_q[k.SUPPORT], self._pupil_q[k.WEIGHT]
+        self._pupil_weight[...] = pupil_weight
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
         # [w I, w] of the current and of the previous image (gs_kernels.take_ff), and
         # the filtered images' fluxes; swapped each step as the natural-layout ones
         self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
         self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
         self._gs_work = f32(gs_kernels.work_size(nh, na))
-        self._trig = f32(4, 4 * nh * nh)  # the angles of phi_ff and of the diversity
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
         self._change32 = np.zeros(n * n, dtype=np.float32)
@@ -264,8 +269,8 @@ class FFGS:
     # -- settings ------------------------------------------------------------------
 
     @staticmethod
-    def _folded_matrices(n: int, fov: int, q: float, a0: float) -> tuple[np.ndarray, np.ndarray]:
-        """The folded transforms' matrices (gs_kernels.retrieve's ``mats``, ``mats_t``).
+    def _folded_matrices(n: int, fov: int, q: float, a0: float) -> np.ndarray:
+        """The folded transforms' matrices (gs_kernels.retrieve's ``mats``).
 
         Along one axis, the forward transform's entry for focal coordinate ``+u_a`` and
         pupil pixel ``j < n / 2`` is ``exp(-2 pi i u_a x_j) / (n sqrt(a0))`` (A its real part,
@@ -279,7 +284,7 @@ class FFGS:
         fwd = np.exp(-1j * arg) / (n * np.sqrt(a0))
         inv = np.exp(1j * arg) * np.sqrt(a0) / q  # (na, nh): the inverse transposed
         mats = np.stack([fwd.real, fwd.imag, inv.real, inv.imag]).astype(np.float32)
-        return np.ascontiguousarray(mats), np.ascontiguousarray(mats.transpose(0, 2, 1))
+        return np.concatenate([mats.ravel(), mats.transpose(0, 2, 1).ravel()])
 
     @staticmethod
     def _inner_settings(settings: FFSettings) -> FFSettings:
@@ -426,19 +431,6 @@ class FFGS:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
         (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
         :meth:`_retrieved` gives the amplitude sample and the change of phase."""
-        gs_kernels.prepare(
-            self._phi_ff,
-            self._tilt,
-            applied,
-            self._applied_prev,
-            self.amplitude_estimate,
-            self._pupil_axis,
-            self._pupil_weight,
-            self._trig,
-            self._start,
-            self._rot,
-            self._amp_q,
-        )
         focal, (flux, signal) = self._focal, self._image_stats
         if image is not self._image:  # prime(): the previous image in both places
             focal, (flux, signal) = self._prev_focal, self._prev_image_stats
@@ -446,18 +438,14 @@ class FFGS:
             self.gs.n_gs_iterations,
             flux,
             signal + self._prev_image_stats[1],
-            self._field,
-            self._start,
-            self._rot,
-            self._amp_q,
-            self._sample_q,
-            self._support_q,
-            self._pupil_weight,
+            self._natural,
+            applied,
+            self._pupil_axis,
+            self._pupil_q,
             focal,
             self._prev_focal,
             self._focal_weight,
             self._mats,
-            self._mats_t,
             self._gs_work,
         )
         return bool(ran), float(misfit_start), float(misfit), float(scale)

@@ -30,8 +30,21 @@ from numba import njit
 from ffloop.ff.modal_kernels import rows_combine, rows_dot
 
 __all__ = [
+    "AMPLITUDE",
+    "AMPLITUDE_ESTIMATE",
+    "APPLIED_PREV",
+    "FIELD",
+    "NATURAL_PLANES",
+    "PHI",
+    "PUPIL_PLANES",
+    "ROT",
+    "SAMPLE",
+    "START",
+    "SUPPORT",
     "SX",
     "SY",
+    "TILT",
+    "WEIGHT",
     "add_modal_change",
     "axis_map",
     "folded_inverse",
@@ -51,6 +64,14 @@ TINY = 1e-12  # a modulus below this has no phase to keep: the pixel is left alo
 SY = np.array([1.0, 1.0, -1.0, -1.0])
 SX = np.array([1.0, -1.0, 1.0, -1.0])
 SY_, SX_ = tuple(SY), tuple(SX)  # as tuples: constants inside the kernels
+# retrieve's inputs packed into two arrays (numba's dispatch costs per argument): the
+# pupil grid's, float64 (NATURAL_PLANES, n, n), and the quadrant layout's, float32
+# (PUPIL_PLANES, 4, nh, nh), where the field, the start and the rotation are (real,
+# imaginary) pairs of planes.
+PHI, TILT, APPLIED_PREV, AMPLITUDE_ESTIMATE = range(4)
+NATURAL_PLANES = 4
+FIELD, START, ROT, AMPLITUDE, SAMPLE, SUPPORT, WEIGHT = 0, 2, 4, 6, 7, 8, 9
+PUPIL_PLANES = 10
 
 
 def axis_map(size: int, focal: bool) -> np.ndarray:
@@ -554,7 +575,7 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 32 * nh * nh + 24 * na * na + 16 * na * nh + 8 * na
+    return 48 * nh * nh + 24 * na * na + 16 * na * nh + 8 * na
 
 
 @njit(cache=True, nogil=True)
@@ -562,47 +583,56 @@ def retrieve(
     n_iter: int,
     image_flux: float,
     signal: float,
-    field: np.ndarray,
-    start: np.ndarray,
-    rot: np.ndarray,
-    amplitude: np.ndarray,
-    sample: np.ndarray,
-    support: np.ndarray,
-    pupil_weight: np.ndarray,
+    natural: np.ndarray,
+    applied: np.ndarray,
+    pupil_axis: np.ndarray,
+    pupil: np.ndarray,
     focal: np.ndarray,
     focal_prev: np.ndarray,
     focal_weight: np.ndarray,
     mats: np.ndarray,
-    mats_t: np.ndarray,
     work: np.ndarray,
 ) -> tuple[bool, float, float, float]:
-    """The GS iterations from ``start`` (the pupil field ``A exp(i phi_ff)``); returns
-    (ran, misfit of the start field, misfit of the retrieved one, the misfits' scale
-    ``signal``, ``sum (w I)^2`` over both images as :func:`take_ff` gives it).
+    """The GS iterations from the pupil field ``A exp(i phi_ff)``; returns (ran, misfit of
+    the start field, misfit of the retrieved one, the misfits' scale ``signal``,
+    ``sum (w I)^2`` over both images as :func:`take_ff` gives it).
 
     Each iteration corrects the field against the current image, then, through
-    ``rot = exp(-i delta)`` (the known diversity), against the previous one, keeping it on
+    ``exp(-i delta)`` (the known diversity), against the previous one, keeping it on
     the pupil's support and, after the previous image, its modulus at the amplitude
     estimate; a last pass only measures. ``ran`` is False when the model or the image
-    (``image_flux``, the current filtered image's) has no flux. ``start`` is scaled to the
-    image's flux and ``amplitude`` with it; ``field`` ends as the retrieved field,
-    ``sample`` holds its modulus before the last constraint.
+    (``image_flux``, the current filtered image's) has no flux.
 
-    Pupil arrays are in quadrant layout, (4, nh, nh), float32: ``field``, ``start`` and
-    ``rot`` as (2, 4, nh, nh), real and imaginary parts; ``amplitude``, ``sample``,
-    ``support`` (0 or 1), ``pupil_weight``. ``focal`` and ``focal_prev`` are the current
-    and the previous image as :func:`take_ff` leaves them; ``focal_weight``
-    (4, na, na). ``mats`` (4, na, nh) = [A, B] of the forward transform, then of the
-    inverse transposed; ``mats_t`` their transposes (4, nh, na); ``work``: float32,
-    :func:`work_size` floats.
+    ``natural`` (NATURAL_PLANES, n, n) float64 holds the pupil-grid inputs (phi_ff, the
+    tilt, the previous applied command, the amplitude estimate; see :func:`prepare`),
+    ``applied`` (n, n) the applied command. ``pupil`` (PUPIL_PLANES, 4, nh, nh) float32
+    holds the pupil side in quadrant layout: the field, the start field and the rotation
+    (real and imaginary parts each), the amplitude, the sample, the support (0 or 1) and
+    the copies' weights (``pupil_axis``: the pupil's :func:`axis_map`). On return the
+    field is the retrieved one, the start ``A exp(i phi_ff)`` and the amplitude scaled to
+    the image's flux, and the sample the field's modulus before the last constraint.
+    ``focal`` and ``focal_prev`` are the current and the previous image as
+    :func:`take_ff` leaves them; ``focal_weight`` (4, na, na). ``mats`` (8 na nh,)
+    float32 = [A, B] of the forward transform, then of the inverse transposed, (4, na,
+    nh), then their transposes (4, nh, na) (``ffgs.FFGS._folded_matrices``); ``work``:
+    float32, :func:`work_size` floats. One call, not two, for the inputs and the
+    iterations: numba's dispatch costs per call and per argument.
     """
-    nh, na = mats_t.shape[1], mats_t.shape[2]
-    a_f, b_f, ai_t, bi_t = mats[0], mats[1], mats[2], mats[3]
-    af_t, bf_t, a_i, b_i = mats_t[0], mats_t[1], mats_t[2], mats_t[3]
+    nh, na = pupil.shape[2], focal_weight.shape[1]
+    m4 = 4 * na * nh
+    m, m_t = mats[:m4].reshape((4, na, nh)), mats[m4:].reshape((4, nh, na))
+    a_f, b_f, ai_t, bi_t = m[0], m[1], m[2], m[3]
+    af_t, bf_t, a_i, b_i = m_t[0], m_t[1], m_t[2], m_t[3]
+    field, start, rot = pupil[FIELD : FIELD + 2], pupil[START : START + 2], pupil[ROT : ROT + 2]
+    amplitude, sample = pupil[AMPLITUDE], pupil[SAMPLE]
+    support, pupil_weight = pupil[SUPPORT], pupil[WEIGHT]
     p8, f8 = 8 * nh * nh, 8 * na * na
-    x_p = work[:p8].reshape((4, nh, 2 * nh))  # a forward transform's input
-    x_f = work[p8 : p8 + f8].reshape((4, 2, na, na))  # an inverse transform's input
-    off = p8 + f8
+    trig = work[: 2 * p8].reshape((4, 4 * nh * nh))  # prepare's angles
+    off = 2 * p8
+    x_p = work[off : off + p8].reshape((4, nh, 2 * nh))  # a forward transform's input
+    off += p8
+    x_f = work[off : off + f8].reshape((4, 2, na, na))  # an inverse transform's input
+    off += f8
     q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
     q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
     # the measuring pass's two forward transforms as one: input and output twice as wide
@@ -616,6 +646,19 @@ def retrieve(
     z = work[off : off + 16 * na * nh]
     off += 16 * na * nh
     row = work[off : off + 8 * na]
+    prepare(
+        natural[PHI],
+        natural[TILT],
+        applied,
+        natural[APPLIED_PREV],
+        natural[AMPLITUDE_ESTIMATE],
+        pupil_axis,
+        pupil_weight,
+        trig,
+        start,
+        rot,
+        amplitude,
+    )
     p4 = 4 * nh * nh
     st, am, fl = start.reshape((2, p4)), amplitude.ravel(), field.reshape((2, p4))
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
