@@ -557,17 +557,28 @@ class FastAndFurious:
             np.copyto(image_out, self.image)
             window_out[...] = 1.0
             return
+        frame, orient, scale, windowed = self.step_image_source()
         kernels.filtered_image(
-            self._step_frame,
-            self._orient_idx,
-            self._image_scale,
+            frame,
+            orient,
+            scale,
             self.filter.table,
             self.filter.radius_class.ravel(),
             self.a2.ravel(),
-            self._image_filtered,
+            windowed,
             image_out.ravel(),
             window_out.ravel(),
         )
+
+    def step_image_source(self) -> tuple[np.ndarray, np.ndarray, float, bool]:
+        """What :meth:`filtered_image` reads (``kernels.filtered_image``), for an engine
+        that reads the image in its own compiled code (FF-GS): the frame the last step was
+        given (flat; not a copy), the flat index in it of each pixel of the F&F frame, the
+        flux scale the step divided it by, and whether the window
+        ``filter.table[filter.radius_class]`` applies. Only after a step."""
+        if self._image_scale is None:
+            raise RuntimeError("no step has read an image yet")
+        return self._step_frame, self._orient_idx, self._image_scale, self._image_filtered
 
     def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
         """One F&F iteration.

@@ -355,7 +355,8 @@ class FFGS:
         if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
             ff.resync(self._zeros)
         command = ff.step(image, applied)
-        ff.filtered_image(self._image, self._window)
+        frame, orient, flux_scale, windowed = ff.step_image_source()
+        f = ff.filter
         if self.settings.filter == "adaptive":
             self.last_trusted_radius_px = ff.last_cutoff_px
         else:
@@ -363,21 +364,24 @@ class FFGS:
             # noise estimate of this image (unfiltered, it fits the noise of the outer rings).
             noise = self.settings.noise_sigma
             noise = ff.last_noise_sigma if noise is None else noise
-            self.last_trusted_radius_px = ff.filter.cutoff_radius_px(ff.last_flux_scale, noise)
-            window = ff.filter.window(self.last_trusted_radius_px, self.settings.filter_width_px)
-            self._image -= self.a2
-            self._image *= window
-            self._image += self.a2
-            np.copyto(self._window, window)
+            self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, noise)
+            f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
+            windowed = True
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
         self._image_stats = gs_kernels.take_ff(
             command,
-            self._filtered,
+            frame,
+            orient,
+            flux_scale,
+            f.table,
+            f.radius_class,
+            windowed,
             self.a2,
             self._focal_axis,
             self._focal_weight,
             self._phi_ff,
             self._estimate,
+            self._filtered,
             self._focal,
         )
 

@@ -27,6 +27,7 @@ import math
 import numpy as np
 from numba import njit
 
+from ffloop.ff.kernels import filtered_image
 from ffloop.ff.modal_kernels import rows_combine, rows_dot
 
 __all__ = [
@@ -125,22 +126,41 @@ def quadrant_gather(
 @njit(cache=True, nogil=True, fastmath=True)
 def take_ff(
     command: np.ndarray,
-    filtered: np.ndarray,
+    frame: np.ndarray,
+    orient: np.ndarray,
+    flux_scale: float,
+    window_table: np.ndarray,
+    radius_class: np.ndarray,
+    windowed: bool,
     a2: np.ndarray,
     axis: np.ndarray,
     weight: np.ndarray,
     phi: np.ndarray,
     estimate: np.ndarray,
+    filtered: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, float]:
     """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
     from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
-    what the next inner step integrates from), and its filtered image
-    ``a^2 + w (I - a^2)`` and window ``w`` (``filtered``, (2, fov, fov)) as
-    :func:`retrieve` reads them: ``out`` = [w I, w] in quadrant layout (2, 4, na, na),
-    float32 (``axis``: the frame's :func:`axis_map`, ``weight`` its copies'). Returns
-    the filtered image's flux and ``sum (w I)^2`` (its part of :func:`retrieve`'s
-    misfit scale)."""
+    what the next inner step integrates from), and its image: the filtered image
+    ``a^2 + w (I - a^2)`` and the window ``w`` into ``filtered`` ((2, fov, fov), from the
+    step's frame as F&F's ``kernels.filtered_image`` reads it: ``frame`` to
+    ``windowed``, ``FastAndFurious.step_image_source``), and as :func:`retrieve` reads
+    them, ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32 (``axis``: the
+    frame's :func:`axis_map`, ``weight`` its copies'). Returns the filtered image's flux
+    and ``sum (w I)^2`` (its part of :func:`retrieve`'s misfit scale). One call for
+    both: numba's dispatch costs per call."""
+    filtered_image(
+        frame,
+        orient,
+        flux_scale,
+        window_table,
+        radius_class.ravel(),
+        a2.ravel(),
+        windowed,
+        filtered[0].ravel(),
+        filtered[1].ravel(),
+    )
     c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
     for k in range(c.size):
         ph[k] = -c[k]
