@@ -223,10 +223,6 @@ class FFGS:
         self._natural[gs_kernels.TILT] = tilt
         self._applied_prev = self._natural[gs_kernels.APPLIED_PREV]
         self.amplitude_estimate = self._natural[gs_kernels.AMPLITUDE_ESTIMATE]
-        # [filtered image, window] of this step and of the previous one, swapped each step
-        self._filtered, self._prev_filtered = f64((2, fov, fov)), f64((2, fov, fov))
-        self._image, self._window = self._filtered
-        self._prev_image, self._prev_window = self._prev_filtered
         self._command = f64((n, n))
         self._estimate = f64((n, n))
         self._zeros = f64((n, n))
@@ -250,9 +246,18 @@ class FFGS:
         self._support_q, self._pupil_weight = self._pupil_q[k.SUPPORT], self._pupil_q[k.WEIGHT]
         self._pupil_weight[...] = pupil_weight
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
-        # [w I, w] of the current and of the previous image (gs_kernels.take_ff), and
-        # the filtered images' fluxes; swapped each step as the natural-layout ones
-        self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
+
+        # This step's image and the previous one's, swapped each step: [filtered image,
+        # window] (fov, fov), its two planes, and [w I, w] in quadrant layout
+        # (gs_kernels.take_ff). The views are made once: unpacking an array into its
+        # planes at every step took microseconds.
+        def image_slot() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            filtered = f64((2, fov, fov))
+            return filtered, filtered[0], filtered[1], f32(2, 4, na, na)
+
+        self._slot, self._prev_slot = image_slot(), image_slot()
+        self._filtered, self._image, self._window, self._focal = self._slot
+        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
         self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
         self._gs_work = f32(gs_kernels.work_size(nh, na))
         self._product = f32(2, n * n)  # E conj(start), natural layout
@@ -410,10 +415,9 @@ class FFGS:
         )
         self._from_applied = False
         # this image is the next step's previous one
-        self._filtered, self._prev_filtered = self._prev_filtered, self._filtered
-        self._image, self._window = self._filtered
-        self._prev_image, self._prev_window = self._prev_filtered
-        self._focal, self._prev_focal = self._prev_focal, self._focal
+        self._slot, self._prev_slot = self._prev_slot, self._slot
+        self._filtered, self._image, self._window, self._focal = self._slot
+        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
         self._prev_image_stats = self._image_stats
         self._have_prev = True
         return self._command
