@@ -9,7 +9,9 @@ reach radial order 44, more distinct modes than a 40 px VLT pupil (1292 pixels) 
 (docs/performance.md, "Step scaling"). Each engine is built once per point (the 1000-mode
 basis takes seconds) and only its steps are timed, both engines interleaved in rounds so
 that they see the same machine load. The growth law of an axis is the log-log slope of the median
-step time against it.
+step time against it. With --cpu-time each step is timed by its thread's CPU time instead of the
+wall clock: on a shared host a step longer than the scheduler's time slice is often preempted,
+and its wall time then measures the other jobs (the clock costs ~1 us a reading there).
 """
 
 from __future__ import annotations
@@ -45,8 +47,10 @@ def point(
     n_zernike: int,
     repeats: int,
     engines: tuple[str, ...] = ALGORITHMS,
+    clock=time.perf_counter_ns,
 ) -> dict:
-    """Median step time (us) of each engine at one geometry; each built once, steps timed."""
+    """Median step time (us) of each engine at one geometry; each built once, steps timed
+    by ``clock`` (ns)."""
     case = {"pupil": "vlt", "fov_px": fov_px, "sampling": SAMPLING}
     pupil, frames, commands = inputs(case, n_pupil_px=n_pupil_px)
     geometry = FFGeometry(
@@ -66,7 +70,7 @@ def point(
     for _ in range(ROUNDS):
         for name, engine in built.items():
             chunks[name].append(
-                time_steps(engine.step, frames, commands, max(repeats // ROUNDS, 1))
+                time_steps(engine.step, frames, commands, max(repeats // ROUNDS, 1), clock)
             )
     out = {}
     for name, engine in built.items():
@@ -99,6 +103,7 @@ def scaling(
     base: dict[str, int] | None = None,
     modes_pupil_px: int = MODES_PUPIL_PX,
     engines: tuple[str, ...] = ALGORITHMS,
+    clock=time.perf_counter_ns,
 ) -> dict:
     """Every point of every axis, and each engine's growth exponent along each axis.
 
@@ -122,7 +127,7 @@ def scaling(
             at = {**around, axis: v}
             key = (at["fov_px"], at["n_pupil_px"], at["n_zernike"])
             if key not in measured:  # the axes share their base: measured once
-                measured[key] = point(**at, repeats=repeats, engines=engines)
+                measured[key] = point(**at, repeats=repeats, engines=engines, clock=clock)
             points.append(measured[key])
         exponents = {}
         for name in engines:
@@ -146,10 +151,15 @@ def main() -> None:
         choices=list(AXES),
         help="run only this axis (repeatable; default: all)",
     )
+    parser.add_argument(
+        "--cpu-time", action="store_true", help="time the thread's CPU time, not the wall clock"
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     axes = {a: AXES[a] for a in args.axis} if args.axis else AXES
-    res = scaling(args.repeats, axes)
+    clock = time.thread_time_ns if args.cpu_time else time.perf_counter_ns
+    res = scaling(args.repeats, axes, clock=clock)
+    res["clock"] = "thread CPU time" if args.cpu_time else "wall clock"
     if args.json:
         print(json.dumps(res, indent=2))
         return
@@ -157,7 +167,7 @@ def main() -> None:
     print(
         f"machine: {m['cpu']}, {m['cores']} cores; numpy {m['numpy']}, numba {m['numba']}; "
         f"base {res['base']}, sampling {res['sampling']} px per lambda/D, modes axis on a "
-        f"{res['modes_pupil_px']} px pupil grid"
+        f"{res['modes_pupil_px']} px pupil grid; {res['clock']}"
     )
     for axis, a in res["axes"].items():
         print(f"\n{axis}:")

@@ -70,14 +70,15 @@ def inputs(case: dict, n_frames: int = 16, seed: int = 0, n_pupil_px: int = N_PU
     return pupil, frames, commands
 
 
-def time_steps(step, frames, commands, repeats: int) -> np.ndarray:
+def time_steps(step, frames, commands, repeats: int, clock=time.perf_counter_ns) -> np.ndarray:
+    """Each step's time (us) by ``clock`` (ns): the wall clock, or the thread's CPU time."""
     step(frames[0], commands[0])  # first iteration (no diversity) and compilation
     out = np.empty(repeats)
     for i in range(repeats):
         k = i % len(frames)
-        t0 = time.perf_counter_ns()
+        t0 = clock()
         step(frames[k], commands[k])
-        out[i] = time.perf_counter_ns() - t0
+        out[i] = clock() - t0
     return out / 1e3
 
 

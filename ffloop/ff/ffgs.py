@@ -371,7 +371,7 @@ class FFGS:
             noise = ff.last_noise_sigma if noise is None else noise
             self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, noise)
             f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
-            windowed = True
+            windowed = True  # that window, applied as take_ff reads the frame
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
         self._image_stats = gs_kernels.take_ff(
             command,
