@@ -151,6 +151,32 @@ def test_image_is_the_oriented_normalised_filtered_frame(filter_name):
     )
 
 
+@pytest.mark.parametrize("filter_name", ["adaptive", "none"])
+def test_the_step_image_source_gives_what_the_step_read(filter_name):
+    """``step_image_source`` (what FF-GS reads the image through, in its own kernel) rebuilds
+    ``image`` and the window of the last step; before a step there is nothing to read."""
+    e = FastAndFurious(
+        FFGeometry(
+            pupil=vlt_pupil(40), fov_px=32, sampling_px_per_lod=3.5, orientation=("flip_y",)
+        ),
+        FFSettings(filter=filter_name),
+    )
+    with pytest.raises(RuntimeError, match="no step"):
+        e.step_image_source()
+    rng = np.random.default_rng(3)
+    frame = e.a2 * 1e3 + rng.normal(0.0, 3.0, e.a2.shape)
+    e.step(frame, np.zeros((40, 40)))
+    source, orient, scale, windowed = e.step_image_source()
+    assert windowed == (filter_name == "adaptive")
+    p = source[orient].reshape(frame.shape) / scale
+    w = e.filter.table[e.filter.radius_class] if windowed else np.ones_like(p)
+    np.testing.assert_allclose(e.a2 + w * (p - e.a2), e.image, rtol=1e-12, atol=1e-15)
+    image, window = np.zeros_like(p), np.zeros_like(p)
+    e.filtered_image(image, window)
+    np.testing.assert_allclose(image, e.image, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(window, w)
+
+
 def test_window_table_is_the_sigmoid_of_each_radius():
     fov, q = 32, 3.5
     u = focal_coordinates(fov, q)
