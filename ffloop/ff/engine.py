@@ -23,6 +23,7 @@ from ffloop.ff.frame import (
     SubPixelShift,
     cell_slots,
     centroid,
+    corner_runs,
     focal_slots,
     orientation_index,
 )
@@ -146,7 +147,7 @@ class FastAndFurious:
         self._reflect_idx = point_reflect_index((fov, fov))
         self._orient_idx = orientation_index((fov, fov), g.orientation)
         # The step reads the camera image where these land: no oriented copy per frame.
-        self._corner_src = self._orient_idx[self._corner_pairs]
+        self._corner_src = corner_runs(self._orient_idx[self._corner_pairs])
         self._core = np.stack(
             [self._orient_idx[self._core_idx], f.radius_class.ravel()[self._core_idx]]
         )
@@ -368,13 +369,15 @@ class FastAndFurious:
         self._layout = layout
 
     def _cell_layout(self, na: int, pupil_plane: bool) -> tuple[np.ndarray, ...]:
-        """kernels.fields_cells' tables: each slot's [radius class, k and r in the camera
-        image] and [a^2, gain, a] at its place (its cell, plus na^2 for a cell's second
-        pair, whose pixel k lies at -|u_x|), the fillers of the cells on an axis holding
-        the axis pixel with zero weights; and each slot's place. Empty without
-        pupil_plane."""
+        """kernels.fields_cells' tables: (1, na^2 + 3) int [the radius class of each cell,
+        then (base, step_y, step_x): the camera index of cell (|u_y|, |u_x|)'s first pixel
+        is base + |u_y| step_y + |u_x| step_x, its second pair's base + |u_y| step_y -
+        |u_x| step_x, and a pixel k's mirror 2 base - k]; [a^2, gain, a] at each slot's
+        place (its cell, plus na^2 for a cell's second pair, whose pixel k lies at
+        -|u_x|), zero at the fillers of the cells on an axis; and each slot's place.
+        Empty without pupil_plane."""
         if not pupil_plane:
-            return np.zeros((3, 0), np.int32), np.zeros((3, 0)), np.zeros(0, np.int64)
+            return np.zeros((1, 0), np.int32), np.zeros((3, 0)), np.zeros(0, np.int64)
         nb = na * na
         cells, sx, sy = self._slot_idx[3], self._slot_const[4], self._slot_const[5]
         if np.any(sy < 0):
@@ -382,9 +385,26 @@ class FastAndFurious:
         place = cells + nb * (sx < 0)
         if np.unique(place).size != place.size:
             raise ValueError("two slots at one place of the cell layout")
-        centre = int(np.flatnonzero(cells == 0)[0])
-        src = np.repeat(self._slot_idx[[2, 4, 5], centre : centre + 1], 2 * nb, axis=1)
-        src[:, place] = self._slot_idx[[2, 4, 5]]
+        # The orientation is a composition of flips and transposes: affine in (row, column).
+        fov, c = self.fov_px, self.fov_px // 2
+        orient = self._orient_idx.reshape(fov, fov)
+        step_y, step_x = int(orient[1, 0] - orient[0, 0]), int(orient[0, 1] - orient[0, 0])
+        base = int(orient[0, 0]) + c * (step_y + step_x)
+        iy, ix = np.divmod(np.arange(fov * fov), fov)
+        if not np.array_equal(
+            self._orient_idx, orient[0, 0] + (iy * step_y + ix * step_x)
+        ) or not np.array_equal(self._slot_idx[5], 2 * base - self._slot_idx[4]):
+            raise ValueError("the camera orientation is not a composition of flips and transposes")
+        uy, ux = np.divmod(place % nb, na)
+        side = np.where(place < nb, 1, -1)
+        if not np.array_equal(self._slot_idx[4], base + uy * step_y + side * ux * step_x):
+            raise ValueError("a pupil-plane slot is not at its cell's place")
+        cls = np.zeros(2 * nb, np.int64)
+        cls[place] = self._slot_idx[2]
+        second = place[place >= nb]
+        if not np.array_equal(cls[second], cls[second - nb]):
+            raise ValueError("a cell's two pairs lie at different radii")
+        src = np.concatenate([cls[:nb], [base, step_y, step_x]]).astype(np.int32)[None]
         const = np.zeros((3, 2 * nb))
         const[:, place] = self._slot_const[:3]
         return src, const, place

@@ -8,7 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SubPixelShift", "cell_slots", "centroid", "focal_slots", "orientation_index"]
+__all__ = [
+    "SubPixelShift",
+    "cell_slots",
+    "centroid",
+    "corner_runs",
+    "focal_slots",
+    "orientation_index",
+]
 
 
 def orientation_index(shape: tuple[int, int], ops: tuple[str, ...]) -> np.ndarray:
@@ -54,6 +61,21 @@ def cell_slots(reflect: np.ndarray, fov: int) -> tuple[np.ndarray, np.ndarray]:
     second = ((c + u[1:, None]) * fov + (c - u[None, 1:])).ravel()
     ks = np.concatenate([first, second, [c * fov + c]])
     return ks, reflect[ks]
+
+
+def corner_runs(pairs: np.ndarray) -> np.ndarray:
+    """Neighbour pairs (n, 2) of camera indices, all the same distance apart, as runs
+    (n_runs, 3) [start, length, offset]: the pairs (start + t, start + t + offset),
+    t < length. The noise estimate then reads the image along contiguous runs (it
+    vectorises) instead of through an index per pixel."""
+    lo = np.sort(pairs.min(axis=1))
+    offsets = np.unique(np.abs(pairs[:, 1] - pairs[:, 0]))
+    if lo.size == 0:
+        return np.zeros((0, 3), np.int32)
+    if offsets.size != 1:
+        raise ValueError("corner pairs must all be the same distance apart")
+    starts = np.split(lo, np.flatnonzero(np.diff(lo) != 1) + 1)
+    return np.array([[r[0], r.size, offsets[0]] for r in starts], dtype=np.int32)
 
 
 def centroid(

@@ -53,27 +53,31 @@ def flux_noise(image: np.ndarray, a2_sum: float, corner: np.ndarray) -> tuple[fl
 
     The noise estimate uses differences of horizontally adjacent corner pixels, which
     cancels the smooth PSF halo that the plain std of the corners would count as noise.
-    ``corner`` holds those pairs as indices of ``image`` (orientation applied).
+    ``corner`` holds those pairs as runs of ``image`` (orientation applied,
+    frame.corner_runs).
     """
     total = _sum(image)  # the orientation only permutes the pixels
     if not total > 0.0:
         return -1.0, 0.0
-    n = corner.shape[0]
-    s0 = s1 = s2 = s3 = 0.0
-    m = n - n % 4
-    for i in range(0, m, 4):
-        d0 = image[corner[i, 0]] - image[corner[i, 1]]
-        d1 = image[corner[i + 1, 0]] - image[corner[i + 1, 1]]
-        d2 = image[corner[i + 2, 0]] - image[corner[i + 2, 1]]
-        d3 = image[corner[i + 3, 0]] - image[corner[i + 3, 1]]
-        s0 += d0 * d0
-        s1 += d1 * d1
-        s2 += d2 * d2
-        s3 += d3 * d3
-    for i in range(m, n):
-        d = image[corner[i, 0]] - image[corner[i, 1]]
-        s0 += d * d
-    return total / a2_sum, np.sqrt(((s0 + s1) + (s2 + s3)) / (2.0 * max(n, 1)))
+    return total / a2_sum, _corner_sigma(image, corner)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _corner_sigma(image: np.ndarray, runs: np.ndarray) -> float:
+    """sqrt(sum d^2 / 2n) over the pairs of ``runs`` (n_runs, 3) [start, length, offset],
+    d = image[start + t] - image[start + t + offset]. Each run's sum is reassociated
+    (it vectorises): its order is the compiled code's, whatever the alignment."""
+    total, n = 0.0, 0
+    for i in range(runs.shape[0]):
+        start, length, offset = runs[i, 0], runs[i, 1], runs[i, 2]
+        near, far = image[start : start + length], image[start + offset : start + offset + length]
+        s = 0.0
+        for t in range(length):
+            d = near[t] - far[t]
+            s += d * d
+        total += s
+        n += length
+    return np.sqrt(total / (2.0 * max(n, 1)))
 
 
 @njit(cache=True, nogil=True)
@@ -350,6 +354,58 @@ def _filtered_parts(
         y[j] = w * (0.5 * (pk - pr)) * y_gain[j]
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _cell_parts(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    cls: np.ndarray,
+    na: int,
+    base: int,
+    step_y: int,
+    step_x: int,
+    a2: np.ndarray,
+    y_gain: np.ndarray,
+    pe: np.ndarray,
+    y: np.ndarray,
+) -> None:
+    """:func:`_filtered_parts` on the cell layout (:func:`fields_cells`), the pixels read
+    along each row of cells: one weight per cell for its two places (they share the
+    radius), and without a transpose, forward and backward runs of the image."""
+    nb = na * na
+    a2_0, a2_1, g0, g1 = a2[:nb], a2[nb:], y_gain[:nb], y_gain[nb:]
+    pe0, pe1, y0, y1 = pe[:nb], pe[nb:], y[:nb], y[nb:]
+    if step_x == -1:  # flipped along x: the first pair runs backwards, the second forwards
+        a2_0, a2_1, g0, g1, pe0, pe1, y0, y1 = a2_1, a2_0, g1, g0, pe1, pe0, y1, y0
+    two_base = 2 * base
+    for uy in range(na):
+        row = base + uy * step_y
+        mirror = two_base - row
+        o = uy * na
+        if step_x == 1 or step_x == -1:
+            for ux in range(na):
+                j = o + ux
+                w = w_table[cls[j]]
+                pk, pr = image[row + ux] * inv_scale, image[mirror - ux] * inv_scale
+                pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
+                y0[j] = w * (0.5 * (pk - pr)) * g0[j]
+                pk, pr = image[row - ux] * inv_scale, image[mirror + ux] * inv_scale
+                pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
+                y1[j] = w * (0.5 * (pk - pr)) * g1[j]
+        else:  # transposed: the runs go along the image's columns
+            for ux in range(na):
+                j = o + ux
+                w = w_table[cls[j]]
+                k = row + ux * step_x
+                pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+                pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
+                y0[j] = w * (0.5 * (pk - pr)) * g0[j]
+                k = row - ux * step_x
+                pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+                pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
+                y1[j] = w * (0.5 * (pk - pr)) * g1[j]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _strehl(
     image: np.ndarray,
@@ -391,21 +447,27 @@ def fields_cells(
 
     Each cell q = |u_y| na + |u_x| has two places, q and na^2 + q: its first pair, k at
     (+|u_y|, +|u_x|) from the axis (the axis pixel itself at cell 0), and its second,
-    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds the
-    axis pixel with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
+    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds its first
+    pixel pair with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
     diversity is at its own cell and its signs are its half's (sy = +1; sx = +1, then
-    -1): no index table, no sign rows, no folded vector. ``cell_src`` (3, 2 na^2) int:
-    [radius class, k and r in ``image``]; ``cell_const`` (3, 2 na^2): [a^2, the gain,
-    a]; ``pstate`` (2, 2 na^2), ``work`` (>= 2, 2 na^2). The same numbers as
-    :func:`fields` then modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
+    -1): no index table, no sign rows, no folded vector. Nor a table of pixels: the
+    camera's orientation is affine, so a row of cells reads the image along runs.
+    ``cell_src`` (1, na^2 + 3) int: [the radius class of each cell, then (base, step_y,
+    step_x)], the camera index of cell (|u_y|, |u_x|)'s pixel k being base + |u_y|
+    step_y +- |u_x| step_x (first pair, second) and its mirror's 2 base - k;
+    ``cell_const`` (3, 2 na^2): [a^2, the gain, a]; ``pstate`` (2, 2 na^2), ``work``
+    (>= 2, 2 na^2). The same numbers as :func:`fields` then
+    modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
     a2, a = cell_const[0], cell_const[2]
     na = quad.shape[1]
     nb = na * na
-    if cell_src.shape[1] != 2 * nb or blocks.size < 4 * nb:
+    if cell_src.shape[1] != nb + 3 or a2.size != 2 * nb or blocks.size < 4 * nb:
         raise ValueError("fields_cells: cell tables or blocks misshapen")
     pe, y = work[0, : 2 * nb], work[1, : 2 * nb]
-    _filtered_parts(
-        image, inv_scale, w_table, cell_src[0], cell_src[1], cell_src[2], a2, cell_const[1], pe, y
+    src = cell_src[0]
+    base, step_y, step_x = src[nb], src[nb + 1], src[nb + 2]
+    _cell_parts(
+        image, inv_scale, w_table, src[:nb], na, base, step_y, step_x, a2, cell_const[1], pe, y
     )
     s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
