@@ -39,6 +39,10 @@ def ring_peaks(
     return np.array(radii), np.array(heights)
 
 
+# Sigmoid tables kept for reuse: r_c dithers over a few of its steps from frame to frame.
+WINDOW_CACHE = 8
+
+
 class AdaptiveFilter:
     """Precomputed sigmoid windows for the adaptive filter, looked up per frame.
 
@@ -59,9 +63,11 @@ class AdaptiveFilter:
         # w depends on the radius only: one weight per distinct radius, gathered per pixel.
         self.radii_px, inverse = np.unique(radius_px, return_inverse=True)
         self.radius_class = np.ascontiguousarray(inverse.reshape(radius_px.shape))
-        # [w per radius, ones (no filter), exp(r / width) (window_table's factors)]
-        self.table = np.ones(3 * self.radii_px.size)
-        self.table_key = np.array([-1.0, 0.0])  # (r_c index, width) the table is for
+        # [w per radius, ones (no filter), exp(r / width) (window_table's factors), the
+        # last tables made]; their keys: [(r_c index, width) of w, the factors' width,
+        # the next cache slot, (r_c index, width) of each cached table].
+        self.table = np.ones((3 + WINDOW_CACHE) * self.radii_px.size)
+        self.table_key = np.array([-1.0, 0.0, 0.0, 0.0] + [-1.0, 0.0] * WINDOW_CACHE)
         self._window = np.empty_like(radius_px, dtype=float)
 
     def cutoff_radius_px(
@@ -87,8 +93,9 @@ class AdaptiveFilter:
         return float(r0 + (r1 - r0) * (h0 - level) / (h0 - h1))
 
     def update_table(self, rc_px: float, width_px: float = 1.0) -> None:
-        """``table[:n radii]`` = w(r) for ``rc_px`` rounded to RC_STEP_PX (recomputed only
-        when that or the width changes); the engine's step does the same in its kernel."""
+        """``table[:n radii]`` = w(r) for ``rc_px`` rounded to RC_STEP_PX (computed only
+        for a key none of the last tables had); the engine's step does the same in its
+        kernel."""
         window_table(
             rc_px, width_px, RC_STEP_PX, self.max_rc_px, self.radii_px, self.table, self.table_key
         )

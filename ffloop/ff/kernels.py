@@ -147,24 +147,36 @@ def window_table(
 ) -> None:
     """Sigmoid weight w(r) = 1 / (1 + exp((r - r_c) / width)) for each distinct radius.
 
-    r_c is rounded to ``step``; the table is recomputed only when (r_c index, width),
-    kept in ``key``, changes. Far outside r_c the weight is 0 to machine precision: the
-    exponent is clipped to +-60 to avoid overflow. ``table`` is (3 * n radii,):
-    [w, ones (untouched), exp(r / width)]: exp((r - r_c) / width) is computed as
-    exp(r / width) exp(-r_c / width), one exponential per call instead of one per
-    radius (r_c moves with the flux, frame to frame), unless the factors could overflow.
+    r_c is rounded to ``step``. Far outside r_c the weight is 0 to machine precision: the
+    exponent is clipped to +-60 to avoid overflow. ``table`` is ((3 + n_cache) * n
+    radii,): [w, ones (untouched), exp(r / width), then the last n_cache tables made];
+    ``key`` (4 + 2 n_cache,) holds [(r_c index, width) of w, the width of the factors,
+    the next cache slot, then (r_c index, width) of each cached table] (AdaptiveFilter
+    lays them out). r_c moves with the flux and the noise from frame to frame, over a few
+    steps: a table made before is copied from the cache, else it is computed, with
+    exp((r - r_c) / width) as exp(r / width) exp(-r_c / width), one exponential per call
+    instead of one per radius, unless the factors could overflow.
     """
     i = float(round(min(max(rc, 0.0), max_rc) / step))
     if i == key[0] and width == key[1]:
         return
-    r_c = i * step
     n = radii.size
+    n_cache = table.size // n - 3
+    cached = table[3 * n : (3 + n_cache) * n].reshape((n_cache, n))
+    for slot in range(n_cache):
+        if key[4 + 2 * slot] == i and key[5 + 2 * slot] == width:
+            table[:n] = cached[slot]
+            key[0] = i
+            key[1] = width
+            return
+    r_c = i * step
     inv = 1.0 / width
     if max(radii.max(), max_rc) * inv < 600.0:
         factors = table[2 * n : 3 * n]
-        if width != key[1]:
+        if width != key[2]:
             for j in range(n):
                 factors[j] = exp(radii[j] * inv)
+            key[2] = width
         shift = exp(-r_c * inv)
         lo, hi = exp(-60.0), exp(60.0)
         for j in range(n):
@@ -173,6 +185,12 @@ def window_table(
         for j in range(n):
             x = min(max((radii[j] - r_c) * inv, -60.0), 60.0)
             table[j] = 1.0 / (1.0 + exp(x))
+    if n_cache > 0:
+        slot = int(key[3])
+        cached[slot] = table[:n]
+        key[4 + 2 * slot] = i
+        key[5 + 2 * slot] = width
+        key[3] = (slot + 1) % n_cache
     key[0] = i
     key[1] = width
 
@@ -471,21 +489,28 @@ def fields_cells(
     )
     s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
-    qf = quad.ravel()
-    ee, eo, oe, oo = qf[:nb], qf[nb : 2 * nb], qf[2 * nb : 3 * nb], qf[3 * nb :]
-    for half in range(2):
-        h = slice(half * nb, (half + 1) * nb)
-        if have_div:
-            sx = 1.0 if half == 0 else -1.0
-            _signed_even_field_cells(
-                pe[h], y[h], ee, eo, oe, oo, sx, a2[h], pe_prev[h], v_prev[h], s
-            )
-        else:
+    v0, v1 = v_prev[:nb], v_prev[nb:]
+    if have_div:
+        qf = quad.ravel()
+        _signed_even_field_pairs(
+            pe,
+            y,
+            qf[:nb],
+            qf[nb : 2 * nb],
+            qf[2 * nb : 3 * nb],
+            qf[3 * nb :],
+            a2,
+            pstate,
+            s,
+            blocks,
+        )
+    else:
+        for h in (slice(0, nb), slice(nb, 2 * nb)):
             _signed_even_field_first(pe[h], y[h], a[h], a2[h], s, v_prev[h])
             pe_prev[h] = pe[h]
-    v0, v1, y0, y1 = v_prev[:nb], v_prev[nb:], y[:nb], y[nb:]
-    _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
-    _sum_diff(y0, y1, blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
+        _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
+    y0 = y[:nb]
+    _sum_diff(y0, y[nb:], blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
     # The cells on an axis have one pair (their second place is a filler), the axis
     # pixel counts once and has no odd part.
     for q in range(na):
@@ -497,29 +522,77 @@ def fields_cells(
     return s
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="never")
-def _signed_even_field_cells(
+@njit(cache=True, nogil=True, error_model="numpy")
+def _signed_even_field_pairs(
     pe: np.ndarray,
     y: np.ndarray,
     ee: np.ndarray,
     eo: np.ndarray,
     oe: np.ndarray,
     oo: np.ndarray,
-    sx: float,
     a2: np.ndarray,
-    pe_prev: np.ndarray,
-    v_prev: np.ndarray,
+    pstate: np.ndarray,
     s: float,
+    blocks: np.ndarray,
 ) -> None:
-    """:func:`_signed_even_field` on one place per cell, the diversity read at its own
-    cell (sy = +1, ``sx`` the half's sign); v and p_e replace the last step's in
-    ``v_prev`` and ``pe_prev``."""
-    for j in range(pe.size):
-        d = ee[j] - sx * oo[j]
-        yd = -(sx * eo[j] + oe[j])
-        v = _signed_v(pe[j], y[j], d, yd, a2[j], pe_prev[j], v_prev[j], s)
-        pe_prev[j] = pe[j]
-        v_prev[j] = v
+    """:func:`_signed_even_field` on both places of each cell, the diversity read once
+    at the cell (sy = +1, sx = +1 then -1); v and p_e replace the last step's in
+    ``pstate``, and the cells' blocks [Vee, Voo] = 2 v0 +- 2 v1 go to ``blocks``."""
+    nb = ee.size
+    _signed_even_field_halves(
+        pe[:nb],
+        pe[nb:],
+        y[:nb],
+        y[nb:],
+        ee,
+        eo,
+        oe,
+        oo,
+        a2[:nb],
+        a2[nb:],
+        pstate[0, :nb],
+        pstate[0, nb:],
+        pstate[1, :nb],
+        pstate[1, nb:],
+        s,
+        blocks[:nb],
+        blocks[2 * nb : 3 * nb],
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field_halves(
+    pe0: np.ndarray,
+    pe1: np.ndarray,
+    y0: np.ndarray,
+    y1: np.ndarray,
+    ee: np.ndarray,
+    eo: np.ndarray,
+    oe: np.ndarray,
+    oo: np.ndarray,
+    a2_0: np.ndarray,
+    a2_1: np.ndarray,
+    pe_prev0: np.ndarray,
+    pe_prev1: np.ndarray,
+    v_prev0: np.ndarray,
+    v_prev1: np.ndarray,
+    s: float,
+    vee: np.ndarray,
+    voo: np.ndarray,
+) -> None:
+    """:func:`_signed_even_field_pairs`' loop, on contiguous arrays (it vectorises). The
+    diversity's parts are taken to float64 before they are combined, as one sign at a
+    time did (d = EE -+ OO, y_d = -(+-EO + OE): the same values)."""
+    for j in range(pe0.size):
+        e_, o_ = np.float64(ee[j]), np.float64(oo[j])
+        eo_, oe_ = np.float64(eo[j]), np.float64(oe[j])
+        v0 = _signed_v(pe0[j], y0[j], e_ - o_, -(eo_ + oe_), a2_0[j], pe_prev0[j], v_prev0[j], s)
+        v1 = _signed_v(pe1[j], y1[j], e_ + o_, -(oe_ - eo_), a2_1[j], pe_prev1[j], v_prev1[j], s)
+        pe_prev0[j], pe_prev1[j] = pe0[j], pe1[j]
+        v_prev0[j], v_prev1[j] = v0, v1
+        a, b = 2.0 * v0, 2.0 * v1
+        vee[j] = a + b
+        voo[j] = a - b
 
 
 @njit(cache=True, nogil=True, inline="never")

@@ -5,7 +5,7 @@ import pytest
 
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.engine import MIN_FLUX_SNR, FastAndFurious, FFGeometry, FFSettings
-from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
+from ffloop.ff.focal_filter import RC_STEP_PX, WINDOW_CACHE, AdaptiveFilter
 from ffloop.optics.fourier import focal_coordinates, mft_folded, mft_matrix, point_reflect_index
 from ffloop.optics.pupils import clear_pupil, vlt_pupil
 
@@ -165,6 +165,21 @@ def test_window_table_is_the_sigmoid_of_each_radius():
     # The table's second third stays ones: the weights of no filter.
     n = f.radii_px.size
     assert np.all(f.table[n : 2 * n] == 1.0)
+
+
+def test_window_tables_reused_from_the_cache_are_the_sigmoid_of_their_key():
+    """r_c dithering over more steps than the cache holds, the width changing between
+    them: every table, computed or taken from the cache, is its own key's sigmoid."""
+    fov, q = 32, 3.5
+    u = focal_coordinates(fov, q)
+    radius = np.hypot(u[:, None], u[None, :]) * q
+    f = AdaptiveFilter(np.ones((fov, fov)), radius)
+    rng = np.random.default_rng(3)
+    keys = [(rc, width) for rc in (3.0, 3.05, 3.1, 3.15, 3.2) for width in (1.0, 0.7)]
+    for k in rng.integers(0, len(keys), 4 * (WINDOW_CACHE + len(keys))):
+        rc, width = keys[k]
+        expected = 1 / (1 + np.exp(np.clip((radius - rc) / width, -60, 60)))
+        np.testing.assert_allclose(f.window(rc, width), expected, rtol=1e-14, atol=1e-300)
 
 
 def _fields_to_modes(e, folded, coefficients, correction, lift=None):
