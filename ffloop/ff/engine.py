@@ -196,7 +196,7 @@ class FastAndFurious:
         self._cell_src, self._cell_const, self._cell_place = self._cell_layout(na, pupil_plane)
         n_state = self._cell_const.shape[1] if pupil_plane else n_v
         self._pstate = np.zeros((2, n_state))  # [p_e, v] of the last step
-        self._swork = np.zeros((2 if pupil_plane else 4, n_state))
+        self._swork = np.zeros((3 if pupil_plane else 4, n_state))
         self._folded = np.zeros(n_v + h)  # [v on each slot, y on each pair slot]
         oy, ox = g.reference_offset_px
         self._recentre = None

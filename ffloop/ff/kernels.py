@@ -386,11 +386,15 @@ def _cell_parts(
     y_gain: np.ndarray,
     pe: np.ndarray,
     y: np.ndarray,
+    w_cells: np.ndarray,
 ) -> None:
     """:func:`_filtered_parts` on the cell layout (:func:`fields_cells`), the pixels read
     along each row of cells: one weight per cell for its two places (they share the
-    radius), and without a transpose, forward and backward runs of the image."""
+    radius; gathered first into ``w_cells``, (na^2,)), and without a transpose, the
+    rows' runs of the image as contiguous slices (the loop vectorises)."""
     nb = na * na
+    for q in range(nb):
+        w_cells[q] = w_table[cls[q]]
     a2_0, a2_1, g0, g1 = a2[:nb], a2[nb:], y_gain[:nb], y_gain[nb:]
     pe0, pe1, y0, y1 = pe[:nb], pe[nb:], y[:nb], y[nb:]
     if step_x == -1:  # flipped along x: the first pair runs backwards, the second forwards
@@ -399,29 +403,66 @@ def _cell_parts(
     for uy in range(na):
         row = base + uy * step_y
         mirror = two_base - row
-        o = uy * na
+        h = slice(uy * na, uy * na + na)
         if step_x == 1 or step_x == -1:
-            for ux in range(na):
-                j = o + ux
-                w = w_table[cls[j]]
-                pk, pr = image[row + ux] * inv_scale, image[mirror - ux] * inv_scale
-                pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
-                y0[j] = w * (0.5 * (pk - pr)) * g0[j]
-                pk, pr = image[row - ux] * inv_scale, image[mirror + ux] * inv_scale
-                pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
-                y1[j] = w * (0.5 * (pk - pr)) * g1[j]
-        else:  # transposed: the runs go along the image's columns
-            for ux in range(na):
-                j = o + ux
-                w = w_table[cls[j]]
-                k = row + ux * step_x
-                pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
-                pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
-                y0[j] = w * (0.5 * (pk - pr)) * g0[j]
-                k = row - ux * step_x
-                pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
-                pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
-                y1[j] = w * (0.5 * (pk - pr)) * g1[j]
+            _cell_row(
+                image[row : row + na],
+                image[mirror - na + 1 : mirror + 1],
+                image[row - na + 1 : row + 1],
+                image[mirror : mirror + na],
+                inv_scale,
+                w_cells[h],
+                a2_0[h],
+                g0[h],
+                pe0[h],
+                y0[h],
+                a2_1[h],
+                g1[h],
+                pe1[h],
+                y1[h],
+            )
+            continue
+        for ux in range(na):  # transposed: the runs go along the image's columns
+            j = uy * na + ux
+            w = w_cells[j]
+            k = row + ux * step_x
+            pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+            pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
+            y0[j] = w * (0.5 * (pk - pr)) * g0[j]
+            k = row - ux * step_x
+            pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+            pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
+            y1[j] = w * (0.5 * (pk - pr)) * g1[j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cell_row(
+    k_fwd: np.ndarray,
+    r_bwd: np.ndarray,
+    k_bwd: np.ndarray,
+    r_fwd: np.ndarray,
+    inv_scale: float,
+    w: np.ndarray,
+    a2_0: np.ndarray,
+    g0: np.ndarray,
+    pe0: np.ndarray,
+    y0: np.ndarray,
+    a2_1: np.ndarray,
+    g1: np.ndarray,
+    pe1: np.ndarray,
+    y1: np.ndarray,
+) -> None:
+    """One row of cells: the first pairs' pixels k read forwards and their mirrors
+    backwards, the second pairs' the other way round."""
+    last = w.size - 1
+    for ux in range(w.size):
+        wq = w[ux]
+        pk, pr = k_fwd[ux] * inv_scale, r_bwd[last - ux] * inv_scale
+        pe0[ux] = a2_0[ux] + wq * (0.5 * (pk + pr) - a2_0[ux])
+        y0[ux] = wq * (0.5 * (pk - pr)) * g0[ux]
+        pk, pr = k_bwd[last - ux] * inv_scale, r_fwd[ux] * inv_scale
+        pe1[ux] = a2_1[ux] + wq * (0.5 * (pk + pr) - a2_1[ux])
+        y1[ux] = wq * (0.5 * (pk - pr)) * g1[ux]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -474,18 +515,35 @@ def fields_cells(
     step_x)], the camera index of cell (|u_y|, |u_x|)'s pixel k being base + |u_y|
     step_y +- |u_x| step_x (first pair, second) and its mirror's 2 base - k;
     ``cell_const`` (3, 2 na^2): [a^2, the gain, a]; ``pstate`` (2, 2 na^2), ``work``
-    (>= 2, 2 na^2). The same numbers as :func:`fields` then
+    (>= 3, 2 na^2). The same numbers as :func:`fields` then
     modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
     a2, a = cell_const[0], cell_const[2]
     na = quad.shape[1]
     nb = na * na
-    if cell_src.shape[1] != nb + 3 or a2.size != 2 * nb or blocks.size < 4 * nb:
+    if (
+        cell_src.shape[1] != nb + 3
+        or a2.size != 2 * nb
+        or work.shape[0] < 3
+        or blocks.size < 4 * nb
+    ):
         raise ValueError("fields_cells: cell tables or blocks misshapen")
     pe, y = work[0, : 2 * nb], work[1, : 2 * nb]
     src = cell_src[0]
     base, step_y, step_x = src[nb], src[nb + 1], src[nb + 2]
     _cell_parts(
-        image, inv_scale, w_table, src[:nb], na, base, step_y, step_x, a2, cell_const[1], pe, y
+        image,
+        inv_scale,
+        w_table,
+        src[:nb],
+        na,
+        base,
+        step_y,
+        step_x,
+        a2,
+        cell_const[1],
+        pe,
+        y,
+        work[2, :nb],
     )
     s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
