@@ -77,7 +77,7 @@ def _corner_sigma(image: np.ndarray, runs: np.ndarray) -> float:
             s += d * d
         total += s
         n += length
-    return np.sqrt(total / (2.0 * max(n, 1)))
+    return float(np.sqrt(total / (2.0 * max(n, 1))))
 
 
 @njit(cache=True, nogil=True)
