@@ -53,27 +53,31 @@ def flux_noise(image: np.ndarray, a2_sum: float, corner: np.ndarray) -> tuple[fl
 
     The noise estimate uses differences of horizontally adjacent corner pixels, which
     cancels the smooth PSF halo that the plain std of the corners would count as noise.
-    ``corner`` holds those pairs as indices of ``image`` (orientation applied).
+    ``corner`` holds those pairs as runs of ``image`` (orientation applied,
+    frame.corner_runs).
     """
     total = _sum(image)  # the orientation only permutes the pixels
     if not total > 0.0:
         return -1.0, 0.0
-    n = corner.shape[0]
-    s0 = s1 = s2 = s3 = 0.0
-    m = n - n % 4
-    for i in range(0, m, 4):
-        d0 = image[corner[i, 0]] - image[corner[i, 1]]
-        d1 = image[corner[i + 1, 0]] - image[corner[i + 1, 1]]
-        d2 = image[corner[i + 2, 0]] - image[corner[i + 2, 1]]
-        d3 = image[corner[i + 3, 0]] - image[corner[i + 3, 1]]
-        s0 += d0 * d0
-        s1 += d1 * d1
-        s2 += d2 * d2
-        s3 += d3 * d3
-    for i in range(m, n):
-        d = image[corner[i, 0]] - image[corner[i, 1]]
-        s0 += d * d
-    return total / a2_sum, np.sqrt(((s0 + s1) + (s2 + s3)) / (2.0 * max(n, 1)))
+    return total / a2_sum, _corner_sigma(image, corner)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc"})
+def _corner_sigma(image: np.ndarray, runs: np.ndarray) -> float:
+    """sqrt(sum d^2 / 2n) over the pairs of ``runs`` (n_runs, 3) [start, length, offset],
+    d = image[start + t] - image[start + t + offset]. Each run's sum is reassociated
+    (it vectorises): its order is the compiled code's, whatever the alignment."""
+    total, n = 0.0, 0
+    for i in range(runs.shape[0]):
+        start, length, offset = runs[i, 0], runs[i, 1], runs[i, 2]
+        near, far = image[start : start + length], image[start + offset : start + offset + length]
+        s = 0.0
+        for t in range(length):
+            d = near[t] - far[t]
+            s += d * d
+        total += s
+        n += length
+    return float(np.sqrt(total / (2.0 * max(n, 1))))
 
 
 @njit(cache=True, nogil=True)
@@ -143,24 +147,36 @@ def window_table(
 ) -> None:
     """Sigmoid weight w(r) = 1 / (1 + exp((r - r_c) / width)) for each distinct radius.
 
-    r_c is rounded to ``step``; the table is recomputed only when (r_c index, width),
-    kept in ``key``, changes. Far outside r_c the weight is 0 to machine precision: the
-    exponent is clipped to +-60 to avoid overflow. ``table`` is (3 * n radii,):
-    [w, ones (untouched), exp(r / width)]: exp((r - r_c) / width) is computed as
-    exp(r / width) exp(-r_c / width), one exponential per call instead of one per
-    radius (r_c moves with the flux, frame to frame), unless the factors could overflow.
+    r_c is rounded to ``step``. Far outside r_c the weight is 0 to machine precision: the
+    exponent is clipped to +-60 to avoid overflow. ``table`` is ((3 + n_cache) * n
+    radii,): [w, ones (untouched), exp(r / width), then the last n_cache tables made];
+    ``key`` (4 + 2 n_cache,) holds [(r_c index, width) of w, the width of the factors,
+    the next cache slot, then (r_c index, width) of each cached table] (AdaptiveFilter
+    lays them out). r_c moves with the flux and the noise from frame to frame, over a few
+    steps: a table made before is copied from the cache, else it is computed, with
+    exp((r - r_c) / width) as exp(r / width) exp(-r_c / width), one exponential per call
+    instead of one per radius, unless the factors could overflow.
     """
     i = float(round(min(max(rc, 0.0), max_rc) / step))
     if i == key[0] and width == key[1]:
         return
-    r_c = i * step
     n = radii.size
+    n_cache = table.size // n - 3
+    cached = table[3 * n : (3 + n_cache) * n].reshape((n_cache, n))
+    for slot in range(n_cache):
+        if key[4 + 2 * slot] == i and key[5 + 2 * slot] == width:
+            table[:n] = cached[slot]
+            key[0] = i
+            key[1] = width
+            return
+    r_c = i * step
     inv = 1.0 / width
     if max(radii.max(), max_rc) * inv < 600.0:
         factors = table[2 * n : 3 * n]
-        if width != key[1]:
+        if width != key[2]:
             for j in range(n):
                 factors[j] = exp(radii[j] * inv)
+            key[2] = width
         shift = exp(-r_c * inv)
         lo, hi = exp(-60.0), exp(60.0)
         for j in range(n):
@@ -169,6 +185,12 @@ def window_table(
         for j in range(n):
             x = min(max((radii[j] - r_c) * inv, -60.0), 60.0)
             table[j] = 1.0 / (1.0 + exp(x))
+    if n_cache > 0:
+        slot = int(key[3])
+        cached[slot] = table[:n]
+        key[4 + 2 * slot] = i
+        key[5 + 2 * slot] = width
+        key[3] = (slot + 1) % n_cache
     key[0] = i
     key[1] = width
 
@@ -350,6 +372,99 @@ def _filtered_parts(
         y[j] = w * (0.5 * (pk - pr)) * y_gain[j]
 
 
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _cell_parts(
+    image: np.ndarray,
+    inv_scale: float,
+    w_table: np.ndarray,
+    cls: np.ndarray,
+    na: int,
+    base: int,
+    step_y: int,
+    step_x: int,
+    a2: np.ndarray,
+    y_gain: np.ndarray,
+    pe: np.ndarray,
+    y: np.ndarray,
+    w_cells: np.ndarray,
+) -> None:
+    """:func:`_filtered_parts` on the cell layout (:func:`fields_cells`), the pixels read
+    along each row of cells: one weight per cell for its two places (they share the
+    radius; gathered first into ``w_cells``, (na^2,)), and without a transpose, the
+    rows' runs of the image as contiguous slices (the loop vectorises)."""
+    nb = na * na
+    for q in range(nb):
+        w_cells[q] = w_table[cls[q]]
+    a2_0, a2_1, g0, g1 = a2[:nb], a2[nb:], y_gain[:nb], y_gain[nb:]
+    pe0, pe1, y0, y1 = pe[:nb], pe[nb:], y[:nb], y[nb:]
+    if step_x == -1:  # flipped along x: the first pair runs backwards, the second forwards
+        a2_0, a2_1, g0, g1, pe0, pe1, y0, y1 = a2_1, a2_0, g1, g0, pe1, pe0, y1, y0
+    two_base = 2 * base
+    for uy in range(na):
+        row = base + uy * step_y
+        mirror = two_base - row
+        h = slice(uy * na, uy * na + na)
+        if step_x == 1 or step_x == -1:
+            _cell_row(
+                image[row : row + na],
+                image[mirror - na + 1 : mirror + 1],
+                image[row - na + 1 : row + 1],
+                image[mirror : mirror + na],
+                inv_scale,
+                w_cells[h],
+                a2_0[h],
+                g0[h],
+                pe0[h],
+                y0[h],
+                a2_1[h],
+                g1[h],
+                pe1[h],
+                y1[h],
+            )
+            continue
+        for ux in range(na):  # transposed: the runs go along the image's columns
+            j = uy * na + ux
+            w = w_cells[j]
+            k = row + ux * step_x
+            pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+            pe0[j] = a2_0[j] + w * (0.5 * (pk + pr) - a2_0[j])
+            y0[j] = w * (0.5 * (pk - pr)) * g0[j]
+            k = row - ux * step_x
+            pk, pr = image[k] * inv_scale, image[two_base - k] * inv_scale
+            pe1[j] = a2_1[j] + w * (0.5 * (pk + pr) - a2_1[j])
+            y1[j] = w * (0.5 * (pk - pr)) * g1[j]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cell_row(
+    k_fwd: np.ndarray,
+    r_bwd: np.ndarray,
+    k_bwd: np.ndarray,
+    r_fwd: np.ndarray,
+    inv_scale: float,
+    w: np.ndarray,
+    a2_0: np.ndarray,
+    g0: np.ndarray,
+    pe0: np.ndarray,
+    y0: np.ndarray,
+    a2_1: np.ndarray,
+    g1: np.ndarray,
+    pe1: np.ndarray,
+    y1: np.ndarray,
+) -> None:
+    """One row of cells: the first pairs' pixels k read forwards and their mirrors
+    backwards, the second pairs' the other way round."""
+    last = w.size - 1
+    for ux in range(w.size):
+        wq = w[ux]
+        pk, pr = k_fwd[ux] * inv_scale, r_bwd[last - ux] * inv_scale
+        pe0[ux] = a2_0[ux] + wq * (0.5 * (pk + pr) - a2_0[ux])
+        y0[ux] = wq * (0.5 * (pk - pr)) * g0[ux]
+        pk, pr = k_bwd[last - ux] * inv_scale, r_fwd[ux] * inv_scale
+        pe1[ux] = a2_1[ux] + wq * (0.5 * (pk + pr) - a2_1[ux])
+        y1[ux] = wq * (0.5 * (pk - pr)) * g1[ux]
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _strehl(
     image: np.ndarray,
@@ -391,39 +506,69 @@ def fields_cells(
 
     Each cell q = |u_y| na + |u_x| has two places, q and na^2 + q: its first pair, k at
     (+|u_y|, +|u_x|) from the axis (the axis pixel itself at cell 0), and its second,
-    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds the
-    axis pixel with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
+    k at (+|u_y|, -|u_x|); a cell on an axis has no second pair, its place holds its first
+    pixel pair with a^2 = gain = 0 (a finite value the blocks leave out). So each place's
     diversity is at its own cell and its signs are its half's (sy = +1; sx = +1, then
-    -1): no index table, no sign rows, no folded vector. ``cell_src`` (3, 2 na^2) int:
-    [radius class, k and r in ``image``]; ``cell_const`` (3, 2 na^2): [a^2, the gain,
-    a]; ``pstate`` (2, 2 na^2), ``work`` (>= 2, 2 na^2). The same numbers as
-    :func:`fields` then modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
+    -1): no index table, no sign rows, no folded vector. Nor a table of pixels: the
+    camera's orientation is affine, so a row of cells reads the image along runs.
+    ``cell_src`` (1, na^2 + 3) int: [the radius class of each cell, then (base, step_y,
+    step_x)], the camera index of cell (|u_y|, |u_x|)'s pixel k being base + |u_y|
+    step_y +- |u_x| step_x (first pair, second) and its mirror's 2 base - k;
+    ``cell_const`` (3, 2 na^2): [a^2, the gain, a]; ``pstate`` (2, 2 na^2), ``work``
+    (>= 3, 2 na^2). The same numbers as :func:`fields` then
+    modal_kernels.pupil_quadrants: the weights (+-1, +-2) are exact."""
     a2, a = cell_const[0], cell_const[2]
     na = quad.shape[1]
     nb = na * na
-    if cell_src.shape[1] != 2 * nb or blocks.size < 4 * nb:
+    if (
+        cell_src.shape[1] != nb + 3
+        or a2.size != 2 * nb
+        or work.shape[0] < 3
+        or blocks.size < 4 * nb
+    ):
         raise ValueError("fields_cells: cell tables or blocks misshapen")
     pe, y = work[0, : 2 * nb], work[1, : 2 * nb]
-    _filtered_parts(
-        image, inv_scale, w_table, cell_src[0], cell_src[1], cell_src[2], a2, cell_const[1], pe, y
+    src = cell_src[0]
+    base, step_y, step_x = src[nb], src[nb + 1], src[nb + 2]
+    _cell_parts(
+        image,
+        inv_scale,
+        w_table,
+        src[:nb],
+        na,
+        base,
+        step_y,
+        step_x,
+        a2,
+        cell_const[1],
+        pe,
+        y,
+        work[2, :nb],
     )
     s = _strehl(image, inv_scale, w_table, core, core_ref, core_norm)
     pe_prev, v_prev = pstate[0], pstate[1]
-    qf = quad.ravel()
-    ee, eo, oe, oo = qf[:nb], qf[nb : 2 * nb], qf[2 * nb : 3 * nb], qf[3 * nb :]
-    for half in range(2):
-        h = slice(half * nb, (half + 1) * nb)
-        if have_div:
-            sx = 1.0 if half == 0 else -1.0
-            _signed_even_field_cells(
-                pe[h], y[h], ee, eo, oe, oo, sx, a2[h], pe_prev[h], v_prev[h], s
-            )
-        else:
+    v0, v1 = v_prev[:nb], v_prev[nb:]
+    if have_div:
+        qf = quad.ravel()
+        _signed_even_field_pairs(
+            pe,
+            y,
+            qf[:nb],
+            qf[nb : 2 * nb],
+            qf[2 * nb : 3 * nb],
+            qf[3 * nb :],
+            a2,
+            pstate,
+            s,
+            blocks,
+        )
+    else:
+        for h in (slice(0, nb), slice(nb, 2 * nb)):
             _signed_even_field_first(pe[h], y[h], a[h], a2[h], s, v_prev[h])
             pe_prev[h] = pe[h]
-    v0, v1, y0, y1 = v_prev[:nb], v_prev[nb:], y[:nb], y[nb:]
-    _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
-    _sum_diff(y0, y1, blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
+        _sum_diff(v0, v1, blocks[:nb], blocks[2 * nb : 3 * nb])  # Vee, Voo
+    y0 = y[:nb]
+    _sum_diff(y0, y[nb:], blocks[nb : 2 * nb], blocks[3 * nb : 4 * nb])  # Yoe, Yeo
     # The cells on an axis have one pair (their second place is a filler), the axis
     # pixel counts once and has no odd part.
     for q in range(na):
@@ -435,29 +580,77 @@ def fields_cells(
     return s
 
 
-@njit(cache=True, nogil=True, error_model="numpy", inline="never")
-def _signed_even_field_cells(
+@njit(cache=True, nogil=True, error_model="numpy")
+def _signed_even_field_pairs(
     pe: np.ndarray,
     y: np.ndarray,
     ee: np.ndarray,
     eo: np.ndarray,
     oe: np.ndarray,
     oo: np.ndarray,
-    sx: float,
     a2: np.ndarray,
-    pe_prev: np.ndarray,
-    v_prev: np.ndarray,
+    pstate: np.ndarray,
     s: float,
+    blocks: np.ndarray,
 ) -> None:
-    """:func:`_signed_even_field` on one place per cell, the diversity read at its own
-    cell (sy = +1, ``sx`` the half's sign); v and p_e replace the last step's in
-    ``v_prev`` and ``pe_prev``."""
-    for j in range(pe.size):
-        d = ee[j] - sx * oo[j]
-        yd = -(sx * eo[j] + oe[j])
-        v = _signed_v(pe[j], y[j], d, yd, a2[j], pe_prev[j], v_prev[j], s)
-        pe_prev[j] = pe[j]
-        v_prev[j] = v
+    """:func:`_signed_even_field` on both places of each cell, the diversity read once
+    at the cell (sy = +1, sx = +1 then -1); v and p_e replace the last step's in
+    ``pstate``, and the cells' blocks [Vee, Voo] = 2 v0 +- 2 v1 go to ``blocks``."""
+    nb = ee.size
+    _signed_even_field_halves(
+        pe[:nb],
+        pe[nb:],
+        y[:nb],
+        y[nb:],
+        ee,
+        eo,
+        oe,
+        oo,
+        a2[:nb],
+        a2[nb:],
+        pstate[0, :nb],
+        pstate[0, nb:],
+        pstate[1, :nb],
+        pstate[1, nb:],
+        s,
+        blocks[:nb],
+        blocks[2 * nb : 3 * nb],
+    )
+
+
+@njit(cache=True, nogil=True, error_model="numpy", inline="never")
+def _signed_even_field_halves(
+    pe0: np.ndarray,
+    pe1: np.ndarray,
+    y0: np.ndarray,
+    y1: np.ndarray,
+    ee: np.ndarray,
+    eo: np.ndarray,
+    oe: np.ndarray,
+    oo: np.ndarray,
+    a2_0: np.ndarray,
+    a2_1: np.ndarray,
+    pe_prev0: np.ndarray,
+    pe_prev1: np.ndarray,
+    v_prev0: np.ndarray,
+    v_prev1: np.ndarray,
+    s: float,
+    vee: np.ndarray,
+    voo: np.ndarray,
+) -> None:
+    """:func:`_signed_even_field_pairs`' loop, on contiguous arrays (it vectorises). The
+    diversity's parts are taken to float64 before they are combined, as one sign at a
+    time did (d = EE -+ OO, y_d = -(+-EO + OE): the same values)."""
+    for j in range(pe0.size):
+        e_, o_ = np.float64(ee[j]), np.float64(oo[j])
+        eo_, oe_ = np.float64(eo[j]), np.float64(oe[j])
+        v0 = _signed_v(pe0[j], y0[j], e_ - o_, -(eo_ + oe_), a2_0[j], pe_prev0[j], v_prev0[j], s)
+        v1 = _signed_v(pe1[j], y1[j], e_ + o_, -(oe_ - eo_), a2_1[j], pe_prev1[j], v_prev1[j], s)
+        pe_prev0[j], pe_prev1[j] = pe0[j], pe1[j]
+        v_prev0[j], v_prev1[j] = v0, v1
+        a, b = 2.0 * v0, 2.0 * v1
+        vee[j] = a + b
+        voo[j] = a - b
 
 
 @njit(cache=True, nogil=True, inline="never")
