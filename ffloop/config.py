@@ -228,6 +228,12 @@ class FFConfig(LoopParameters):
     probe_rms_nm: float = Field(0.0, ge=0, le=50)
     probe_patterns: Literal[1, 2] = 2  # 1: +P -P; 2: +P1 +P2 -P1 -P2
     probe_steps: int = Field(0, ge=0)  # the first N steps after each (re)start; 0: every step
+    # A slow second F&F on blocks of stacked frames, in the modes the fast loop's filter
+    # hides (ffloop.ff.slow_stack, docs/control.md); frames 0: off. The bounds are the
+    # wrapper's own (SlowStackSettings.validate), so a configuration that loads builds it.
+    slow_stack_frames: int = Field(0, ge=0, le=2000)
+    slow_gain: float = Field(0.5, gt=0, le=1)
+    slow_response_below: float = Field(0.1, gt=0, le=1)
 
 
 class Config(Strict):

@@ -15,6 +15,7 @@ from ffloop.ff.engine import FFGeometry, FFSettings
 from ffloop.ff.engines import Engine, build_engine
 from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.ff.probe import with_probe
+from ffloop.ff.slow_stack import SlowStackSettings, with_slow_stack
 from ffloop.ff.target import (
     TargetSettings,
     target_map_rad,
@@ -31,6 +32,7 @@ __all__ = [
     "ff_engine",
     "ff_geometry",
     "ff_settings",
+    "ff_slow_stack_settings",
     "ff_target_rad",
     "ff_target_settings",
     "gs_settings",
@@ -68,9 +70,14 @@ def engine_factory(cfg: Config) -> Callable[[str, FFGeometry, FFSettings], Engin
     except ValueError as exc:
         raise ConfigError(f"ff.target: {exc}") from None
     probe_rad, target_settings = ff_probe_rad(cfg), ff_target_settings(cfg)
+    slow = ff_slow_stack_settings(cfg)
 
     def build(algorithm: str, geometry: FFGeometry, settings: FFSettings) -> Engine:
         engine = configured(build_engine(algorithm, geometry, settings), cfg)
+        try:
+            engine = with_slow_stack(engine, slow)
+        except ValueError as exc:
+            raise ConfigError(f"ff.slow_stack_frames: {exc}") from None
         try:
             engine = with_probe(engine, probe_rad, f.probe_patterns, f.probe_steps)
         except ValueError as exc:
@@ -141,6 +148,20 @@ def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
         return target_map_rad(f.target_modes_nm, f.target_file, ff_wavelength_nm(cfg), pupil)
     except ValueError as exc:
         raise ConfigError(f"ff.target: {exc}") from None
+
+
+def ff_slow_stack_settings(cfg: Config) -> SlowStackSettings:
+    """The slow path on stacked frames: ``ff.slow_stack_frames``, ``ff.slow_gain`` and
+    ``ff.slow_response_below``."""
+    f = cfg.ff
+    settings = SlowStackSettings(
+        frames=f.slow_stack_frames, gain=f.slow_gain, response_below=f.slow_response_below
+    )
+    try:
+        settings.validate()
+    except ValueError as exc:
+        raise ConfigError(f"ff.slow_stack_frames: {exc}") from None
+    return settings
 
 
 def ff_target_settings(cfg: Config) -> TargetSettings:

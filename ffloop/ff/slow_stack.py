@@ -1,0 +1,230 @@
+"""A slow second estimator on stacked frames, for the modes the fast loop cannot see.
+
+At low S/N the adaptive filter trusts only the image's core, and the modes whose focal field
+lies outside it (on SPHERE the finer Zernikes and the spider-step combinations) respond at a
+few hundredths per step: the fast loop leaves them as they are (docs/robustness.md, "What
+sets the floor"). The wrapper runs the engine every frame as before and, beside it, sums
+``frames`` consecutive images and the commands applied for them. At the end of each block a
+second F&F instance (same geometry; its adaptive filter reads the stacked image's noise, so it
+trusts further out) steps on the block-mean image with the block-mean applied command, paired
+with the previous block as its diversity. Its estimate is taken in the slow modes only: those
+whose one-step response behind the fast loop's filter (:func:`mode_response`, at the S/N the
+fast engine measures) is below ``response_below``. Their correction ``u`` is held by the
+wrapper, integrated once per block with its own gain and leak; the fast engine is kept out of
+them (its gain times its estimate there is added back each step, as the probe's lock-in does),
+so no mode is corrected by both.
+
+The fast engine is told the applied command (which holds ``u``); what it integrates excludes
+``u``. A frame the engine refuses raises before anything is stacked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from ffloop.ff.engine import FastAndFurious
+from ffloop.ff.engines import Engine
+from ffloop.ff.settings import FFGeometry, FFSettings
+from ffloop.ff.smoothing import smooth_maps
+from ffloop.ff.wrapper import EngineWrapper
+from ffloop.optics.fourier import mft_matrix
+
+__all__ = ["SlowStackSettings", "SlowStackedEngine", "mode_response", "with_slow_stack"]
+
+
+@dataclass(frozen=True)
+class SlowStackSettings:
+    """The slow path's parameters (``ff.slow_stack_frames``, ``ff.slow_gain``,
+    ``ff.slow_response_below``; :func:`ffloop.ff.configure.ff_slow_stack_settings`)."""
+
+    frames: int = 0  # frames per block; 0: off
+    gain: float = 0.5  # of the slow estimate, per block
+    response_below: float = 0.1  # a mode is slow below this fast one-step response
+
+    def validate(self) -> None:
+        if self.frames < 0 or self.frames == 1:
+            raise ValueError(
+                f"slow stack frames must be 0 (off) or >= 2 (a block), got {self.frames}"
+            )
+        if not 0.0 < self.gain <= 1.0:
+            raise ValueError(f"slow gain must be in (0, 1], got {self.gain}")
+        if not 0.0 < self.response_below <= 1.0:
+            raise ValueError(
+                f"slow response threshold must be in (0, 1], got {self.response_below}"
+            )
+
+
+def mode_response(
+    geometry: FFGeometry, settings: FFSettings, snr: float | None
+) -> tuple[np.ndarray, float]:
+    """Each mode's one-step response (estimate over truth) of an F&F engine on ``geometry``
+    with ``settings`` (its filter and threshold), on noiseless model images: 0.1 rad RMS of
+    the mode, then 0.15 rad after a 0.05 rad diversity along it. ``snr`` (peak over noise)
+    sets the adaptive filter's noise; None: no filter. Also the filter's cut-off (px; NaN
+    without one)."""
+    trial = replace(settings, global_tip_tilt="control", leak=0.0, gain=1.0)
+    if snr is None:
+        trial = replace(trial, filter="none")
+    model = FastAndFurious(geometry, trial)
+    pupil = model.pupil
+    n = pupil.shape[0]
+    fy = mft_matrix(n, model.fov_px, geometry.sampling_px_per_lod)
+
+    def image(phase: np.ndarray) -> np.ndarray:
+        return np.abs(fy @ (pupil * np.exp(1j * phase)) @ fy.T) ** 2
+
+    if snr is not None:
+        model.update(noise_sigma=float(image(np.zeros((n, n))).max()) / snr)
+    if model.basis is None:
+        raise ValueError("a mode response needs a modal basis (ff.basis is 'none')")
+    per_rad = np.sqrt(pupil.sum())  # a unit coefficient is 1 / sqrt(sum A) rad RMS
+    out = np.zeros(len(model.basis))
+    for i, mode in enumerate(model.basis):
+        start, diversity = 0.1 * per_rad * mode, 0.05 * per_rad * mode
+        model.reset()
+        model.step(image(start), np.zeros((n, n)))
+        model.step(image(start + diversity), diversity)
+        out[i] = float(model.coefficients[i]) / (0.15 * per_rad)
+    return out, model.last_cutoff_px
+
+
+class SlowStackedEngine(EngineWrapper):
+    """An engine with a slow second F&F on blocks of stacked frames, in the modes it sees
+    poorly (module docstring).
+
+    Parameters
+    ----------
+    engine : Engine
+        The fast engine, with a modal basis.
+    settings : SlowStackSettings
+        ``frames >= 2``.
+    """
+
+    def __init__(self, engine: Engine, settings: SlowStackSettings):
+        settings.validate()
+        if settings.frames < 2:
+            raise ValueError("a slow stack needs frames >= 2")
+        if engine.basis is None:
+            raise ValueError("a slow stack needs a modal basis (ff.basis is 'none')")
+        self.engine = engine
+        self.slow_settings = settings
+        self.slow = FastAndFurious(engine.geometry, replace(engine.settings, noise_sigma=None))
+        n, n_modes = engine.n_pupil_px, len(engine.basis)
+        self._synthesis = smooth_maps(engine.basis, engine.geometry.synthesis_fwhm_px).reshape(
+            n_modes, n * n
+        )
+        fov = engine.fov_px
+        self._image_sum = np.zeros((fov, fov))
+        self._applied_sum = np.zeros((n, n))
+        self._mean_image = np.zeros((fov, fov))
+        self._mean_applied = np.zeros((n, n))
+        self.stacked = 0  # frames in the current block
+        self.blocks = 0  # blocks the slow engine has stepped on since the last reset
+        # The slow modes (bool per mode), chosen at the first block from the S/N it measures.
+        self.slow_modes: np.ndarray | None = None
+        self.u = np.zeros(n_modes)  # the slow correction's coefficients, rad (basis units)
+        self.offset = np.zeros((n, n))  # u's synthesis: what the returned command adds
+        self._applied_offset = np.zeros((n, n))  # the offset of the last returned command
+        self._engine_command = np.zeros((n, n))
+        self._command = np.zeros((n, n))
+        self._keep_out = np.zeros(n_modes)
+        self._kept_out_map = np.zeros((n, n))
+        self._first = True  # the engine's next step integrates from the applied command
+
+    def reset(self) -> None:
+        self.engine.reset()
+        self.slow.reset()
+        self._clear_stack()
+        self.blocks = 0
+        self.slow_modes = None
+        # The fast engine integrates next from the applied command, offset included: it
+        # takes the slow correction over, so nothing is lost.
+        self.u[:] = 0.0
+        self.offset[:] = 0.0
+        self._applied_offset[:] = 0.0
+        self._first = False
+
+    def resync(self, command_rad: np.ndarray | None = None) -> None:
+        self._clear_stack()  # a block of frames under one law only
+        if command_rad is None:
+            self.engine.resync()
+            self._first = True  # the next step takes the engine's part from what was applied
+            return
+        self.engine.resync(np.asarray(command_rad, dtype=float) - self.offset)
+
+    def update(self, **changes: object) -> None:
+        self.engine.update(**changes)
+        slow = {k: v for k, v in changes.items() if k != "noise_sigma"}
+        if slow:
+            self.slow.update(**slow)
+
+    def _clear_stack(self) -> None:
+        self._image_sum[:] = 0.0
+        self._applied_sum[:] = 0.0
+        self.stacked = 0
+
+    # -- the step ----------------------------------------------------------------
+
+    def step(self, image: np.ndarray, applied_rad: np.ndarray) -> np.ndarray:
+        e = self.engine
+        command = e.step(image, applied_rad)  # raises for an unusable image: nothing stacked
+        s = e.settings
+        np.copyto(self._engine_command, command)
+        if self._first:
+            # The engine integrated from the applied command, which holds the offset.
+            self._engine_command -= (1.0 - s.leak) * self._applied_offset
+            self._first = False
+        if self.slow_modes is not None:
+            # Keep the fast engine out of the slow modes: add back what it integrated there.
+            np.multiply(e.coefficients, s.gain * self.slow_modes, out=self._keep_out)
+            np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
+            self._engine_command += self._kept_out_map
+        e.resync(self._engine_command)
+        self._image_sum += image
+        self._applied_sum += applied_rad
+        self.stacked += 1
+        if self.stacked >= self.slow_settings.frames:
+            self._block(s)
+        np.add(self._engine_command, self.offset, out=self._command)
+        np.copyto(self._applied_offset, self.offset)
+        return self._command
+
+    def _block(self, fast: FFSettings) -> None:
+        """The slow step on the block just completed, and the slow correction it gives."""
+        k = self.stacked
+        np.divide(self._image_sum, k, out=self._mean_image)
+        np.divide(self._applied_sum, k, out=self._mean_applied)
+        self._clear_stack()
+        try:
+            self.slow.step(self._mean_image, self._mean_applied)
+        except ValueError:
+            return  # a block the slow engine cannot use: the slow correction holds
+        self.blocks += 1
+        if self.slow_modes is None:
+            self.slow_modes = self._choose_modes(fast)
+        ss = self.slow_settings
+        c = self.slow.coefficients.astype(float) * self.slow_modes
+        self.u *= 1.0 - fast.leak
+        self.u -= ss.gain * c
+        np.matmul(self.u, self._synthesis, out=self.offset.ravel())
+
+    def _choose_modes(self, fast: FFSettings) -> np.ndarray:
+        """The modes whose response behind the fast loop's filter, at the S/N of one frame
+        (the block's, measured by the slow engine, over sqrt(frames)), is below the
+        threshold."""
+        sigma = fast.noise_sigma  # the fast loop's, when it is given
+        if sigma is None:  # white noise: one frame's is sqrt(frames) times the block mean's
+            sigma = self.slow.last_noise_sigma * np.sqrt(self.slow_settings.frames)
+        snr = self.slow.last_flux_scale / max(sigma, 1e-300)
+        no_filter = fast.filter != "adaptive"
+        response, _ = mode_response(self.engine.geometry, fast, None if no_filter else snr)
+        slow: np.ndarray = (response < self.slow_settings.response_below).astype(float)
+        return slow
+
+
+def with_slow_stack(engine: Engine, settings: SlowStackSettings) -> Engine:
+    """``engine`` with the slow path of ``settings``, or ``engine`` itself (frames 0: off)."""
+    settings.validate()
+    return engine if settings.frames == 0 else SlowStackedEngine(engine, settings)

@@ -1,0 +1,157 @@
+"""The slow path on stacked frames (ffloop.ff.slow_stack): blocks of usable frames only, reset
+with the engine, and the modes the fast loop's filter hides corrected by it alone."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ffloop.config import ConfigError, load_config
+from ffloop.ff.configure import ff_engine
+from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
+from ffloop.ff.slow_stack import SlowStackedEngine, SlowStackSettings, mode_response
+from ffloop.optics.fourier import mft_matrix
+from ffloop.optics.pupils import make_pupil
+
+N, FOV, Q = 40, 32, 3.5
+DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
+# An odd Zernike combination whose focal field lies outside the core: behind a filter set
+# for S/N 20 F&F reads about 1% of it per step, behind one for S/N 3000 half.
+HIDDEN_MODE = 11
+VISIBLE_MODE = 2  # read at half or more per step behind the same filter
+FAST_SNR = 20.0  # what the fast engine's filter is told (noise_sigma)
+IMAGE_SNR = 2000.0  # what the images have: a block's mean shows the mode
+
+
+def _geometry() -> FFGeometry:
+    return FFGeometry(pupil=make_pupil("vlt", N), fov_px=FOV, sampling_px_per_lod=Q)
+
+
+def _fast(leak: float = 0.0) -> FastAndFurious:
+    return FastAndFurious(_geometry(), FFSettings(leak=leak, noise_sigma=1.0 / FAST_SNR))
+
+
+class _Bench:
+    """F&F's own optics with a static aberration, images of peak 1 and seeded noise."""
+
+    def __init__(self, engine, aberration: np.ndarray):
+        self.pupil = engine.pupil
+        self.mft = mft_matrix(N, FOV, Q)
+        self.peak = float(np.abs(self.mft @ self.pupil @ self.mft.T).max() ** 2)
+        self.aberration = aberration
+        self.rng = np.random.default_rng(5)
+
+    def image(self, applied: np.ndarray) -> np.ndarray:
+        field = self.mft @ (self.pupil * np.exp(1j * (self.aberration + applied))) @ self.mft.T
+        image = np.abs(field) ** 2 / self.peak
+        return image + self.rng.normal(0.0, 1.0 / IMAGE_SNR, image.shape)
+
+
+def _hidden_aberration(engine) -> np.ndarray:
+    per_rad = np.sqrt(engine.pupil.sum())  # a unit coefficient is 1 / sqrt(sum A) rad RMS
+    return 0.2 * per_rad * engine.basis[HIDDEN_MODE]
+
+
+def _residual_in_hidden_mode(engine, aberration: np.ndarray, frames: int) -> float:
+    """The loop's residual along the hidden mode after ``frames`` frames, as a share of
+    the aberration's."""
+    bench = _Bench(engine, aberration)
+    applied = np.zeros((N, N))
+    for _ in range(frames):
+        applied = engine.step(bench.image(applied), applied).copy()
+    mode = engine.basis[HIDDEN_MODE] * engine.pupil
+    return float(np.vdot(mode, aberration + applied) / np.vdot(mode, aberration))
+
+
+def test_the_hidden_mode_is_hidden_from_the_fast_filter():
+    response, _ = mode_response(_geometry(), FFSettings(), FAST_SNR)
+    assert response[HIDDEN_MODE] < 0.05
+    response, _ = mode_response(_geometry(), FFSettings(), IMAGE_SNR)
+    assert response[HIDDEN_MODE] > 0.3
+
+
+def test_a_mode_the_fast_filter_hides_is_corrected_by_the_slow_path_alone():
+    # A leak holds what a loop does not read: the fast loop alone keeps most of the mode.
+    leak = 0.05
+    aberration = _hidden_aberration(_fast())
+    alone = _residual_in_hidden_mode(_fast(leak), aberration, 400)
+    slow = SlowStackedEngine(_fast(leak), SlowStackSettings(frames=20, gain=0.5))
+    with_slow = _residual_in_hidden_mode(slow, aberration, 400)
+    assert slow.slow_modes is not None and slow.slow_modes[HIDDEN_MODE]
+    assert alone > 0.6
+    assert with_slow < 0.3
+
+
+def test_the_fast_engine_is_kept_out_of_the_slow_modes():
+    """Every mode slow (a threshold above any response): once they are chosen, at the first
+    block, the fast engine's part of the command stops moving, though the aberration is in
+    a mode it reads well."""
+    engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=4, response_below=1.0))
+    per_rad = np.sqrt(engine.pupil.sum())
+    bench = _Bench(engine, 0.2 * per_rad * engine.basis[VISIBLE_MODE])
+    applied = np.zeros((N, N))
+    own = []  # the fast engine's part of each command
+    for _ in range(12):
+        applied = engine.step(bench.image(applied), applied).copy()
+        own.append(applied - engine.offset)
+    assert engine.slow_modes is not None and engine.slow_modes.all()
+    moved_before = np.abs(own[3] - own[0]).max()
+    assert np.abs(own[-1] - own[3]).max() < 1e-6 * moved_before
+
+
+def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
+    engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=4))
+    bench = _Bench(engine, _hidden_aberration(engine))
+    applied = np.zeros((N, N))
+    for _ in range(3):
+        applied = engine.step(bench.image(applied), applied).copy()
+    assert engine.stacked == 3
+    with pytest.raises(ValueError, match="flux"):
+        engine.step(np.zeros((FOV, FOV)), applied)
+    assert engine.stacked == 3  # the refused frame is not in the block
+    applied = engine.step(bench.image(applied), applied).copy()
+    assert (engine.stacked, engine.blocks) == (0, 1)
+    engine.step(bench.image(applied), applied)
+    engine.reset()
+    assert (engine.stacked, engine.blocks) == (0, 0)
+    assert engine.slow_modes is None and not engine.offset.any()
+    assert engine.slow.iteration == 0
+    engine.step(bench.image(applied), applied)
+    engine.resync()
+    assert engine.stacked == 0
+
+
+def test_a_reset_keeps_the_slow_correction_on_the_corrector():
+    """After a reset the fast engine integrates from the applied command, offset included:
+    the next command holds what the corrector held (nothing lost at a restart)."""
+    engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=2, gain=1.0))
+    bench = _Bench(engine, _hidden_aberration(engine))
+    applied = np.zeros((N, N))
+    for _ in range(8):
+        applied = engine.step(bench.image(applied), applied).copy()
+    assert engine.offset.any()
+    engine.reset()
+    command = engine.step(bench.image(applied), applied)
+    assert np.abs(command - applied).max() < 0.5 * np.abs(applied).max()
+
+
+def test_the_configuration_turns_it_on():
+    engine = ff_engine(load_config(DTTS, ["ff.slow_stack_frames=32", "ff.slow_gain=0.3"]))
+    assert isinstance(engine, SlowStackedEngine)
+    assert engine.slow_settings == SlowStackSettings(frames=32, gain=0.3)
+    assert not isinstance(ff_engine(load_config(DTTS, [])), SlowStackedEngine)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (["ff.slow_stack_frames=1"], "slow_stack_frames.*>= 2"),
+        (["ff.slow_stack_frames=-1"], "slow_stack_frames"),
+        (["ff.slow_gain=0"], "slow_gain"),
+        (["ff.slow_response_below=1.5"], "slow_response_below"),
+        (["ff.slow_stack_frames=16", 'ff.basis="none"'], "modal basis"),
+    ],
+)
+def test_bad_slow_settings_are_refused_with_their_reason(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        ff_engine(load_config(DTTS, overrides))
