@@ -3,7 +3,7 @@
 
 Usage: python benchmarks/mode_split.py response [--snr 50]
        python benchmarks/mode_split.py split [--case all] [--seed 4] [--iterations 1200]
-           [--drop dtts-tip-tilt,...] [--block 100] [--modes 50,2,10]
+           [--drop dtts-tip-tilt,...] [--block 100] [--modes 50,2,10] [--set KEY=VALUE ...]
 
 ``response``: each mode's one-step response of the SPHERE configuration's engine on noiseless
 model images (0.1 rad RMS of the mode, then 0.15 rad after a 0.05 rad diversity along it),
@@ -25,7 +25,6 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,46 +34,14 @@ import robustness
 
 from ffloop.config import load_config
 from ffloop.ff.configure import ff_engine
-from ffloop.ff.engine import FastAndFurious
-from ffloop.optics.fourier import mft_matrix
+from ffloop.ff.slow_stack import mode_response
 from ffloop.simulate import ClosedLoop
-
-
-def mode_response(engine: FastAndFurious, snr: float | None) -> tuple[np.ndarray, float]:
-    """Each mode's one-step response (estimate over truth) of an engine like ``engine`` on
-    noiseless model images, and the focal filter's cut-off (px; NaN with no filter);
-    ``snr`` sets the adaptive filter's noise (None: no filter)."""
-    g = engine.geometry
-    settings = replace(engine.settings, global_tip_tilt="control", leak=0.0, gain=1.0)
-    if snr is None:
-        settings = replace(settings, filter="none")
-    probe = FastAndFurious(g, settings)
-    pupil = probe.pupil
-    n = pupil.shape[0]
-    fy = mft_matrix(n, probe.fov_px, g.sampling_px_per_lod)
-
-    def image(phase: np.ndarray) -> np.ndarray:
-        return np.abs(fy @ (pupil * np.exp(1j * phase)) @ fy.T) ** 2
-
-    if snr is not None:
-        probe.update(noise_sigma=float(image(np.zeros((n, n))).max()) / snr)
-    per_rad = np.sqrt(pupil.sum())  # a unit coefficient is 1 / sqrt(sum A) rad RMS
-    assert probe.basis is not None
-    out = np.zeros(len(probe.basis))
-    for i, mode in enumerate(probe.basis):
-        start, diversity = 0.1 * per_rad * mode, 0.05 * per_rad * mode
-        probe.reset()
-        probe.step(image(start), np.zeros((n, n)))
-        probe.step(image(start + diversity), diversity)
-        out[i] = float(probe.coefficients[i]) / (0.15 * per_rad)
-    return out, probe.last_cutoff_px
 
 
 def response(args: argparse.Namespace) -> None:
     engine = ff_engine(load_config(robustness.CONFIGS["sphere"], []))
-    assert isinstance(engine, FastAndFurious)
-    free, _ = mode_response(engine, None)
-    filtered, cutoff_px = mode_response(engine, args.snr)
+    free, _ = mode_response(engine.geometry, engine.settings, None)
+    filtered, cutoff_px = mode_response(engine.geometry, engine.settings, args.snr)
     weak = np.flatnonzero(filtered < 0.1)
     q = engine.geometry.sampling_px_per_lod
     print(
@@ -97,7 +64,9 @@ def split(args: argparse.Namespace) -> None:
     ]
     if not case.combined:
         overrides = list(case.overrides)
-    cfg = load_config(robustness.CONFIGS["sphere"], [*overrides, f"bench.seed={args.seed}"])
+    cfg = load_config(
+        robustness.CONFIGS["sphere"], [*overrides, *args.set, f"bench.seed={args.seed}"]
+    )
     loop = ClosedLoop(cfg, seed=args.seed)
     basis = loop.engine.basis
     assert basis is not None
@@ -160,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--drop", default="", help="imperfections taken out of 'all' (case names)")
     s.add_argument("--block", type=int, default=100)
     s.add_argument("--modes", default="50,2,10")
+    s.add_argument("--set", action="append", default=[], help="KEY=VALUE, as ffloop simulate's")
     args = parser.parse_args(argv)
     (response if args.command == "response" else split)(args)
     return 0

@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import mode_split
 import robustness
 
 import ffloop.ff.configure as configure
@@ -39,6 +38,7 @@ import ffloop.simulate as simulate
 from ffloop.config import Config, load_config
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.probe import smoothed_modes
+from ffloop.ff.slow_stack import mode_response
 from ffloop.ff.tiptilt import modal_tip_tilt
 from ffloop.ff.wrapper import EngineWrapper
 
@@ -141,7 +141,7 @@ def by_response(
     ``weak_gain`` apply to the modes whose response is below ``weak_below``."""
 
     def rule(e: FastAndFurious) -> tuple[np.ndarray, np.ndarray]:
-        response, _ = mode_split.mode_response(e, 50.0)
+        response, _ = mode_response(e.geometry, e.settings, 50.0)
         response = np.clip(response, 0.0, None)
         weak = response < weak_below
         leak = np.full(response.size, e.settings.leak)

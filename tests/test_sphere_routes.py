@@ -1,5 +1,5 @@
-"""benchmarks/mode_split.py and benchmarks/sphere_routes.py: the mode response and the
-modal integrator the SPHERE routes use (docs/robustness.md, "SPHERE at S/N 50")."""
+"""The mode response (ffloop.ff.slow_stack.mode_response, which benchmarks/mode_split.py
+prints) and the modal integrator the SPHERE routes use (docs/robustness.md, "SPHERE at S/N 50")."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import pytest
 
 from ffloop.config import load_config
 from ffloop.ff.configure import ff_engine
+from ffloop.ff.slow_stack import mode_response
 from ffloop.optics.fourier import mft_matrix
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 try:
-    import mode_split
     import robustness
     import sphere_routes
 finally:
@@ -28,8 +28,9 @@ def sphere_engine():
 
 
 def test_the_s_n_50_filter_hides_the_fine_modes_and_keeps_the_first(sphere_engine):
-    free, _ = mode_split.mode_response(sphere_engine, None)
-    filtered, cutoff_px = mode_split.mode_response(sphere_engine, 50.0)
+    g, settings = sphere_engine.geometry, sphere_engine.settings
+    free, _ = mode_response(g, settings, None)
+    filtered, cutoff_px = mode_response(g, settings, 50.0)
     q = sphere_engine.geometry.sampling_px_per_lod
     assert cutoff_px / q < 2.0  # the core and the first ring at most
     assert filtered[:3].min() > 0.4  # tip, tilt and the largest segment mode
