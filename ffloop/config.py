@@ -20,6 +20,7 @@ from pydantic import (
     SerializeAsAny,
     ValidationError,
     create_model,
+    field_validator,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -37,7 +38,7 @@ from ffloop.config_sections import (
 )
 from ffloop.drivers.errors import DriverError
 from ffloop.drivers.options import DriverOptions, Finite
-from ffloop.params import PARAMETERS
+from ffloop.params import FILTER_NAMES, PARAMETERS
 
 if TYPE_CHECKING:
     from ffloop.drivers.registry import Registry
@@ -234,6 +235,14 @@ class FFConfig(LoopParameters):
     slow_stack_frames: int = Field(0, ge=0, le=2000)
     slow_gain: float = Field(0.5, gt=0, le=1)
     slow_response_below: float = Field(0.1, gt=0, le=1)
+    slow_filter: str = "none"  # the slow engine's focal filter, of FILTER_NAMES
+
+    @field_validator("slow_filter")
+    @classmethod
+    def _slow_filter_is_a_filter(cls, value: str) -> str:
+        if value not in FILTER_NAMES:
+            raise ValueError(f"must be one of {', '.join(map(repr, FILTER_NAMES))}")
+        return value
 
 
 class Config(Strict):

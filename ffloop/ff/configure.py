@@ -151,11 +151,14 @@ def ff_target_rad(cfg: Config, pupil: np.ndarray) -> np.ndarray | None:
 
 
 def ff_slow_stack_settings(cfg: Config) -> SlowStackSettings:
-    """The slow path on stacked frames: ``ff.slow_stack_frames``, ``ff.slow_gain`` and
-    ``ff.slow_response_below``."""
+    """The slow path on stacked frames: ``ff.slow_stack_frames``, ``ff.slow_gain``,
+    ``ff.slow_response_below`` and ``ff.slow_filter``."""
     f = cfg.ff
     settings = SlowStackSettings(
-        frames=f.slow_stack_frames, gain=f.slow_gain, response_below=f.slow_response_below
+        frames=f.slow_stack_frames,
+        gain=f.slow_gain,
+        response_below=f.slow_response_below,
+        filter=f.slow_filter,
     )
     try:
         settings.validate()

@@ -26,7 +26,7 @@ import numpy as np
 
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.engines import Engine
-from ffloop.ff.settings import FFGeometry, FFSettings
+from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
 from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
 from ffloop.optics.fourier import mft_matrix
@@ -37,11 +37,15 @@ __all__ = ["SlowStackSettings", "SlowStackedEngine", "mode_response", "with_slow
 @dataclass(frozen=True)
 class SlowStackSettings:
     """The slow path's parameters (``ff.slow_stack_frames``, ``ff.slow_gain``,
-    ``ff.slow_response_below``; :func:`ffloop.ff.configure.ff_slow_stack_settings`)."""
+    ``ff.slow_response_below``, ``ff.slow_filter``;
+    :func:`ffloop.ff.configure.ff_slow_stack_settings`)."""
 
     frames: int = 0  # frames per block; 0: off
     gain: float = 0.5  # of the slow estimate, per block
     response_below: float = 0.1  # a mode is slow below this fast one-step response
+    # The slow engine's focal filter: the block's mean image trusted as far as its own noise
+    # lets the adaptive filter ("adaptive"), or everywhere ("none").
+    filter: str = "none"
 
     def validate(self) -> None:
         if self.frames < 0 or self.frames == 1:
@@ -54,6 +58,8 @@ class SlowStackSettings:
             raise ValueError(
                 f"slow response threshold must be in (0, 1], got {self.response_below}"
             )
+        if self.filter not in FILTER_NAMES:
+            raise ValueError(f"slow filter must be one of {FILTER_NAMES}, got {self.filter!r}")
 
 
 def mode_response(
@@ -73,7 +79,8 @@ def mode_response(
     fy = mft_matrix(n, model.fov_px, geometry.sampling_px_per_lod)
 
     def image(phase: np.ndarray) -> np.ndarray:
-        return np.abs(fy @ (pupil * np.exp(1j * phase)) @ fy.T) ** 2
+        intensity: np.ndarray = np.abs(fy @ (pupil * np.exp(1j * phase)) @ fy.T) ** 2
+        return intensity
 
     if snr is not None:
         model.update(noise_sigma=float(image(np.zeros((n, n))).max()) / snr)
@@ -88,6 +95,10 @@ def mode_response(
         model.step(image(start + diversity), diversity)
         out[i] = float(model.coefficients[i]) / (0.15 * per_rad)
     return out, model.last_cutoff_px
+
+
+# What the slow engine keeps of its own when the fast engine's settings change.
+_SLOW_OWN = ("noise_sigma", "filter")
 
 
 class SlowStackedEngine(EngineWrapper):
@@ -110,7 +121,9 @@ class SlowStackedEngine(EngineWrapper):
             raise ValueError("a slow stack needs a modal basis (ff.basis is 'none')")
         self.engine = engine
         self.slow_settings = settings
-        self.slow = FastAndFurious(engine.geometry, replace(engine.settings, noise_sigma=None))
+        # Its noise is the block's, read from the block's corners.
+        slow_settings = replace(engine.settings, noise_sigma=None, filter=settings.filter)
+        self.slow = FastAndFurious(engine.geometry, slow_settings)
         n, n_modes = engine.n_pupil_px, len(engine.basis)
         self._synthesis = smooth_maps(engine.basis, engine.geometry.synthesis_fwhm_px).reshape(
             n_modes, n * n
@@ -156,7 +169,7 @@ class SlowStackedEngine(EngineWrapper):
 
     def update(self, **changes: object) -> None:
         self.engine.update(**changes)
-        slow = {k: v for k, v in changes.items() if k != "noise_sigma"}
+        slow = {k: v for k, v in changes.items() if k not in _SLOW_OWN}
         if slow:
             self.slow.update(**slow)
 

@@ -149,6 +149,7 @@ def test_the_configuration_turns_it_on():
         (["ff.slow_stack_frames=-1"], "slow_stack_frames"),
         (["ff.slow_gain=0"], "slow_gain"),
         (["ff.slow_response_below=1.5"], "slow_response_below"),
+        (['ff.slow_filter="wide"'], "slow_filter"),
         (["ff.slow_stack_frames=16", 'ff.basis="none"'], "modal basis"),
     ],
 )
