@@ -135,7 +135,8 @@ class SlowStackedEngine(EngineWrapper):
         self._mean_applied = np.zeros((n, n))
         self.stacked = 0  # frames in the current block
         self.blocks = 0  # blocks the slow engine has stepped on since the last reset
-        # The slow modes (bool per mode), chosen at the first block from the S/N it measures.
+        # The slow modes (1.0 per mode, else 0.0), chosen at the first frame after a reset
+        # from the S/N it has.
         self.slow_modes: np.ndarray | None = None
         self.u = np.zeros(n_modes)  # the slow correction's coefficients, rad (basis units)
         self.offset = np.zeros((n, n))  # u's synthesis: what the returned command adds
@@ -152,8 +153,8 @@ class SlowStackedEngine(EngineWrapper):
         self._clear_stack()
         self.blocks = 0
         self.slow_modes = None
-        # The fast engine integrates next from the applied command, offset included: it
-        # takes the slow correction over, so nothing is lost.
+        # The fast engine integrates next from the applied command, offset included, and
+        # hands the slow modes back at that step (_take_over_slow_modes): nothing is lost.
         self.u[:] = 0.0
         self.offset[:] = 0.0
         self._applied_offset[:] = 0.0
@@ -189,11 +190,13 @@ class SlowStackedEngine(EngineWrapper):
             # The engine integrated from the applied command, which holds the offset.
             self._engine_command -= (1.0 - s.leak) * self._applied_offset
             self._first = False
-        if self.slow_modes is not None:
-            # Keep the fast engine out of the slow modes: add back what it integrated there.
-            np.multiply(e.coefficients, s.gain * self.slow_modes, out=self._keep_out)
-            np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
-            self._engine_command += self._kept_out_map
+        if self.slow_modes is None:
+            self.slow_modes = self._choose_modes(image, s)
+            self._take_over_slow_modes()
+        # Keep the fast engine out of the slow modes: add back what it integrated there.
+        np.multiply(e.coefficients, s.gain * self.slow_modes, out=self._keep_out)
+        np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
+        self._engine_command += self._kept_out_map
         e.resync(self._engine_command)
         self._image_sum += image
         self._applied_sum += applied_rad
@@ -215,26 +218,38 @@ class SlowStackedEngine(EngineWrapper):
         except ValueError:
             return  # a block the slow engine cannot use: the slow correction holds
         self.blocks += 1
-        if self.slow_modes is None:
-            self.slow_modes = self._choose_modes(fast)
+        assert self.slow_modes is not None  # chosen at the block's first frame
         ss = self.slow_settings
         c = self.slow.coefficients.astype(float) * self.slow_modes
         self.u *= 1.0 - fast.leak
         self.u -= ss.gain * c
         np.matmul(self.u, self._synthesis, out=self.offset.ravel())
 
-    def _choose_modes(self, fast: FFSettings) -> np.ndarray:
-        """The modes whose response behind the fast loop's filter, at the S/N of one frame
-        (the block's, measured by the slow engine, over sqrt(frames)), is below the
-        threshold."""
-        sigma = fast.noise_sigma  # the fast loop's, when it is given
-        if sigma is None:  # white noise: one frame's is sqrt(frames) times the block mean's
-            sigma = self.slow.last_noise_sigma * np.sqrt(self.slow_settings.frames)
-        snr = self.slow.last_flux_scale / max(sigma, 1e-300)
+    def _choose_modes(self, image: np.ndarray, fast: FFSettings) -> np.ndarray:
+        """The modes whose response behind the fast loop's filter, at the S/N of ``image``
+        (a frame the fast engine took), is below the threshold."""
+        scale = self.slow.normalise(image)  # the slow engine's buffer: its next step refills it
+        sigma = self.slow.last_noise_sigma if fast.noise_sigma is None else fast.noise_sigma
         no_filter = fast.filter != "adaptive"
-        response, _ = mode_response(self.engine.geometry, fast, None if no_filter else snr)
+        snr = None if no_filter else scale / max(sigma, 1e-300)
+        response, _ = mode_response(self.engine.geometry, fast, snr)
         slow: np.ndarray = (response < self.slow_settings.response_below).astype(float)
         return slow
+
+    def _take_over_slow_modes(self) -> None:
+        """Move what the fast engine's command holds in the slow modes into ``u`` (after a
+        reset or a new engine the corrector's whole command is the fast engine's): the
+        command is the same, and the slow path alone holds those modes from now on."""
+        assert self.slow_modes is not None
+        slow = np.flatnonzero(self.slow_modes)
+        if slow.size == 0:
+            return
+        maps = self._synthesis[slow]
+        weighted = maps * self.engine.pupil.ravel()
+        held = np.linalg.solve(weighted @ maps.T, weighted @ self._engine_command.ravel())
+        self._engine_command -= (held @ maps).reshape(self._engine_command.shape)
+        self.u[slow] += held
+        np.matmul(self.u, self._synthesis, out=self.offset.ravel())
 
 
 def with_slow_stack(engine: Engine, settings: SlowStackSettings) -> Engine:

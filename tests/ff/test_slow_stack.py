@@ -83,9 +83,9 @@ def test_a_mode_the_fast_filter_hides_is_corrected_by_the_slow_path_alone():
 
 
 def test_the_fast_engine_is_kept_out_of_the_slow_modes():
-    """Every mode slow (a threshold above any response): once they are chosen, at the first
-    block, the fast engine's part of the command stops moving, though the aberration is in
-    a mode it reads well."""
+    """Every mode slow (a threshold above any response): the fast engine's part of the
+    command does not move, though the aberration is in a mode it reads well; the slow path
+    corrects it."""
     engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=4, response_below=1.0))
     per_rad = np.sqrt(engine.pupil.sum())
     bench = _Bench(engine, 0.2 * per_rad * engine.basis[VISIBLE_MODE])
@@ -95,8 +95,8 @@ def test_the_fast_engine_is_kept_out_of_the_slow_modes():
         applied = engine.step(bench.image(applied), applied).copy()
         own.append(applied - engine.offset)
     assert engine.slow_modes is not None and engine.slow_modes.all()
-    moved_before = np.abs(own[3] - own[0]).max()
-    assert np.abs(own[-1] - own[3]).max() < 1e-6 * moved_before
+    assert np.abs(engine.offset).max() > 0.1  # the slow path's correction
+    assert np.abs(own[-1] - own[0]).max() < 1e-6
 
 
 def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
@@ -123,16 +123,20 @@ def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
 
 def test_a_reset_keeps_the_slow_correction_on_the_corrector():
     """After a reset the fast engine integrates from the applied command, offset included:
-    the next command holds what the corrector held (nothing lost at a restart)."""
+    the next command holds what the corrector held (nothing lost at a restart), and the
+    slow modes of it are the slow path's again."""
     engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=2, gain=1.0))
     bench = _Bench(engine, _hidden_aberration(engine))
     applied = np.zeros((N, N))
     for _ in range(8):
         applied = engine.step(bench.image(applied), applied).copy()
-    assert engine.offset.any()
+    held = engine.offset.copy()
+    assert held.any()
     engine.reset()
     command = engine.step(bench.image(applied), applied)
     assert np.abs(command - applied).max() < 0.5 * np.abs(applied).max()
+    # The slow path takes its modes back from the corrector's command at once, not from zero.
+    assert np.abs(engine.offset - held).max() < 0.2 * np.abs(held).max()
 
 
 def test_the_configuration_turns_it_on():
