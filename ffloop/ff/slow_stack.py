@@ -161,7 +161,8 @@ class SlowStackedEngine(EngineWrapper):
         self._first = False
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
-        self._clear_stack()  # a block of frames under one law only
+        # The stack keeps its frames: each was stacked with the command applied for it,
+        # which a resync does not change (the probe and the target resync every step).
         if command_rad is None:
             self.engine.resync()
             self._first = True  # the next step takes the engine's part from what was applied

@@ -117,8 +117,22 @@ def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
     assert engine.slow_modes is None and not engine.offset.any()
     assert engine.slow.iteration == 0
     engine.step(bench.image(applied), applied)
-    engine.resync()
-    assert engine.stacked == 0
+    engine.resync()  # a limit clipped the command: the frame was still taken with it
+    assert engine.stacked == 1
+
+
+def test_blocks_complete_inside_a_probe_and_a_target():
+    """The probe and the target resync the engine they wrap at every step: the stack
+    inside them still fills."""
+    overrides = ["ff.slow_stack_frames=4", "ff.probe_rms_nm=10", "ff.target_modes_nm.4=20"]
+    outer = ff_engine(load_config(DTTS, overrides))
+    engine = outer.engine.engine  # target, probe, slow stack
+    assert isinstance(engine, SlowStackedEngine)
+    bench = _Bench(engine, _hidden_aberration(engine))
+    applied = np.zeros((N, N))
+    for _ in range(9):
+        applied = outer.step(bench.image(applied), applied).copy()
+    assert (engine.blocks, engine.stacked) == (2, 1)
 
 
 def test_a_reset_keeps_the_slow_correction_on_the_corrector():
