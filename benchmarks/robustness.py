@@ -99,16 +99,16 @@ CASES = (
     Case("all", BOTH, combined=True, length=4),
     # at S/N 50 the adaptive filter at 4 sigma instead of 2.5 (docs/robustness.md)
     Case("all-filter-4", SPHERE, ("ff.snr_threshold=4",), combined=True, length=4, on_request=True),
-    # a slow second F&F on blocks of 50 stacked frames in the modes the fast filter hides
+    # the SPHERE configurations' slow path (ff.slow_stack_frames = 50) off: the fast loop alone
     Case(
-        "all-slow-stack",
+        "all-fast-only",
         SPHERE,
-        ("ff.slow_stack_frames=50",),
+        ("ff.slow_stack_frames=0",),
         combined=True,
         length=4,
         on_request=True,
     ),
-    Case("ideal-slow-stack", SPHERE, ("ff.slow_stack_frames=50",), length=4, on_request=True),
+    Case("ideal-fast-only", SPHERE, ("ff.slow_stack_frames=0",), length=4, on_request=True),
     # both configurations have leak 0.01: what "all" does without it
     Case("all-leak-0", MITHIC, ("ff.leak=0",), combined=True, length=4, on_request=True),
     Case(

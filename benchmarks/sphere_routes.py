@@ -42,6 +42,7 @@ from ffloop.ff.slow_stack import mode_response
 from ffloop.ff.tiptilt import modal_tip_tilt
 from ffloop.ff.wrapper import EngineWrapper
 
+NO_SLOW_STACK = ("ff.slow_stack_frames=0",)
 WEAK_RESPONSE = 0.1  # a mode F&F sees less than this per step at S/N 50 (mode_split response)
 
 
@@ -201,7 +202,9 @@ ROUTES: dict[str, tuple[tuple[str, ...], Callable[[], None] | None]] = {
 
 def run(case: str, seed: int, iterations: int, overrides: tuple[str, ...]) -> dict:
     c = robustness.CASES[robustness.CASE_NAMES.index(case)]
-    sets = [*robustness.case_overrides(c, "sphere"), f"bench.seed={seed}", *overrides]
+    # The routes change the fast loop, measured before the slow path (docs/robustness.md).
+    sets = [*robustness.case_overrides(c, "sphere"), *NO_SLOW_STACK, f"bench.seed={seed}"]
+    sets += overrides
     loop = simulate.ClosedLoop(load_config(robustness.CONFIGS["sphere"], sets), seed=seed)
     strehl = np.empty(iterations)
     for k in range(iterations):

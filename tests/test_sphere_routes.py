@@ -22,9 +22,15 @@ finally:
     sys.path.pop(0)
 
 
+def fast_only_engine():
+    """The SPHERE engine the routes change: the fast loop, without the slow path."""
+    overrides = ["ff.leak=0.01", *sphere_routes.NO_SLOW_STACK]
+    return ff_engine(load_config(robustness.CONFIGS["sphere"], overrides))
+
+
 @pytest.fixture(scope="module")
 def sphere_engine():
-    return ff_engine(load_config(robustness.CONFIGS["sphere"], ["ff.leak=0.01"]))
+    return fast_only_engine()
 
 
 def test_the_s_n_50_filter_hides_the_fine_modes_and_keeps_the_first(sphere_engine):
@@ -50,9 +56,9 @@ def model_images(engine, steps):
 
 
 def test_the_modal_law_with_unit_gains_and_the_engine_leak_is_the_engine(sphere_engine):
-    plain = ff_engine(load_config(robustness.CONFIGS["sphere"], ["ff.leak=0.01"]))
+    plain = fast_only_engine()
     wrapped = sphere_routes.ModalLaw(
-        ff_engine(load_config(robustness.CONFIGS["sphere"], ["ff.leak=0.01"])),
+        fast_only_engine(),
         np.ones(len(sphere_engine.basis)),
         np.full(len(sphere_engine.basis), 0.01),
     )
@@ -67,7 +73,7 @@ def test_the_modal_law_with_unit_gains_and_the_engine_leak_is_the_engine(sphere_
 def test_the_modal_law_with_gain_zero_only_leaks_the_command(sphere_engine):
     n_modes = len(sphere_engine.basis)
     wrapped = sphere_routes.ModalLaw(
-        ff_engine(load_config(robustness.CONFIGS["sphere"], ["ff.leak=0.01"])),
+        fast_only_engine(),
         np.zeros(n_modes),
         np.full(n_modes, 0.2),
     )
