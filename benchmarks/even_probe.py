@@ -30,6 +30,8 @@ from paper_table import fig5_overrides, parse_seeds
 from robustness import CASE_NAMES, CASES, CONFIGS, TAIL, case_overrides
 
 from ffloop.config import load_config
+
+NO_SLOW = ("ff.slow_stack_frames=0",)
 from ffloop.simulate import ClosedLoop
 
 HELD_FROM = 100  # iterations left out of the held fraction: the convergence
@@ -117,7 +119,8 @@ def main() -> None:
         for case in args.cases.split(","):
             for size in sizes:
                 for seed in seeds:
-                    overrides = [f"ff.probe_rms_nm={size:g}", *args.overrides]
+                    # A probe refuses the slow path (ffloop.config): the fast loop alone.
+                    overrides = [f"ff.probe_rms_nm={size:g}", *NO_SLOW, *args.overrides]
                     run = sphere_run(case, seed, args.iterations or 600, overrides)
                     print(json.dumps(run), flush=True)
     else:

@@ -244,6 +244,27 @@ class FFConfig(LoopParameters):
             raise ValueError(f"must be one of {', '.join(map(repr, FILTER_NAMES))}")
         return value
 
+    @model_validator(mode="after")
+    def _slow_stack_alone(self) -> Self:
+        # The probe and the target add the engine's estimate in their directions back to what
+        # it integrates, as the slow path does in its modes: where they overlap it would be
+        # added back twice, and the loop ramps there (docs/control.md).
+        others = [
+            name
+            for name, on in (
+                ("ff.probe_rms_nm", self.probe_rms_nm > 0),
+                ("ff.target_modes_nm", bool(self.target_modes_nm)),
+                ("ff.target_file", self.target_file is not None),
+            )
+            if on
+        ]
+        if self.slow_stack_frames and others:
+            raise ValueError(
+                f"ff.slow_stack_frames = {self.slow_stack_frames} cannot run with "
+                f"{', '.join(others)}: set ff.slow_stack_frames = 0 to use them"
+            )
+        return self
+
 
 class Config(Strict):
     bench: BenchConfig = BenchConfig()

@@ -18,6 +18,8 @@ N, FOV, Q = 40, 32, 3.5
 NM = 2 * np.pi / 1536.0  # rad per nm
 PROBE_RAD = 20 * NM
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
+# A probe or a target refuses the SPHERE configuration's slow path (ffloop.config).
+FAST_ONLY = "ff.slow_stack_frames=0"
 
 
 def _engine(basis: str = "ptt+zernike", gain: float = 1.0) -> FastAndFurious:
@@ -184,12 +186,17 @@ def test_the_diversity_includes_the_probe():
 
 
 def test_the_configuration_turns_it_on_at_the_f_and_f_wavelength():
-    engine = ff_engine(load_config(DTTS, ["ff.probe_rms_nm=10", "ff.probe_patterns=1"]))
+    engine = ff_engine(load_config(DTTS, [FAST_ONLY, "ff.probe_rms_nm=10", "ff.probe_patterns=1"]))
     assert isinstance(engine, ProbedEngine)
     assert engine.probe_rad == pytest.approx(10 * NM)
     assert len(engine.cycle) == 2
-    assert ff_engine(load_config(DTTS, ["ff.probe_rms_nm=10", "ff.probe_steps=8"])).steps == 8
-    assert not isinstance(ff_engine(load_config(DTTS, ["ff.probe_rms_nm=0"])), ProbedEngine)
+    assert (
+        ff_engine(load_config(DTTS, [FAST_ONLY, "ff.probe_rms_nm=10", "ff.probe_steps=8"])).steps
+        == 8
+    )
+    assert not isinstance(
+        ff_engine(load_config(DTTS, [FAST_ONLY, "ff.probe_rms_nm=0"])), ProbedEngine
+    )
 
 
 @pytest.mark.parametrize(
@@ -203,7 +210,7 @@ def test_the_configuration_turns_it_on_at_the_f_and_f_wavelength():
 )
 def test_a_bad_probe_is_refused_with_its_reason(overrides, match):
     with pytest.raises(ConfigError, match=match):
-        ff_engine(load_config(DTTS, overrides))
+        ff_engine(load_config(DTTS, [FAST_ONLY, *overrides]))
 
 
 def test_the_wrapped_engines_extras_show_through_it():

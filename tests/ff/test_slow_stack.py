@@ -15,6 +15,7 @@ from ffloop.optics.pupils import make_pupil
 
 N, FOV, Q = 40, 32, 3.5
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
+FAST_ONLY = "ff.slow_stack_frames=0"
 # An odd Zernike combination whose focal field lies outside the core: behind a filter set
 # for S/N 20 F&F reads about 1% of it per step, behind one for S/N 3000 half.
 HIDDEN_MODE = 11
@@ -121,18 +122,15 @@ def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
     assert engine.stacked == 1
 
 
-def test_blocks_complete_inside_a_probe_and_a_target():
-    """The probe and the target resync the engine they wrap at every step: the stack
-    inside them still fills."""
-    overrides = ["ff.slow_stack_frames=4", "ff.probe_rms_nm=10", "ff.target_modes_nm.4=20"]
-    outer = ff_engine(load_config(DTTS, overrides))
-    engine = outer.engine.engine  # target, probe, slow stack
-    assert isinstance(engine, SlowStackedEngine)
-    bench = _Bench(engine, _hidden_aberration(engine))
-    applied = np.zeros((N, N))
-    for _ in range(9):
-        applied = outer.step(bench.image(applied), applied).copy()
-    assert (engine.blocks, engine.stacked) == (2, 1)
+@pytest.mark.parametrize(
+    "other", ["ff.probe_rms_nm=10", "ff.target_modes_nm.4=20", "ff.target_file=target.fits"]
+)
+def test_a_probe_or_a_target_refuses_the_slow_path(other):
+    """Each adds the engine's estimate back in its own direction, as the slow path does in
+    its modes: together the overlap would be added back twice."""
+    with pytest.raises(ConfigError, match=r"slow_stack_frames = 50 cannot run with ff\."):
+        load_config(DTTS, ["ff.slow_stack_frames=50", other])
+    load_config(DTTS, ["ff.slow_stack_frames=0", "ff.probe_rms_nm=10"])
 
 
 def test_a_reset_keeps_the_slow_correction_on_the_corrector():
@@ -157,7 +155,8 @@ def test_the_configuration_turns_it_on():
     engine = ff_engine(load_config(DTTS, ["ff.slow_stack_frames=32", "ff.slow_gain=0.3"]))
     assert isinstance(engine, SlowStackedEngine)
     assert engine.slow_settings == SlowStackSettings(frames=32, gain=0.3)
-    assert not isinstance(ff_engine(load_config(DTTS, [])), SlowStackedEngine)
+    assert ff_engine(load_config(DTTS, [])).slow_settings.frames == 50  # SPHERE's own
+    assert not isinstance(ff_engine(load_config(DTTS, [FAST_ONLY])), SlowStackedEngine)
 
 
 @pytest.mark.parametrize(

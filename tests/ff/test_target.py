@@ -19,6 +19,8 @@ N, FOV, Q = 40, 32, 3.5
 WAVELENGTH_NM = 1536.0
 NM = 2 * np.pi / WAVELENGTH_NM  # rad per nm
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
+# A probe or a target refuses the SPHERE configuration's slow path (ffloop.config).
+FAST_ONLY = "ff.slow_stack_frames=0"
 SNR = 200.0
 
 
@@ -49,7 +51,7 @@ def _run(engine, pupil, iterations: int, seed: int = 0) -> np.ndarray:
 @pytest.fixture(scope="module")
 def configured():
     """The SPHERE configuration asking for 20 nm of focus: its engine and pupil."""
-    cfg = load_config(DTTS, ["ff.target_modes_nm.4=20"])
+    cfg = load_config(DTTS, [FAST_ONLY, "ff.target_modes_nm.4=20"])
     engine = ff_engine(cfg)
     return engine, engine.pupil
 
@@ -82,7 +84,7 @@ def test_an_odd_target_is_refused_not_ramped():
     with pytest.raises(ValueError, match="odd part"):
         TargetedEngine(engine, 15.0 * NM * zernike(7, N) * (pupil > 0))
     with pytest.raises(ConfigError, match="odd part"):
-        ff_engine(load_config(DTTS, ["ff.target_modes_nm.7=15"]))
+        ff_engine(load_config(DTTS, [FAST_ONLY, "ff.target_modes_nm.7=15"]))
 
 
 def test_the_papers_subtraction_diverges_where_the_lock_in_holds():
@@ -160,7 +162,7 @@ def test_a_target_file_is_read_once_for_every_engine_the_loop_builds(tmp_path):
     as it was at start, put on each new pupil, not the file read again."""
     path = tmp_path / "ncpe.npz"
     np.savez(path, phase=20.0 * zernike(4, N), unit="nm")
-    cfg = load_config(DTTS, [f"ff.target_file={path}"])
+    cfg = load_config(DTTS, [FAST_ONLY, f"ff.target_file={path}"])
     build = engine_factory(cfg)
     geometry, settings = ff_geometry(cfg), ff_settings(cfg)
     first = build("ff", geometry, settings)
@@ -186,7 +188,7 @@ def test_a_target_file_is_read_once_for_every_engine_the_loop_builds(tmp_path):
 def test_a_bad_target_file_is_refused_with_its_reason(tmp_path, make, message):
     make(tmp_path)
     (path,) = tmp_path.iterdir()
-    cfg = load_config(DTTS, [f"ff.target_file={path}"])
+    cfg = load_config(DTTS, [FAST_ONLY, f"ff.target_file={path}"])
     with pytest.raises(ConfigError, match=message):
         ff_engine(cfg)
 
@@ -205,13 +207,14 @@ def test_a_bad_target_file_is_refused_with_its_reason(tmp_path, make, message):
 )
 def test_bad_target_settings_are_refused(override, message):
     with pytest.raises(ConfigError, match=message):
-        ff_engine(load_config(DTTS, [override]))
+        ff_engine(load_config(DTTS, [FAST_ONLY, override]))
 
 
 def test_the_lock_in_settings_come_from_the_configuration():
     engine = ff_engine(
         load_config(
-            DTTS, ["ff.target_modes_nm.4=20", "ff.target_dither_nm=8", "ff.target_gain=0.01"]
+            DTTS,
+            [FAST_ONLY, "ff.target_modes_nm.4=20", "ff.target_dither_nm=8", "ff.target_gain=0.01"],
         )
     )
     assert engine.target_settings.dither_rad == pytest.approx(8.0 * NM)
@@ -220,7 +223,7 @@ def test_the_lock_in_settings_come_from_the_configuration():
 
 def test_a_target_needs_a_modal_basis():
     with pytest.raises(ConfigError, match="modal basis"):
-        ff_engine(load_config(DTTS, ["ff.target_modes_nm.4=20", "ff.basis=none"]))
+        ff_engine(load_config(DTTS, [FAST_ONLY, "ff.target_modes_nm.4=20", "ff.basis=none"]))
 
 
 def test_lock_in_settings_are_validated():
