@@ -5,11 +5,12 @@ lies outside it (on SPHERE the finer Zernikes and the spider-step combinations) 
 few hundredths per step: the fast loop leaves them as they are (docs/robustness.md, "What
 sets the floor"). The wrapper runs the engine every frame as before and, beside it, sums
 ``frames`` consecutive images and the commands applied for them. At the end of each block a
-second F&F instance (same geometry; its adaptive filter reads the stacked image's noise, so it
-trusts further out) steps on the block-mean image with the block-mean applied command, paired
-with the previous block as its diversity. Its estimate is taken in the slow modes only: those
-whose one-step response behind the fast loop's filter (:func:`mode_response`, at the S/N the
-fast engine measures) is below ``response_below``. Their correction ``u`` is held by the
+second F&F instance (same geometry, its own focal filter: an adaptive one set for the block's
+noise still hides what the fast one hides, so none by default) steps on the block-mean image
+with the block-mean applied command, paired with the previous block as its diversity. Its
+estimate is taken in the slow modes only: those whose one-step response behind the fast
+loop's filter (:func:`mode_response`, at the S/N of the first frame after a reset) is below
+``response_below``. Their correction ``u`` is held by the
 wrapper, integrated once per block with its own gain and leak; the fast engine is kept out of
 them (its gain times its estimate there is added back each step, as the probe's lock-in does),
 so no mode is corrected by both.
