@@ -156,11 +156,7 @@ class ProbedEngine(EngineWrapper):
         self._probed = 0
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
-        if command_rad is None:
-            self.engine.resync()
-            self._first = True  # the next step takes the engine's part from what was applied
-            return
-        self.engine.resync(np.asarray(command_rad, dtype=float) - self.probe)
+        self._resync_adding(command_rad, self.probe)
 
     # -- the step ----------------------------------------------------------------
 

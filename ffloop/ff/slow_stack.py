@@ -164,11 +164,7 @@ class SlowStackedEngine(EngineWrapper):
     def resync(self, command_rad: np.ndarray | None = None) -> None:
         # The stack keeps its frames: each was stacked with the command applied for it,
         # which a resync does not change (the probe and the target resync every step).
-        if command_rad is None:
-            self.engine.resync()
-            self._first = True  # the next step takes the engine's part from what was applied
-            return
-        self.engine.resync(np.asarray(command_rad, dtype=float) - self.offset)
+        self._resync_adding(command_rad, self.offset)
 
     def update(self, **changes: object) -> None:
         self.engine.update(**changes)

@@ -230,12 +230,8 @@ class TargetedEngine(EngineWrapper):
         self._frames = 0
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
-        if command_rad is None:
-            self.engine.resync()
-            self._first = True  # the next step takes the engine part from what was applied
-            return
         held = self.u + self._sign * self.target_settings.dither_rad
-        self.engine.resync(np.asarray(command_rad, dtype=float) - held * self._t_synth)
+        self._resync_adding(command_rad, held * self._t_synth)
 
     # -- the step ----------------------------------------------------------------
 

@@ -56,3 +56,17 @@ class EngineWrapper:
 
     def update(self, **changes: Any) -> None:
         self.engine.update(**changes)
+
+    # A wrapper whose commands add something of its own to the engine's: after a resync to
+    # the applied command its next step takes that part out again (``_first``).
+    _first: bool
+
+    def _resync_adding(self, command_rad: np.ndarray | None, added: np.ndarray) -> None:
+        """``resync`` of a wrapper whose commands are the engine's plus ``added``: the engine
+        integrates from ``command_rad`` less ``added``, or, by default, from what was applied
+        (and the next step takes the added part out of it)."""
+        if command_rad is None:
+            self.engine.resync()
+            self._first = True
+            return
+        self.engine.resync(np.asarray(command_rad, dtype=float) - added)
