@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import mode_split
 import robustness
 
 import ffloop.ff.configure as configure
@@ -39,9 +38,11 @@ import ffloop.simulate as simulate
 from ffloop.config import Config, load_config
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.probe import smoothed_modes
+from ffloop.ff.slow_stack import mode_response
 from ffloop.ff.tiptilt import modal_tip_tilt
 from ffloop.ff.wrapper import EngineWrapper
 
+NO_SLOW_STACK = ("ff.slow_stack_frames=0",)
 WEAK_RESPONSE = 0.1  # a mode F&F sees less than this per step at S/N 50 (mode_split response)
 
 
@@ -141,7 +142,7 @@ def by_response(
     ``weak_gain`` apply to the modes whose response is below ``weak_below``."""
 
     def rule(e: FastAndFurious) -> tuple[np.ndarray, np.ndarray]:
-        response, _ = mode_split.mode_response(e, 50.0)
+        response, _ = mode_response(e.geometry, e.settings, 50.0)
         response = np.clip(response, 0.0, None)
         weak = response < weak_below
         leak = np.full(response.size, e.settings.leak)
@@ -201,7 +202,9 @@ ROUTES: dict[str, tuple[tuple[str, ...], Callable[[], None] | None]] = {
 
 def run(case: str, seed: int, iterations: int, overrides: tuple[str, ...]) -> dict:
     c = robustness.CASES[robustness.CASE_NAMES.index(case)]
-    sets = [*robustness.case_overrides(c, "sphere"), f"bench.seed={seed}", *overrides]
+    # The routes change the fast loop, measured before the slow path (docs/robustness.md).
+    sets = [*robustness.case_overrides(c, "sphere"), *NO_SLOW_STACK, f"bench.seed={seed}"]
+    sets += overrides
     loop = simulate.ClosedLoop(load_config(robustness.CONFIGS["sphere"], sets), seed=seed)
     strehl = np.empty(iterations)
     for k in range(iterations):

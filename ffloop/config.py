@@ -20,6 +20,7 @@ from pydantic import (
     SerializeAsAny,
     ValidationError,
     create_model,
+    field_validator,
     model_validator,
 )
 from pydantic_core import PydanticCustomError
@@ -37,7 +38,7 @@ from ffloop.config_sections import (
 )
 from ffloop.drivers.errors import DriverError
 from ffloop.drivers.options import DriverOptions, Finite
-from ffloop.params import PARAMETERS
+from ffloop.params import FILTER_NAMES, PARAMETERS
 
 if TYPE_CHECKING:
     from ffloop.drivers.registry import Registry
@@ -228,6 +229,41 @@ class FFConfig(LoopParameters):
     probe_rms_nm: float = Field(0.0, ge=0, le=50)
     probe_patterns: Literal[1, 2] = 2  # 1: +P -P; 2: +P1 +P2 -P1 -P2
     probe_steps: int = Field(0, ge=0)  # the first N steps after each (re)start; 0: every step
+    # A slow second F&F on blocks of stacked frames, in the modes the fast loop's filter
+    # hides (ffloop.ff.slow_stack, docs/control.md); frames 0: off. The bounds are the
+    # wrapper's own (SlowStackSettings.validate), so a configuration that loads builds it.
+    slow_stack_frames: int = Field(0, ge=0, le=2000)
+    slow_gain: float = Field(0.5, gt=0, le=1)
+    slow_response_below: float = Field(0.1, gt=0, le=1)
+    slow_filter: str = "none"  # the slow engine's focal filter, of FILTER_NAMES
+
+    @field_validator("slow_filter")
+    @classmethod
+    def _slow_filter_is_a_filter(cls, value: str) -> str:
+        if value not in FILTER_NAMES:
+            raise ValueError(f"must be one of {', '.join(map(repr, FILTER_NAMES))}")
+        return value
+
+    @model_validator(mode="after")
+    def _slow_stack_alone(self) -> Self:
+        # The probe and the target add the engine's estimate in their directions back to what
+        # it integrates, as the slow path does in its modes: where they overlap it would be
+        # added back twice, and the loop ramps there (docs/control.md).
+        others = [
+            name
+            for name, on in (
+                ("ff.probe_rms_nm", self.probe_rms_nm > 0),
+                ("ff.target_modes_nm", bool(self.target_modes_nm)),
+                ("ff.target_file", self.target_file is not None),
+            )
+            if on
+        ]
+        if self.slow_stack_frames and others:
+            raise ValueError(
+                f"ff.slow_stack_frames = {self.slow_stack_frames} cannot run with "
+                f"{', '.join(others)}: set ff.slow_stack_frames = 0 to use them"
+            )
+        return self
 
 
 class Config(Strict):
