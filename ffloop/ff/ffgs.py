@@ -288,13 +288,8 @@ class FFGS:
         arg = 2 * np.pi * np.outer(u, x)
         fwd = np.exp(-1j * arg) / (n * np.sqrt(a0))
         inv = np.exp(1j * arg) * np.sqrt(a0) / q  # (na, nh): the inverse transposed
-        fwd_ab = np.stack([fwd.real, fwd.imag]).astype(np.float32)  # (2, na, nh)
-        inv_ab_t = np.stack([inv.real, inv.imag]).astype(np.float32)  # (2, na, nh)
-        na, nh = u.size, x.size
-        inv_padded = np.zeros((2, na, gs_kernels.inverse_width(nh)), np.float32)
-        inv_padded[:, :, :nh] = inv_ab_t
-        parts = [fwd_ab, fwd_ab.transpose(0, 2, 1), inv_ab_t.transpose(0, 2, 1), inv_padded]
-        return np.concatenate([p.ravel() for p in parts])
+        mats = np.stack([fwd.real, fwd.imag, inv.real, inv.imag]).astype(np.float32)
+        return np.concatenate([mats.ravel(), mats.transpose(0, 2, 1).ravel()])
 
     @staticmethod
     def _inner_settings(settings: FFSettings) -> FFSettings:

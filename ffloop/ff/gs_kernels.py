@@ -50,7 +50,6 @@ __all__ = [
     "axis_map",
     "folded_inverse",
     "folded_transform",
-    "inverse_width",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
@@ -323,12 +322,10 @@ def folded_inverse(
 ) -> None:
     """:func:`folded_transform` with the input and output blocks flat: ``x`` (4, 2, n_in,
     n_in) = [X_ee, X_eo, X_oe, X_oo], each real then imaginary part; ``out`` (8, n_out,
-    n_pad) = [Q_ee, Q_oe, Q_eo, Q_oo], each real then imaginary part (what
-    :func:`_pupil_pass` reads), ``a_t`` and ``b_t`` (n_in, n_pad) the transposes with
-    zero columns up to :func:`inverse_width`. Ten products: eight along y, one per block
-    and part, so that their outputs are in the order the two along x leave flat."""
+    n_out) = [Q_ee, Q_oe, Q_eo, Q_oo], each real then imaginary part (what
+    :func:`_pupil_pass` reads). Ten products: eight along y, one per block and part, so
+    that their outputs are in the order the two along x leave flat."""
     n_out, n_in = a.shape
-    n_pad = a_t.shape[1]
     m = 4 * n_out * n_in
     z_e = z[:m].reshape((2, 2, n_out, n_in))  # [A X_ee, B X_oe], each part
     z_o = z[m : 2 * m].reshape((2, 2, n_out, n_in))  # [A X_eo, B X_oo]
@@ -337,15 +334,8 @@ def folded_inverse(
         np.dot(b, x[2, c], z_e[1, c])
         np.dot(a, x[1, c], z_o[0, c])
         np.dot(b, x[3, c], z_o[1, c])
-    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, out[:4].reshape((4 * n_out, n_pad)))
-    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, out[4:].reshape((4 * n_out, n_pad)))
-
-
-def inverse_width(n_half_pupil: int) -> int:
-    """The inverse transform's output rows padded to a multiple of 16 floats: OpenBLAS
-    runs a float32 product with 20 output columns (a 40 px grid's half) markedly slower
-    per float than one with 32 (docs/performance.md, FF-GS's fifth pass)."""
-    return -(-n_half_pupil // 16) * 16
+    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, out[:4].reshape((4 * n_out, n_out)))
+    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, out[4:].reshape((4 * n_out, n_out)))
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -512,36 +502,38 @@ def _pupil_pass(
     modulus saved in ``sample`` and replaced by ``amplitude`` (the pupil constraint);
     then ``E *= rot`` (``rot_sign`` -1: by its conjugate).
 
-    One quadrant at a time: loops over few streams, which LLVM vectorises (the folds,
-    with eight output streams, are a pass of their own).
+    One quadrant at a time, flat: long loops over few streams, which LLVM vectorises
+    (the folds, with eight output streams, are a pass of their own).
     """
-    h = support.shape[1]
-    d = blocks  # (8, h, inverse_width(h)): the padding's columns are not read
-    f_re, f_im, r_re, r_im = field[0], field[1], rot[0], rot[1]
+    size = support.shape[1] * support.shape[2]
+    d = blocks.reshape((8, size))
+    f_re, f_im = field[0].reshape((4, size)), field[1].reshape((4, size))
+    r_re, r_im = rot[0].reshape((4, size)), rot[1].reshape((4, size))
+    sup, amp = support.reshape((4, size)), amplitude.reshape((4, size))
+    smp = sample.reshape((4, size))
     rs = np.float32(rot_sign)
     tiny, zero = np.float32(TINY), np.float32(0.0)
     for q in range(4):
         sy, sx = np.float32(SY_[q]), np.float32(SX_[q])
         ss = sy * sx
-        for j in range(h):
-            for i in range(h):
-                # Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo
-                dr = d[0, j, i] - sx * d[5, j, i] - sy * d[3, j, i] - ss * d[6, j, i]
-                di = d[1, j, i] + sx * d[4, j, i] + sy * d[2, j, i] - ss * d[7, j, i]
-                inside = support[q, j, i]  # 0 or 1
-                er = (f_re[q, j, i] + dr) * inside
-                ei = (f_im[q, j, i] + di) * inside
-                if constrain:
-                    m = np.sqrt(er * er + ei * ei)
-                    sample[q, j, i] = m
-                    a = amplitude[q, j, i] * inside
-                    g = a / max(m, tiny)
-                    big = m > tiny
-                    er = er * g if big else a
-                    ei = ei * g if big else zero
-                cr, ci = r_re[q, j, i], rs * r_im[q, j, i]
-                f_re[q, j, i] = er * cr - ei * ci
-                f_im[q, j, i] = er * ci + ei * cr
+        for k in range(size):
+            # Q_ee + i sx Q_eo + i sy Q_oe - sy sx Q_oo
+            dr = d[0, k] - sx * d[5, k] - sy * d[3, k] - ss * d[6, k]
+            di = d[1, k] + sx * d[4, k] + sy * d[2, k] - ss * d[7, k]
+            inside = sup[q, k]  # 0 or 1
+            er = (f_re[q, k] + dr) * inside
+            ei = (f_im[q, k] + di) * inside
+            if constrain:
+                m = np.sqrt(er * er + ei * ei)
+                smp[q, k] = m
+                a = amp[q, k] * inside
+                g = a / max(m, tiny)
+                big = m > tiny
+                er = er * g if big else a
+                ei = ei * g if big else zero
+            cr, ci = r_re[q, k], rs * r_im[q, k]
+            f_re[q, k] = er * cr - ei * ci
+            f_im[q, k] = er * ci + ei * cr
 
 
 @njit(cache=True, nogil=True, fastmath=True)
@@ -603,7 +595,7 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 40 * nh * nh + 8 * nh * inverse_width(nh) + 24 * na * na + 16 * na * nh + 8 * na
+    return 48 * nh * nh + 24 * na * na + 16 * na * nh + 8 * na
 
 
 @njit(cache=True, nogil=True)
@@ -640,20 +632,17 @@ def retrieve(
     field is the retrieved one, the start ``A exp(i phi_ff)`` and the amplitude scaled to
     the image's flux, and the sample the field's modulus before the last constraint.
     ``focal`` and ``focal_prev`` are the current and the previous image as
-    :func:`take_ff` leaves them; ``focal_weight`` (4, na, na). ``mats`` float32 = [A, B]
-    of the forward transform (2, na, nh), their transposes (2, nh, na), [A, B] of the
-    inverse (2, nh, na), and their transposes with zero columns up to
-    :func:`inverse_width` (2, na, inverse_width(nh)) (``ffgs.FFGS._folded_matrices``); ``work``:
+    :func:`take_ff` leaves them; ``focal_weight`` (4, na, na). ``mats`` (8 na nh,)
+    float32 = [A, B] of the forward transform, then of the inverse transposed, (4, na,
+    nh), then their transposes (4, nh, na) (``ffgs.FFGS._folded_matrices``); ``work``:
     float32, :func:`work_size` floats. One call, not two, for the inputs and the
     iterations: numba's dispatch costs per call and per argument.
     """
     nh, na = pupil.shape[2], focal_weight.shape[1]
-    m2, m4 = 2 * na * nh, 4 * na * nh
-    npad = (mats.size - 3 * m2) // (2 * na)  # inverse_width(nh)
-    f, f_t = mats[:m2].reshape((2, na, nh)), mats[m2:m4].reshape((2, nh, na))
-    inv, inv_t = mats[m4 : m4 + m2].reshape((2, nh, na)), mats[m4 + m2 :].reshape((2, na, npad))
-    a_f, b_f, af_t, bf_t = f[0], f[1], f_t[0], f_t[1]
-    a_i, b_i, ai_t, bi_t = inv[0], inv[1], inv_t[0], inv_t[1]
+    m4 = 4 * na * nh
+    m, m_t = mats[:m4].reshape((4, na, nh)), mats[m4:].reshape((4, nh, na))
+    a_f, b_f, ai_t, bi_t = m[0], m[1], m[2], m[3]
+    af_t, bf_t, a_i, b_i = m_t[0], m_t[1], m_t[2], m_t[3]
     field, start, rot = pupil[FIELD : FIELD + 2], pupil[START : START + 2], pupil[ROT : ROT + 2]
     amplitude, sample = pupil[AMPLITUDE], pupil[SAMPLE]
     support, pupil_weight = pupil[SUPPORT], pupil[WEIGHT]
@@ -670,8 +659,8 @@ def retrieve(
     q2_e = work[off : off + f8].reshape((2, na, 4, na))
     q2_o = work[off + f8 : off + 2 * f8].reshape((2, na, 4, na))
     off += 2 * f8
-    d_b = work[off : off + 8 * nh * npad].reshape((8, nh, npad))  # an inverse's output
-    off += 8 * nh * npad
+    d_b = work[off : off + p8].reshape((8, nh, nh))  # an inverse transform's output
+    off += p8
     x_2 = work[off : off + 2 * p8].reshape((4, nh, 4 * nh))
     off += 2 * p8
     z = work[off : off + 16 * na * nh]
