@@ -201,6 +201,7 @@ class GSConfig(Strict):
     min_trusted_radius_lod: float = Field(1.22, ge=0, le=100)
     min_even_diversity_ratio: float = Field(0.3, ge=0, le=10)
     converged_strehl: float = Field(0.95, ge=0, le=2)
+    converged_snr: float = Field(100.0, gt=0)
 
 
 class FFConfig(LoopParameters):

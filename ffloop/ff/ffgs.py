@@ -31,7 +31,8 @@ than F&F's start field did (relative misfit
 below ``max_misfit_ratio`` times the start's); or the diversity has too little even part to
 tell GS's even change from its twin (``min_even_diversity_ratio``). Once F&F's Strehl
 estimate says the loop has converged (``converged_strehl``), GS's change is weighted by how
-much better it explains the pair, ``1 - misfit_gs / misfit_ff``.
+much better it explains the pair, ``1 - misfit_gs / misfit_ff``, and, above an image S/N of
+``converged_snr``, by ``converged_snr / S/N``.
 """
 
 from __future__ import annotations
@@ -87,6 +88,14 @@ class GSSettings:
         does not hold (pixels, sampling, noise), not the bench. The change is weighted by
         the misfit gain ``1 - misfit_gs / misfit_ff`` (docs/paper-results.md). Below it, and
         above 1 (off: the estimate saturates at about 1), the whole change is used.
+    converged_snr : float
+        Once converged, an image whose S/N (the reference's peak at the image's flux over
+        F&F's noise estimate) is above this has GS's change weighted further by
+        ``converged_snr / S/N`` (> 0). The misfit left at convergence that GS removes is
+        then mostly the model's own error, which does not fall with the noise, while F&F's
+        noise, the part of F&F's estimate GS's window removes, does: at S/N ~6000 even the
+        misfit-weighted change cost row 9 of Table 1 a tenth of a point, at S/N 50 with the
+        filter off it gains 2.5 (docs/paper-results.md).
     """
 
     n_gs_iterations: int = 2
@@ -96,6 +105,7 @@ class GSSettings:
     min_trusted_radius_lod: float = 1.22
     min_even_diversity_ratio: float = 0.3
     converged_strehl: float = 0.95
+    converged_snr: float = 100.0
 
     def validate(self) -> None:
         if not (isinstance(self.n_gs_iterations, int) and 0 <= self.n_gs_iterations <= 50):
@@ -120,6 +130,8 @@ class GSSettings:
             )
         if not 0.0 <= self.converged_strehl <= 2.0:
             raise ValueError(f"converged_strehl must be in [0, 2], got {self.converged_strehl}")
+        if not self.converged_snr > 0.0:
+            raise ValueError(f"converged_snr must be > 0, got {self.converged_snr}")
 
 
 _GS_KEYS = frozenset(f.name for f in fields(GSSettings))
@@ -148,7 +160,7 @@ class FFGS:
         GS field (NaN when GS did not run).
     last_gs_weight : float
         The weight the last step gave GS's change (1: all of it, less once converged, see
-        ``converged_strehl``; 0 when the estimate is F&F's).
+        ``converged_strehl`` and ``converged_snr``; 0 when the estimate is F&F's).
     last_trusted_radius_px : float
         How far GS trusted the last image (focal pixels): the adaptive filter's cut-off,
         or with the filter off the one it would have had (``min_trusted_radius_lod``).
@@ -170,6 +182,7 @@ class FFGS:
         self.fov_px = fov = ff.fov_px
         self.pupil = ff.pupil
         self.a2 = ff.a2
+        self._a2_peak = float(ff.a2.max())
         self.basis = ff.basis
         self._support = (self.pupil > 0).astype(float)
 
@@ -506,11 +519,20 @@ class FFGS:
             self.coefficients[:] = self._ff.coefficients
             return
         if self._ff.last_strehl >= self.gs.converged_strehl:
-            self._weigh_change(1.0 - misfit / misfit_start)
+            snr_weight = min(1.0, self.gs.converged_snr / self._image_snr())
+            self._weigh_change(snr_weight * (1.0 - misfit / misfit_start))
         else:
             self.last_gs_weight = 1.0
         self.last_used_gs = True
         self._update_amplitude(sample)
+
+    def _image_snr(self) -> float:
+        """The last image's S/N as F&F sees it: the reference's peak at the image's flux
+        over the noise (``noise_sigma``, or F&F's estimate from the corners)."""
+        ff = self._ff
+        noise = self.settings.noise_sigma
+        noise = ff.last_noise_sigma if noise is None else noise
+        return ff.last_flux_scale * self._a2_peak / noise if noise > 0 else float("inf")
 
     def _weigh_change(self, weight: float) -> None:
         """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""

@@ -190,29 +190,56 @@ def test_the_first_step_after_a_reset_is_ffs_and_the_next_use_the_image_pair(ima
     assert not ffgs.last_used_gs
 
 
-def test_once_converged_it_keeps_of_gs_change_its_misfit_gain(images):
-    """These frames (0.1 rad per pixel) read as converged (F&F's Strehl estimate ~0.99): GS's
-    change to F&F's estimate is kept in proportion 1 - misfit_gs / misfit_ff, the command
-    lying that far from F&F's towards the whole GS one (the control law is linear in the
-    estimate). Turned off (converged_strehl above 1), all of it is kept."""
+def converged_commands(images, **gs) -> tuple[dict, FFGS]:
+    """The second step's command on the contract frames by F&F alone (``ff``), by FF-GS
+    keeping all of GS's change (``whole``) and by FF-GS with the converged gate always on
+    and ``gs`` (``weighted``, returned)."""
     _, ff = engines(n_gs_iterations=0)
     _, whole = engines(converged_strehl=2.0)
-    _, weighted = engines(converged_strehl=0.0)
+    _, weighted = engines(converged_strehl=0.0, **gs)
     first = engines()[0].step(images[0], np.zeros((N, N))).copy()
     commands = {}
     for name, engine in (("ff", ff), ("whole", whole), ("weighted", weighted)):
         engine.step(images[0], np.zeros((N, N)))
         commands[name] = engine.step(images[1], first).copy()
     assert whole.last_used_gs and whole.last_gs_weight == 1.0
-    weight = 1.0 - weighted.last_misfit_gs / weighted.last_misfit_ff
-    assert weighted.last_used_gs and 0.0 < weight < 0.9
-    assert weighted.last_gs_weight == pytest.approx(weight, rel=1e-9)
-    assert weighted.last_strehl >= GSSettings().converged_strehl
+    assert weighted.last_used_gs and weighted.last_strehl >= GSSettings().converged_strehl
     gs_change = commands["whole"] - commands["ff"]
     assert np.abs(gs_change).max() > 1e-3
+    # the control law is linear in the estimate: the command lies as far from F&F's
+    # towards the whole GS one as the weight says
     np.testing.assert_allclose(
-        commands["weighted"] - commands["ff"], weight * gs_change, rtol=0, atol=1e-9
+        commands["weighted"] - commands["ff"],
+        weighted.last_gs_weight * gs_change,
+        rtol=0,
+        atol=1e-9,
     )
+    return commands, weighted
+
+
+def test_once_converged_it_keeps_of_gs_change_its_misfit_gain(images):
+    """These frames (0.1 rad per pixel) read as converged (F&F's Strehl estimate ~0.99): GS's
+    change to F&F's estimate is kept in proportion 1 - misfit_gs / misfit_ff when the image's
+    S/N is below ``converged_snr`` (here set above the frames' ~6000). Turned off
+    (converged_strehl above 1), all of it is kept."""
+    _, weighted = converged_commands(images, converged_snr=1e5)
+    assert weighted._image_snr() < 1e5
+    weight = 1.0 - weighted.last_misfit_gs / weighted.last_misfit_ff
+    assert 0.0 < weight < 0.9
+    assert weighted.last_gs_weight == pytest.approx(weight, rel=1e-9)
+
+
+def test_once_converged_at_a_high_snr_it_keeps_less_of_gs_change(images):
+    """At the frames' S/N (~6000 as F&F reads it, Table 1 row 9's) the converged misfit GS
+    removes is mostly the model's own error: the misfit-gain weight is scaled down by
+    converged_snr / S/N (the gate before kept the whole misfit gain, ~0.3 here)."""
+    _, weighted = converged_commands(images)
+    weight = 1.0 - weighted.last_misfit_gs / weighted.last_misfit_ff
+    assert 0.0 < weighted.last_gs_weight < 0.1 * weight
+    snr = weighted._image_snr()
+    assert 1000 < snr < 1e5
+    expected = weight * GSSettings().converged_snr / snr
+    assert weighted.last_gs_weight == pytest.approx(expected, rel=1e-9)
 
 
 def test_without_the_filter_gs_trusts_the_image_as_the_filter_would(images):
@@ -244,6 +271,7 @@ def test_its_settings_are_validated_and_named(images):
         {"amplitude_smoothing_px": -1.0},
         {"min_trusted_radius_lod": -1.0},
         {"converged_strehl": -0.1},
+        {"converged_snr": 0.0},
     ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ffgs.update(**bad, gain=0.25)
