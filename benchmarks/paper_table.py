@@ -2,7 +2,7 @@
 assumptions bend (issue 17), for F&F and FF-GS side by side.
 
 Usage: python benchmarks/paper_table.py [--seeds 0-9] [--few-seeds 0-2] [--noise-seeds 5]
-       [--rows 1,9,xlwe] [--no-fig5] [--engines ff,ff-gs] [--iterations 25]
+       [--rows 1,9,xlwe] [--no-fig5] [--fig5-snr 50,100] [--engines ff,ff-gs] [--iterations 25]
        [--bend-iterations 30] [--jobs 2] [--json] [--set KEY=VALUE ...]
 
 The paper's rows run the closed loop on the simulated MITHIC bench (677 nm, clear pupil, SLM,
@@ -398,6 +398,17 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def parse_snr(text: str) -> list[float]:
+    """``50,100`` -> [50, 100] (integers stay integers: they name the cases)."""
+    try:
+        values = [float(p) for p in text.split(",") if p.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an S/N list: {text!r} (e.g. 50,100)") from None
+    if not values or min(values) <= 0:
+        raise argparse.ArgumentTypeError(f"not an S/N list: {text!r} (e.g. 50,100)")
+    return [int(v) if v.is_integer() else v for v in values]
+
+
 def parse_rows(text: str) -> list[str]:
     """``1,9,xlwe``, ``paper`` (Table 1's rows), ``bend`` (:data:`BEND_ROWS`), ``all`` or
     ``none``."""
@@ -582,6 +593,13 @@ def main() -> None:
         default=list(ALGORITHMS),
         help=f"ff.algorithm values, side by side (default {','.join(ALGORITHMS)})",
     )
+    parser.add_argument(
+        "--fig5-snr",
+        type=parse_snr,
+        default=list(FIG5_SNR),
+        metavar="LIST",
+        help=f"the S/N of the Fig. 5 sweep, e.g. 50,100 (default {','.join(map(str, FIG5_SNR))})",
+    )
     parser.add_argument("--iterations", type=int, default=25, help="iterations (default 25)")
     parser.add_argument(
         "--bend-iterations",
@@ -604,7 +622,7 @@ def main() -> None:
         parser.error("--noise-seeds must be >= 0, --jobs and the iterations >= 1")
     seeds = [] if args.no_draws else args.seeds
     few = None if args.few_seeds is None or args.no_draws else args.few_seeds
-    fig5_snr = FIG5_SNR if args.fig5 else ()
+    fig5_snr = args.fig5_snr if args.fig5 else ()
     n_runs = 0
     for table, key in cases(args.rows, fig5_snr, args.iterations, args.bend_iterations):
         draws = len(seeds if few is None or key not in SLOW_ROWS else few)

@@ -106,3 +106,7 @@ def test_unknown_rows_engines_and_bad_seed_lists_are_refused(paper_table) -> Non
         paper_table.parse_rows("1,3")
     with pytest.raises(argparse.ArgumentTypeError):
         paper_table.parse_engines("ff,gs")
+    assert paper_table.parse_snr("50,100,2.5") == [50, 100, 2.5]
+    for bad in ("50,x", "0", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            paper_table.parse_snr(bad)
