@@ -93,9 +93,8 @@ class GSSettings:
         F&F's noise estimate) is above this has GS's change weighted further by
         ``converged_snr / S/N`` (> 0). The misfit left at convergence that GS removes is
         then mostly the model's own error, which does not fall with the noise, while F&F's
-        noise, the part of F&F's estimate GS's window removes, does: at S/N ~6000 even the
-        misfit-weighted change cost row 9 of Table 1 a tenth of a point, at S/N 50 with the
-        filter off it gains 2.5 (docs/paper-results.md).
+        noise, the part of F&F's estimate GS's window removes, does (docs/paper-results.md:
+        Table 1 row 9 against Fig. 5 at S/N 50 with the filter off).
     """
 
     n_gs_iterations: int = 2
