@@ -21,7 +21,7 @@ The fast engine is told the applied command (which holds ``u``); what it integra
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -100,6 +100,8 @@ def mode_response(
 
 # What the slow engine keeps of its own when the fast engine's settings change.
 _SLOW_OWN = ("noise_sigma", "filter")
+# What the slow F&F takes of a change: F&F's settings only (an FF-GS fast engine has more).
+_SLOW_TAKES = frozenset(f.name for f in fields(FFSettings)) - set(_SLOW_OWN)
 
 
 class SlowStackedEngine(EngineWrapper):
@@ -168,7 +170,7 @@ class SlowStackedEngine(EngineWrapper):
 
     def update(self, **changes: object) -> None:
         self.engine.update(**changes)
-        slow = {k: v for k, v in changes.items() if k not in _SLOW_OWN}
+        slow = {k: v for k, v in changes.items() if k in _SLOW_TAKES}
         if slow:
             self.slow.update(**slow)
 

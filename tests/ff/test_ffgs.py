@@ -26,7 +26,9 @@ images = contract.images  # the contract's frames, a fixture here too
 def sphere_loop(n_gs_iterations: int, overrides: tuple[str, ...] = ()) -> ClosedLoop:
     # Leak 0, as measured for the thresholds below: with the SPHERE configuration's 0.01 the
     # amplitude estimate moves more slowly (a dimmed-quadrant ratio of 0.98 after 40 frames).
-    cfg = load_config(SPHERE, ['ff.algorithm="ff-gs"', "ff.leak=0", *overrides])
+    cfg = load_config(
+        SPHERE, ['ff.algorithm="ff-gs"', "ff.leak=0", "ff.slow_stack_frames=0", *overrides]
+    )
     loop = ClosedLoop(cfg)
     loop.engine.update(n_gs_iterations=n_gs_iterations)
     return loop

@@ -173,3 +173,16 @@ def test_the_configuration_turns_it_on():
 def test_bad_slow_settings_are_refused_with_their_reason(overrides, match):
     with pytest.raises(ConfigError, match=match):
         ff_engine(load_config(DTTS, overrides))
+
+
+def test_an_ff_gs_engine_under_the_slow_path_takes_its_own_settings_at_run_time():
+    # The slow engine is an F&F: a change only FF-GS knows goes to the fast engine alone,
+    # and one both know reaches both.
+    engine = ff_engine(load_config(DTTS, ['ff.algorithm="ff-gs"']))
+    assert isinstance(engine, SlowStackedEngine)
+    engine.update(n_gs_iterations=1, gain=0.2)
+    assert engine.engine.gs.n_gs_iterations == 1
+    assert engine.settings.gain == 0.2
+    assert engine.slow.settings.gain == 0.2
+    with pytest.raises(ValueError):
+        engine.update(gain=-1.0)
