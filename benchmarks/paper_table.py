@@ -132,12 +132,15 @@ def dim_quadrant(bench: OpticalBench, reflectivity: float = 0.7) -> None:
     bench.set_apodisation(np.where((x > 0) & (y > 0), np.sqrt(reflectivity), 1.0))
 
 
+# SPHERE's slow path steps once per 50 frames, and keeps the fast loop out of its modes: the
+# 30-iteration rows compare the engines' own convergence, as they were measured.
+FAST_LOOP_ONLY = ("ff.slow_stack_frames=0",)
 # Where F&F's assumptions (small phase, real even pupil) bend, issue 17:
 # name: (configuration, overrides, bench change before the run or None, what it is)
 BEND_ROWS: dict[str, tuple[str, list[str], Callable[[OpticalBench], None] | None, str]] = {
     "xlwe": (
         "sphere-dtts-sim",
-        ['bench.lwe_pattern="extreme"', "bench.lwe_pv_nm=600", "bench.snr=500"],
+        ['bench.lwe_pattern="extreme"', "bench.lwe_pv_nm=600", "bench.snr=500", *FAST_LOOP_ONLY],
         None,
         "extreme LWE: 600 nm piston on two opposite quadrants, SPHERE at 1536 nm, S/N 500",
     ),
@@ -149,7 +152,7 @@ BEND_ROWS: dict[str, tuple[str, list[str], Callable[[OpticalBench], None] | None
     ),
     "quadrant": (
         "sphere-dtts-sim",
-        [],
+        [*FAST_LOOP_ONLY],
         dim_quadrant,
         "VLT pupil, one quadrant's reflectivity 30 % lower, SPHERE, S/N 50",
     ),
