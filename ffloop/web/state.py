@@ -239,13 +239,18 @@ class LiveState:
                 return
             self.status = _trim_status(status)
             for name, node in self.status["nodes"].items():
-                # Lost means gone after being seen (not yet up at start-up is not news).
+                # Lost means gone after being seen (not yet up at start-up is not news), by
+                # this view or by the control node (``last_seen_s``): its checks run more
+                # often than the view asks, and a node can come up and die between two of
+                # the view's requests.
                 if node["alive"]:
                     self._seen_alive.add(name)
                     if name in self._lost:
                         self._lost.discard(name)
                         self._add_event(now, "node_back", "control", {"target": name})
-                elif name in self._seen_alive and name not in self._lost:
+                elif name not in self._lost and (
+                    name in self._seen_alive or node["last_seen_s"] is not None
+                ):
                     self._lost.add(name)
                     fields = {"target": name, "last_seen_s": node["last_seen_s"]}
                     self._add_event(now, "node_lost", "control", fields)

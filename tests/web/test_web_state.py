@@ -190,9 +190,19 @@ def test_a_restarted_worker_clears_what_the_dead_one_showed():
     assert state.snapshot()["worker_runs"] == 2  # going up again is no restart
 
 
-def _status(alive: dict[str, bool], worker_uptime_s: float = 5.0, **extra):
+def _status(
+    alive: dict[str, bool],
+    worker_uptime_s: float = 5.0,
+    never_seen: frozenset = frozenset(),
+    **extra,
+):
+    """A control node's status reply; the nodes in ``never_seen`` it has never heard from."""
     nodes = {
-        name: {"alive": up, "last_seen_s": 0.1 if up else 4.0, "uptime_s": worker_uptime_s}
+        name: {
+            "alive": up,
+            "last_seen_s": None if name in never_seen else 0.1 if up else 4.0,
+            "uptime_s": worker_uptime_s,
+        }
         for name, up in alive.items()
     }
     return {"loop": "closed", "iteration": 7, "strehl_estimate": 0.9, "nodes": nodes, **extra}
@@ -201,7 +211,8 @@ def _status(alive: dict[str, bool], worker_uptime_s: float = 5.0, **extra):
 def test_nodes_lost_and_back_come_from_the_status_and_become_events():
     state = LiveState()
     everyone = {"camera": True, "worker": True, "actuator": True}
-    state.update_status(_status({**everyone, "worker": False}), now_s=0.5)  # not up yet
+    not_up_yet = _status({**everyone, "worker": False}, never_seen=frozenset({"worker"}))
+    state.update_status(not_up_yet, now_s=0.5)
     state.update_status(_status(everyone), now_s=1.0)
     assert state.snapshot()["nodes"]["worker"] == {
         "alive": True,
@@ -219,6 +230,26 @@ def test_nodes_lost_and_back_come_from_the_status_and_become_events():
     state.update_status(None, "no reply in 2 s", now_s=4.0)
     snap = state.snapshot(now_s=4.5)
     assert snap["status_error"] == "no reply in 2 s" and snap["status_age_s"] == 0.5
+
+
+def test_a_node_the_control_node_saw_is_lost_though_this_view_never_saw_it_alive():
+    """The control node checks the nodes more often than the view asks it: a node can come up
+    and die between two of the view's requests, and it was still lost, not never up."""
+    state = LiveState()
+    everyone = {"camera": True, "worker": True, "actuator": True}
+    not_up_yet = _status({**everyone, "worker": False}, never_seen=frozenset({"worker"}))
+    state.update_status(not_up_yet, now_s=0.5)
+    assert state.snapshot()["events"] == []
+    state.update_status(_status({**everyone, "worker": False}), now_s=3.0)  # seen, now gone
+    (lost,) = state.snapshot()["events"]
+    assert lost["event"] == "node_lost" and lost["fields"] == {
+        "target": "worker",
+        "last_seen_s": 4.0,
+    }
+    state.update_status(_status({**everyone, "worker": False}), now_s=4.0)
+    assert len(state.snapshot()["events"]) == 1  # one loss, however many replies say so
+    state.update_status(_status(everyone), now_s=5.0)
+    assert [e["event"] for e in state.snapshot()["events"]] == ["node_lost", "node_back"]
 
 
 def test_restored_settings_are_shown_when_the_status_has_them():
