@@ -47,6 +47,13 @@ __all__ = [
     "work_size",
 ]
 
+# A kernel that another kernel calls runs as one of two compiled copies: its own, or the copy
+# numba links into the caller. A process that compiled it runs its own; one that loaded the
+# caller from numba's cache runs the caller's. LLVM optimises the two apart, so with
+# reassociation, contraction, reciprocals or approximate functions allowed they round
+# differently, and a replay in another process would differ from the loop
+# (docs/recording.md). Such kernels take only the flags that change nothing on finite numbers.
+CALLEE_FASTMATH = {"nnan", "ninf"}
 TINY = 1e-12  # a modulus below this has no phase to keep: the pixel is left alone
 SY = np.array([1.0, 1.0, -1.0, -1.0])
 SX = np.array([1.0, -1.0, 1.0, -1.0])
@@ -346,7 +353,7 @@ def _modulus_change(
     return keep * (d * d), re * g, im * g  # type: ignore[return-value]
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _focal_pass(
     w_e: np.ndarray,
     w_o: np.ndarray,
@@ -411,7 +418,7 @@ def _focal_pass(
     return misfit
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _focal_misfit(
     w_e: np.ndarray, w_o: np.ndarray, scale: float, focal: np.ndarray, weight: np.ndarray
 ) -> float:
@@ -444,7 +451,7 @@ def _focal_misfit(
     return misfit
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _pupil_pass(
     blocks: np.ndarray,
     constrain: bool,
@@ -495,7 +502,7 @@ def _pupil_pass(
             f_im[q, k] = er * ci + ei * cr
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _fold_field(
     field: np.ndarray, weight: np.ndarray, rotate: bool, rot: np.ndarray, x_out: np.ndarray
 ) -> None:
@@ -527,7 +534,7 @@ def _fold_field(
             x_out[3, j, i], x_out[3, j, h + i] = oor, ooi
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
     """sum |F|^2 over the focal pixels of a transform's output."""
     na = weight.shape[1]
