@@ -382,7 +382,7 @@ def _focal_pass(
     wi, win = focal[0], focal[1]
     misfit = 0.0
     for u in range(na):
-        part = np.float32(0.0)  # float32 partial sums of a row: the loop vectorises
+        part = np.float32(0.0)  # float32 partial sums of a row, in order (CALLEE_FASTMATH)
         # One row, its eight folds interleaved in ``row``: stores into eight rows of
         # ``x_out`` would need more run-time alias checks than LLVM vectorises with.
         for v in range(na):
