@@ -7,9 +7,10 @@ from itertools import pairwise
 
 import numpy as np
 import pytest
-from recording_helpers import record_closed_loop, rewrite
+from recording_helpers import CONFIGS, record_closed_loop, rewrite
 
 from ffloop.cli import main
+from ffloop.config import load_config
 from ffloop.ff.configure import ff_geometry
 from ffloop.metrics import residual_rms
 from ffloop.record.recording import Recording
@@ -191,3 +192,23 @@ def test_replay_says_a_gain_cannot_show_in_an_open_loop_replay(loop_recording, c
 def test_replay_command_refuses_a_bad_override(loop_recording, capsys):
     assert main(["replay", str(loop_recording), "--set", "ff.gain=3"]) == 2
     assert "ff.gain" in capsys.readouterr().err
+
+
+def test_the_slow_path_on_stacked_frames_replays_as_the_loop_ran(tmp_path):
+    # SPHERE's slow path in blocks of 4 frames, so that 13 steps hold three slow steps.
+    text = (CONFIGS / "sphere-dtts-sim.toml").read_text()
+    text = text.replace("slow_stack_frames = 50", "slow_stack_frames = 4", 1)
+    assert "slow_stack_frames = 4" in text
+    path = tmp_path / "sphere.toml"
+    path.write_text(text)
+    cfg = load_config(path)
+    record_closed_loop(cfg, 13, tmp_path / "rec", text)
+    rec = Recording.open(tmp_path / "rec")
+    result = replay(rec, rec.config())
+    assert result.same_config and len(result.steps) == 13
+    assert all(s.baseline_vs_recorded_rad < 1e-12 for s in result.steps)
+    # Without the slow path the same frames give other commands (the fast loop then also
+    # integrates the slow modes): the replay above ran the slow path, not the fast loop alone.
+    fast = replay(rec, rec.config(["ff.slow_stack_frames=0"]), rec.config())
+    assert all(s.baseline_vs_recorded_rad < 1e-12 for s in fast.steps)
+    assert min(s.trial_vs_recorded_rad for s in fast.steps) > 1e-6
