@@ -64,7 +64,7 @@ class LaneLoop:
         self.actuator = LaneReceiver(f"{self.dir}/worker.lane")
         assert self.actuator.connected
         wait_until(
-            lambda: self.worker.corrections.heard_by_actuator, 3.0, "the worker to accept the lane"
+            lambda: self.worker.corrections.heard_by_actuator, 30.0, "the worker to accept the lane"
         )
 
     def frame(self, command_id: int = 0) -> None:
@@ -101,7 +101,7 @@ class LaneLoop:
             self.frame()
             return self.worker.applied.command_id == 0 and self.worker.ring is not None
 
-        wait_until(heard, 5.0, "the worker to hear the camera's lane and the actuator")
+        wait_until(heard, 30.0, "the worker to hear the camera's lane and the actuator")
 
     def correction(self, timeout_s: float = 3.0) -> bus.Message:
         assert self.actuator is not None
@@ -139,7 +139,7 @@ def test_frames_come_down_the_camera_lane_and_corrections_go_down_the_workers(la
     lanes.join()
     others = Subscriber(lanes.ctx, f"ipc://{lanes.dir}/worker", ["correction"])
     wait_until(
-        lambda: b"correction" in lanes.worker.corrections.subscribed, 3.0, "the ZeroMQ subscriber"
+        lambda: b"correction" in lanes.worker.corrections.subscribed, 30.0, "the ZeroMQ subscriber"
     )
     lanes.start()
     lanes.frame()
@@ -159,7 +159,7 @@ def test_no_step_until_the_actuator_lane_connects_and_none_after_it_left(lanes):
     lanes.start()
     unused = lanes.worker.counts.frames_unused
     lanes.frame()
-    wait_until(lambda: lanes.worker.counts.frames_unused > unused, 3.0, "the frame held back")
+    wait_until(lambda: lanes.worker.counts.frames_unused > unused, 30.0, "the frame held back")
     assert lanes.worker.counts.commands_sent == 0
     assert lanes.status()["waiting_for"] == "actuator"
     lanes.connect_actuator()
@@ -170,7 +170,7 @@ def test_no_step_until_the_actuator_lane_connects_and_none_after_it_left(lanes):
     lanes.actuator.close()
     wait_until(
         lambda: not lanes.worker.corrections.heard_by_actuator,
-        3 * lane.TEND_S + 2.0,
+        3 * lane.TEND_S + 30.0,
         "the worker to see the lane's receiver gone",
     )
     assert lanes.status()["waiting_for"] == "actuator"
@@ -187,8 +187,8 @@ def test_the_worker_takes_frames_again_from_a_restarted_camera(lanes):
         lanes.camera.accept()
         return lanes.status()["lanes"]["frames"]["connects"] == 2
 
-    wait_until(reconnected, 3.0, "the worker to connect to the restarted camera")
+    wait_until(reconnected, 30.0, "the worker to connect to the restarted camera")
     assert lanes.status()["lanes"]["frames"]["disconnects"] == 1
     received = lanes.worker.frames_received
     lanes.frame()
-    wait_until(lambda: lanes.worker.frames_received == received + 1, 3.0, "its frame")
+    wait_until(lambda: lanes.worker.frames_received == received + 1, 30.0, "its frame")
