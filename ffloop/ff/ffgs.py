@@ -379,9 +379,7 @@ class FFGS:
         else:
             # No filter for F&F: GS still trusts each pixel as the filter would, from F&F's
             # noise estimate of this image (unfiltered, it fits the noise of the outer rings).
-            noise = self.settings.noise_sigma
-            noise = ff.last_noise_sigma if noise is None else noise
-            self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, noise)
+            self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, self._noise_sigma())
             f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
             windowed = True  # that window, applied as take_ff reads the frame
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
@@ -524,10 +522,13 @@ class FFGS:
     def _image_snr(self) -> float:
         """The last image's S/N as F&F sees it: the reference's peak at the image's flux
         over the noise (``noise_sigma``, or F&F's estimate from the corners)."""
-        ff = self._ff
+        noise = self._noise_sigma()
+        return self._ff.last_flux_scale * self._a2_peak / noise if noise > 0 else float("inf")
+
+    def _noise_sigma(self) -> float:
+        """The image's noise: ``noise_sigma``, or F&F's estimate from the last frame's corners."""
         noise = self.settings.noise_sigma
-        noise = ff.last_noise_sigma if noise is None else noise
-        return ff.last_flux_scale * self._a2_peak / noise if noise > 0 else float("inf")
+        return self._ff.last_noise_sigma if noise is None else noise
 
     def _weigh_change(self, weight: float) -> None:
         """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""
