@@ -33,8 +33,6 @@ def run(
     config: Path, overrides: list[str], focus_nm: float, iterations: int, held: bool
 ) -> np.ndarray:
     """Per iteration: residual to the target (nm), true RMS (nm), true focus (nm), Strehl."""
-    # A target refuses the slow path (ffloop.config): both runs go without it.
-    overrides = [*overrides, "ff.slow_stack_frames=0"]
     target = [f"ff.target_modes_nm.4={focus_nm}"]
     loop = ClosedLoop(load_config(config, [*overrides, *target]))
     if not held:

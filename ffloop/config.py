@@ -246,23 +246,14 @@ class FFConfig(LoopParameters):
         return value
 
     @model_validator(mode="after")
-    def _slow_stack_alone(self) -> Self:
-        # The probe and the target add the engine's estimate in their directions back to what
-        # it integrates, as the slow path does in its modes: where they overlap it would be
-        # added back twice, and the loop ramps there (docs/control.md).
-        others = [
-            name
-            for name, on in (
-                ("ff.probe_rms_nm", self.probe_rms_nm > 0),
-                ("ff.target_modes_nm", bool(self.target_modes_nm)),
-                ("ff.target_file", self.target_file is not None),
-            )
-            if on
-        ]
-        if self.slow_stack_frames and others:
+    def _slow_stack_without_a_probe(self) -> Self:
+        # The probe adds the engine's reading of it back to what the engine integrates, as
+        # the slow path does in its modes: where they overlap it would be added back twice
+        # (docs/control.md). The target tells the slow path the direction it holds instead.
+        if self.slow_stack_frames and self.probe_rms_nm > 0:
             raise ValueError(
                 f"ff.slow_stack_frames = {self.slow_stack_frames} cannot run with "
-                f"{', '.join(others)}: set ff.slow_stack_frames = 0 to use them"
+                "ff.probe_rms_nm: set ff.slow_stack_frames = 0 to use it"
             )
         return self
 

@@ -15,6 +15,13 @@ wrapper, integrated once per block with its own gain and leak; the fast engine i
 them (its gain times its estimate there is added back each step, as the probe's lock-in does),
 so no mode is corrected by both.
 
+A wrapper outside that holds a direction of its own (the target's ``t``,
+:mod:`ffloop.ff.target`) says so through :meth:`SlowStackedEngine.hold_out`: the slow path
+then works in its modes' part orthogonal to that direction (the span of ``e_i - t_i t`` over
+the slow modes ``i``), both in what it corrects and in what it keeps the fast engine out of.
+Each direction of the modes is then held by one controller and its estimate added back once
+(docs/control.md, "The slow path and a target").
+
 The fast engine is told the applied command (which holds ``u``); what it integrates excludes
 ``u``. A frame the engine refuses raises before anything is stacked.
 """
@@ -141,6 +148,13 @@ class SlowStackedEngine(EngineWrapper):
         # The slow modes (1.0 per mode, else 0.0), chosen at the first frame after a reset
         # from the S/N it has.
         self.slow_modes: np.ndarray | None = None
+        # Unit modal directions a wrapper outside holds by itself (hold_out).
+        self.held = np.zeros((0, n_modes))
+        # What the slow path holds, from the slow modes and ``held`` (_hold_slow_modes):
+        # orthonormal modal directions (rows), their synthesis maps, their projector.
+        self._directions = np.zeros((0, n_modes))
+        self._direction_maps = np.zeros((0, n * n))
+        self._projector = np.zeros((n_modes, n_modes))
         self.u = np.zeros(n_modes)  # the slow correction's coefficients, rad (basis units)
         self.offset = np.zeros((n, n))  # u's synthesis: what the returned command adds
         self._applied_offset = np.zeros((n, n))  # the offset of the last returned command
@@ -162,6 +176,33 @@ class SlowStackedEngine(EngineWrapper):
         self.offset[:] = 0.0
         self._applied_offset[:] = 0.0
         self._first = False
+
+    def hold_out(self, direction: np.ndarray) -> None:
+        """A wrapper outside holds the modal ``direction`` by itself (and adds back the fast
+        engine's estimate along it): the slow path neither corrects along it nor keeps the
+        fast engine out of it."""
+        d = np.asarray(direction, dtype=float)
+        if d.shape != self.u.shape or not np.linalg.norm(d) > 0.0:
+            raise ValueError(f"a held direction is a nonzero vector of {self.u.size} modes")
+        self.held = np.vstack([self.held, d / np.linalg.norm(d)])
+        if self.slow_modes is not None:
+            self._hold_slow_modes()
+        super().hold_out(direction)
+
+    def _hold_slow_modes(self) -> None:
+        """The slow path's directions: the slow modes, less their part along ``held``."""
+        assert self.slow_modes is not None
+        rows = np.eye(len(self.u))[self.slow_modes > 0]
+        if len(self.held):
+            rows -= (rows @ self.held.T) @ self.held
+            _, sizes, directions = np.linalg.svd(rows, full_matrices=False)
+            # A held direction inside the slow modes takes one of them: drop it.
+            rows = directions[sizes > 1e-6]
+        # Without a held direction these are the modes' own unit rows: the products with
+        # them below are exact, as indexing the slow modes would be.
+        self._directions = rows
+        self._direction_maps = rows @ self._synthesis
+        self._projector = rows.T @ rows
 
     def resync(self, command_rad: np.ndarray | None = None) -> None:
         # The stack keeps its frames: each was stacked with the command applied for it,
@@ -192,9 +233,11 @@ class SlowStackedEngine(EngineWrapper):
             self._first = False
         if self.slow_modes is None:
             self.slow_modes = self._choose_modes(image, s)
+            self._hold_slow_modes()
             self._take_over_slow_modes()
         # Keep the fast engine out of the slow modes: add back what it integrated there.
-        np.multiply(e.coefficients, s.gain * self.slow_modes, out=self._keep_out)
+        np.matmul(self._projector, e.coefficients, out=self._keep_out)
+        self._keep_out *= s.gain
         np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
         self._engine_command += self._kept_out_map
         e.resync(self._engine_command)
@@ -220,7 +263,7 @@ class SlowStackedEngine(EngineWrapper):
         self.blocks += 1
         assert self.slow_modes is not None  # chosen at the block's first frame
         ss = self.slow_settings
-        c = self.slow.coefficients.astype(float) * self.slow_modes
+        c = self._projector @ self.slow.coefficients.astype(float)
         self.u *= 1.0 - fast.leak
         self.u -= ss.gain * c
         np.matmul(self.u, self._synthesis, out=self.offset.ravel())
@@ -240,15 +283,13 @@ class SlowStackedEngine(EngineWrapper):
         """Move what the fast engine's command holds in the slow modes into ``u`` (after a
         reset or a new engine the corrector's whole command is the fast engine's): the
         command is the same, and the slow path alone holds those modes from now on."""
-        assert self.slow_modes is not None
-        slow = np.flatnonzero(self.slow_modes)
-        if slow.size == 0:
+        if len(self._directions) == 0:
             return
-        maps = self._synthesis[slow]
+        maps = self._direction_maps
         weighted = maps * self.engine.pupil.ravel()
         held = np.linalg.solve(weighted @ maps.T, weighted @ self._engine_command.ravel())
         self._engine_command -= (held @ maps).reshape(self._engine_command.shape)
-        self.u[slow] += held
+        self.u += held @ self._directions
         np.matmul(self.u, self._synthesis, out=self.offset.ravel())
 
 

@@ -141,6 +141,11 @@ class TargetedEngine(EngineWrapper):
         self._mft = mft_matrix(n, engine.fov_px, g.sampling_px_per_lod)
         if self.has_even:
             self._calibrate(t_map)
+            # A wrapper inside that holds modes of its own (the slow path) leaves t to this
+            # one: the engine's estimate along t is then added back once, here.
+            hold_out = getattr(engine, "hold_out", None)
+            if hold_out is not None:
+                hold_out(self.t)
         self.u = 0.0  # the coefficient put on t (rad RMS)
         self.c_estimate = float("nan")  # the last demodulated reading of c
         self._sign = 1.0  # dither sign of the command last returned

@@ -3,7 +3,8 @@
 The probe (``ffloop.ff.probe``) and the target (``ffloop.ff.target``) change what an engine
 is told and what it returns, through the :class:`~ffloop.ff.engines.Engine` protocol only. A
 wrapper sets ``engine`` and writes ``step``, ``reset`` and ``resync``; the protocol's
-attributes, ``prime`` and ``update`` are the wrapped engine's.
+attributes, ``prime`` and ``update`` are the wrapped engine's, and ``hold_out`` tells the
+wrappers inside of a direction one outside holds.
 """
 
 from __future__ import annotations
@@ -56,6 +57,15 @@ class EngineWrapper:
 
     def update(self, **changes: Any) -> None:
         self.engine.update(**changes)
+
+    def hold_out(self, direction: np.ndarray) -> None:
+        """A wrapper outside this one holds the modal ``direction`` by itself: passed on to
+        the wrappers inside that hold directions of their own (the slow path,
+        :meth:`ffloop.ff.slow_stack.SlowStackedEngine.hold_out`), which then leave it alone.
+        An engine has no such method: it holds nothing of its own."""
+        inner = getattr(self.engine, "hold_out", None)
+        if inner is not None:
+            inner(direction)
 
     # A wrapper whose commands add something of its own to the engine's: after a resync to
     # the applied command its next step takes that part out again (``_first``).

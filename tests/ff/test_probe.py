@@ -18,7 +18,7 @@ N, FOV, Q = 40, 32, 3.5
 NM = 2 * np.pi / 1536.0  # rad per nm
 PROBE_RAD = 20 * NM
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
-# A probe or a target refuses the SPHERE configuration's slow path (ffloop.config).
+# A probe refuses the SPHERE configuration's slow path (ffloop.config).
 FAST_ONLY = "ff.slow_stack_frames=0"
 
 

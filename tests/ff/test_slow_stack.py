@@ -122,15 +122,42 @@ def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
     assert engine.stacked == 1
 
 
-@pytest.mark.parametrize(
-    "other", ["ff.probe_rms_nm=10", "ff.target_modes_nm.4=20", "ff.target_file=target.fits"]
-)
-def test_a_probe_or_a_target_refuses_the_slow_path(other):
-    """Each adds the engine's estimate back in its own direction, as the slow path does in
-    its modes: together the overlap would be added back twice."""
-    with pytest.raises(ConfigError, match=r"slow_stack_frames = 50 cannot run with ff\."):
-        load_config(DTTS, ["ff.slow_stack_frames=50", other])
+def test_a_probe_refuses_the_slow_path():
+    """The probe adds the engine's reading of it back in its own directions, as the slow path
+    does in its modes: together the overlap would be added back twice."""
+    with pytest.raises(ConfigError, match=r"slow_stack_frames = 50 cannot run with ff\.probe"):
+        load_config(DTTS, ["ff.slow_stack_frames=50", "ff.probe_rms_nm=10"])
     load_config(DTTS, ["ff.slow_stack_frames=0", "ff.probe_rms_nm=10"])
+
+
+@pytest.mark.parametrize("target", ["ff.target_modes_nm.4=20", "ff.target_file=target.fits"])
+def test_a_target_runs_with_the_slow_path(target):
+    # The target tells the slow path the direction it holds (SlowStackedEngine.hold_out).
+    load_config(DTTS, ["ff.slow_stack_frames=50", target])
+
+
+def test_a_held_direction_is_left_to_whoever_holds_it():
+    """Every mode slow, and the one the aberration is in held outside (as the target holds
+    its direction): the slow path corrects nothing along it and does not keep the fast
+    engine out of it, so the fast engine corrects it, and the slow path still holds the
+    other modes (the fast engine's part of the command stays out of them)."""
+    engine = SlowStackedEngine(_fast(), SlowStackSettings(frames=4, response_below=1.0))
+    held = np.zeros(len(engine.basis))
+    held[VISIBLE_MODE] = 2.0  # any size: a direction
+    engine.hold_out(held)
+    per_rad = np.sqrt(engine.pupil.sum())
+    bench = _Bench(engine, 0.2 * per_rad * engine.basis[VISIBLE_MODE])
+    applied = np.zeros((N, N))
+    for _ in range(12):
+        applied = engine.step(bench.image(applied), applied).copy()
+    assert engine.blocks == 3
+    assert abs(engine.u[VISIBLE_MODE]) < 1e-12
+    assert len(engine._directions) == len(engine.basis) - 1
+    mode = engine.basis[VISIBLE_MODE] * engine.pupil
+    own = applied - engine.offset  # the fast engine's part
+    assert float(np.vdot(mode, own)) / (0.2 * per_rad) < -0.5  # it corrects the aberration
+    others = np.delete(engine.basis, VISIBLE_MODE, axis=0) * engine.pupil
+    assert np.abs(others.reshape(len(others), -1) @ own.ravel()).max() < 0.05 * per_rad
 
 
 def test_a_reset_keeps_the_slow_correction_on_the_corrector():

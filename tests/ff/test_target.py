@@ -10,6 +10,7 @@ from astropy.io import fits
 from ffloop.config import ConfigError, load_config
 from ffloop.ff.configure import engine_factory, ff_engine, ff_geometry, ff_settings
 from ffloop.ff.engine import FastAndFurious, FFGeometry
+from ffloop.ff.slow_stack import SlowStackedEngine
 from ffloop.ff.target import TargetedEngine, TargetSettings, load_target_file, target_map_rad
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.modes import zernike
@@ -19,7 +20,7 @@ N, FOV, Q = 40, 32, 3.5
 WAVELENGTH_NM = 1536.0
 NM = 2 * np.pi / WAVELENGTH_NM  # rad per nm
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
-# A probe or a target refuses the SPHERE configuration's slow path (ffloop.config).
+# The SPHERE configuration's fast loop alone; with its slow path: the tests that say so.
 FAST_ONLY = "ff.slow_stack_frames=0"
 SNR = 200.0
 
@@ -74,6 +75,38 @@ def test_an_engine_ignoring_the_target_fails_the_same_check():
     plain = FastAndFurious(FFGeometry(pupil=pupil, fov_px=FOV, sampling_px_per_lod=Q))
     focus = _run(plain, pupil, 200)
     assert abs(focus[-100:].mean() - 20.0) > 10.0
+
+
+def _block_means(focus: np.ndarray, block: int = 100) -> np.ndarray:
+    return focus[: len(focus) // block * block].reshape(-1, block).mean(axis=1)
+
+
+def test_the_slow_path_holds_the_target_without_ramping_past_it():
+    """The SPHERE configuration as it is (its slow path on) with ``ff.target_modes_nm.4 =
+    20``: the focus reaches 20 nm and stays there over 1000 iterations. The slow path leaves
+    the target's direction to the target (SlowStackedEngine.hold_out); when both added the
+    fast engine's estimate back where the slow modes overlap it, the fast engine integrated
+    the focus it saw, and the focus ramped to 62 nm by iteration 600 (100-iteration means
+    33 44 47 52 62 60 54 44 32 nm). With the slow path leaving t alone the means are 19.5
+    to 22 nm: tolerance 4 nm on the mean, 6 nm on each block after the first."""
+    engine = ff_engine(load_config(DTTS, ["ff.target_modes_nm.4=20"]))
+    assert isinstance(engine, TargetedEngine) and isinstance(engine.engine, SlowStackedEngine)
+    focus = _run(engine, engine.pupil, 1000)
+    slow = engine.engine
+    assert slow.blocks > 0 and slow.slow_modes is not None
+    # The overlap that was added back twice is there: t has a part in the slow modes.
+    assert np.linalg.norm(engine.t * slow.slow_modes) > 0.1
+    assert abs(focus[100:].mean() - 20.0) < 4.0
+    assert np.abs(_block_means(focus)[1:] - 20.0).max() < 6.0
+
+
+def test_the_slow_path_without_the_target_fails_the_same_check():
+    """The slow-path engine the configuration builds without a target holds the focus
+    near the flat loop's 0 nm: the check above sees a target that is silently ignored."""
+    engine = ff_engine(load_config(DTTS, []))
+    assert isinstance(engine, SlowStackedEngine)
+    focus = _run(engine, engine.pupil, 300)
+    assert abs(focus[100:].mean() - 20.0) > 10.0
 
 
 def test_an_odd_target_is_refused_not_ramped():

@@ -194,21 +194,28 @@ def test_replay_command_refuses_a_bad_override(loop_recording, capsys):
     assert "ff.gain" in capsys.readouterr().err
 
 
-def test_the_slow_path_on_stacked_frames_replays_as_the_loop_ran(tmp_path):
-    # SPHERE's slow path in blocks of 4 frames, so that 13 steps hold three slow steps.
+@pytest.mark.parametrize("target", [False, True])
+def test_the_slow_path_on_stacked_frames_replays_as_the_loop_ran(tmp_path, target):
+    # SPHERE's slow path in blocks of 4 frames, so that 13 steps hold three slow steps; with
+    # a 20 nm focus target too, which the slow path leaves to the target's lock-in.
     text = (CONFIGS / "sphere-dtts-sim.toml").read_text()
     text = text.replace("slow_stack_frames = 50", "slow_stack_frames = 4", 1)
     assert "slow_stack_frames = 4" in text
+    if target:
+        text += "\n[ff.target_modes_nm]\n4 = 20.0\n"
     path = tmp_path / "sphere.toml"
     path.write_text(text)
     cfg = load_config(path)
+    assert bool(cfg.ff.target_modes_nm) == target
     record_closed_loop(cfg, 13, tmp_path / "rec", text)
     rec = Recording.open(tmp_path / "rec")
     result = replay(rec, rec.config())
     assert result.same_config and len(result.steps) == 13
     assert all(s.baseline_vs_recorded_rad < 1e-12 for s in result.steps)
-    # Without the slow path the same frames give other commands (the fast loop then also
-    # integrates the slow modes): the replay above ran the slow path, not the fast loop alone.
-    fast = replay(rec, rec.config(["ff.slow_stack_frames=0"]), rec.config())
-    assert all(s.baseline_vs_recorded_rad < 1e-12 for s in fast.steps)
-    assert min(s.trial_vs_recorded_rad for s in fast.steps) > 1e-6
+    # Without the slow path, or without the target, the same frames give other commands:
+    # the replay above ran the loop's own wrappers, not fewer.
+    others = [["ff.slow_stack_frames=0"]] + ([["ff.target_modes_nm={}"]] if target else [])
+    for overrides in others:
+        other = replay(rec, rec.config(overrides), rec.config())
+        assert all(s.baseline_vs_recorded_rad < 1e-12 for s in other.steps)
+        assert min(s.trial_vs_recorded_rad for s in other.steps) > 1e-6
