@@ -119,7 +119,8 @@ def main() -> None:
         for case in args.cases.split(","):
             for size in sizes:
                 for seed in seeds:
-                    # A probe refuses the slow path (ffloop.config): the fast loop alone.
+                    # The fast loop alone, as docs/robustness.md's probe table (`--set
+                    # ff.slow_stack_frames=50`: with the configuration's slow path).
                     overrides = [f"ff.probe_rms_nm={size:g}", *NO_SLOW, *args.overrides]
                     run = sphere_run(case, seed, args.iterations or 600, overrides)
                     print(json.dumps(run), flush=True)

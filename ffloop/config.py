@@ -245,18 +245,6 @@ class FFConfig(LoopParameters):
             raise ValueError(f"must be one of {', '.join(map(repr, FILTER_NAMES))}")
         return value
 
-    @model_validator(mode="after")
-    def _slow_stack_without_a_probe(self) -> Self:
-        # The probe adds the engine's reading of it back to what the engine integrates, as
-        # the slow path does in its modes: where they overlap it would be added back twice
-        # (docs/control.md). The target tells the slow path the direction it holds instead.
-        if self.slow_stack_frames and self.probe_rms_nm > 0:
-            raise ValueError(
-                f"ff.slow_stack_frames = {self.slow_stack_frames} cannot run with "
-                "ff.probe_rms_nm: set ff.slow_stack_frames = 0 to use it"
-            )
-        return self
-
 
 class Config(Strict):
     bench: BenchConfig = BenchConfig()

@@ -138,6 +138,11 @@ class ProbedEngine(EngineWrapper):
         # Per pattern, the engine's mean modal reading of it (the lock-in), rad.
         self.response = np.zeros((n_patterns, len(self._synthesis)))
         self._answer = np.zeros((n, n))
+        self._kept_response = np.zeros(len(self._synthesis))
+        # A wrapper inside that adds back the engine's whole estimate in some directions
+        # (the slow path, EngineWrapper.kept_out): the probe's response is added back
+        # outside them only.
+        self._inner_kept_out = getattr(engine, "kept_out", None)
         # Index in cycle of the probe the last returned command carries; -1: none yet.
         self._phase = -1
         self._no_probe = np.zeros((n, n))
@@ -176,7 +181,14 @@ class ProbedEngine(EngineWrapper):
             sign = 1.0 if self._phase < self.n_patterns else -1.0
             response = self.response[pattern]
             response += (sign * e.coefficients - response) / LOCK_IN_STEPS
-            np.matmul(response, self._synthesis, out=self._answer.ravel())
+            kept_out = None if self._inner_kept_out is None else self._inner_kept_out()
+            if kept_out is None:
+                np.matmul(response, self._synthesis, out=self._answer.ravel())
+            else:
+                # The wrapper inside adds back the whole estimate there: none twice.
+                np.matmul(kept_out, response, out=self._kept_response)
+                np.subtract(response, self._kept_response, out=self._kept_response)
+                np.matmul(self._kept_response, self._synthesis, out=self._answer.ravel())
             self._engine_command += (sign * s.gain) * self._answer
         e.resync(self._engine_command)
         if self.steps and self._probed >= self.steps:

@@ -189,6 +189,10 @@ class SlowStackedEngine(EngineWrapper):
             self._hold_slow_modes()
         super().hold_out(direction)
 
+    def kept_out(self) -> np.ndarray | None:
+        # Once the slow modes are chosen (at the first step after a reset).
+        return None if self.slow_modes is None else self._projector
+
     def _hold_slow_modes(self) -> None:
         """The slow path's directions: the slow modes, less their part along ``held``."""
         assert self.slow_modes is not None

@@ -3,8 +3,10 @@
 The probe (``ffloop.ff.probe``) and the target (``ffloop.ff.target``) change what an engine
 is told and what it returns, through the :class:`~ffloop.ff.engines.Engine` protocol only. A
 wrapper sets ``engine`` and writes ``step``, ``reset`` and ``resync``; the protocol's
-attributes, ``prime`` and ``update`` are the wrapped engine's, and ``hold_out`` tells the
-wrappers inside of a direction one outside holds.
+attributes, ``prime`` and ``update`` are the wrapped engine's. Two calls pass between
+wrappers so that no part of the engine's estimate is added back twice: ``hold_out`` tells
+the wrappers inside of a direction one outside holds (the target's), ``kept_out`` tells one
+outside where those inside already add back the whole estimate (the slow path's modes).
 """
 
 from __future__ import annotations
@@ -66,6 +68,12 @@ class EngineWrapper:
         inner = getattr(self.engine, "hold_out", None)
         if inner is not None:
             inner(direction)
+
+    def kept_out(self) -> np.ndarray | None:
+        """The projector (modes x modes) onto the directions in which the wrappers inside
+        add the engine's whole estimate back each step (the slow path's), or None."""
+        inner = getattr(self.engine, "kept_out", None)
+        return None if inner is None else inner()
 
     # A wrapper whose commands add something of its own to the engine's: after a resync to
     # the applied command its next step takes that part out again (``_first``).

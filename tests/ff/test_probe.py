@@ -10,6 +10,7 @@ from ffloop.ff.configure import ff_engine
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.engines import build_engine
 from ffloop.ff.probe import ProbedEngine
+from ffloop.ff.slow_stack import SlowStackedEngine, SlowStackSettings
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.modes import zernike
 from ffloop.optics.pupils import make_pupil
@@ -18,7 +19,7 @@ N, FOV, Q = 40, 32, 3.5
 NM = 2 * np.pi / 1536.0  # rad per nm
 PROBE_RAD = 20 * NM
 DTTS = Path(__file__).resolve().parents[2] / "configs" / "sphere-dtts-sim.toml"
-# A probe refuses the SPHERE configuration's slow path (ffloop.config).
+# The SPHERE configuration's fast loop alone; with its slow path: the tests that say so.
 FAST_ONLY = "ff.slow_stack_frames=0"
 
 
@@ -225,3 +226,29 @@ def test_the_wrapped_engines_extras_show_through_it():
         is ffgs.amplitude_estimate
     )
     assert getattr(ProbedEngine(_engine(), PROBE_RAD), "amplitude_estimate", None) is None
+
+
+def test_around_the_slow_path_the_probe_is_added_back_once(aberration):
+    """Every mode the slow path's (a threshold above any response): the slow path adds the
+    fast engine's whole estimate back each step, the probe's reading included, so the
+    probe adds back only its response outside the slow path's modes (none here), and the
+    fast engine's part of the command does not move. When the probe added back its whole
+    response as well, that part moved each step by the gain times the response, with the
+    probe's sign."""
+    slow = SlowStackedEngine(_engine(), SlowStackSettings(frames=8, response_below=1.0))
+    engine = ProbedEngine(slow, PROBE_RAD)
+    pupil = engine.pupil
+    rng = np.random.default_rng(1)
+    applied = np.zeros((N, N))
+    own = []  # the fast engine's part of each command: less the probe and the slow part
+    for _ in range(40):
+        applied = engine.step(_image(aberration + applied, pupil, rng, 200.0), applied).copy()
+        own.append(applied - engine.probe - slow.offset)
+    assert slow.slow_modes is not None and slow.slow_modes.all()
+    assert slow.blocks == 5 and np.abs(engine.response).max() > 0.01  # the probe is read
+    assert max(_pupil_rms(o - own[0], pupil) for o in own) < 1e-3 * PROBE_RAD
+
+
+def test_the_probe_runs_with_the_slow_path():
+    engine = ff_engine(load_config(DTTS, ["ff.probe_rms_nm=10"]))
+    assert isinstance(engine, ProbedEngine) and isinstance(engine.engine, SlowStackedEngine)

@@ -122,18 +122,15 @@ def test_refused_frames_are_not_stacked_and_a_reset_empties_the_stack():
     assert engine.stacked == 1
 
 
-def test_a_probe_refuses_the_slow_path():
-    """The probe adds the engine's reading of it back in its own directions, as the slow path
-    does in its modes: together the overlap would be added back twice."""
-    with pytest.raises(ConfigError, match=r"slow_stack_frames = 50 cannot run with ff\.probe"):
-        load_config(DTTS, ["ff.slow_stack_frames=50", "ff.probe_rms_nm=10"])
-    load_config(DTTS, ["ff.slow_stack_frames=0", "ff.probe_rms_nm=10"])
-
-
-@pytest.mark.parametrize("target", ["ff.target_modes_nm.4=20", "ff.target_file=target.fits"])
-def test_a_target_runs_with_the_slow_path(target):
-    # The target tells the slow path the direction it holds (SlowStackedEngine.hold_out).
-    load_config(DTTS, ["ff.slow_stack_frames=50", target])
+@pytest.mark.parametrize(
+    "other", ["ff.probe_rms_nm=10", "ff.target_modes_nm.4=20", "ff.target_file=target.fits"]
+)
+def test_a_probe_or_a_target_runs_with_the_slow_path(other):
+    # They were refused together (each added the engine's estimate back where the slow path
+    # does): the target now tells the slow path the direction it holds
+    # (SlowStackedEngine.hold_out), and the probe adds back only outside the slow path's
+    # modes (EngineWrapper.kept_out).
+    load_config(DTTS, ["ff.slow_stack_frames=50", other])
 
 
 def test_a_held_direction_is_left_to_whoever_holds_it():
