@@ -194,28 +194,33 @@ def test_replay_command_refuses_a_bad_override(loop_recording, capsys):
     assert "ff.gain" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("target", [False, True])
-def test_the_slow_path_on_stacked_frames_replays_as_the_loop_ran(tmp_path, target):
+@pytest.mark.parametrize("wrapper", ["none", "target", "probe"])
+def test_the_slow_path_on_stacked_frames_replays_as_the_loop_ran(tmp_path, wrapper):
     # SPHERE's slow path in blocks of 4 frames, so that 13 steps hold three slow steps; with
-    # a 20 nm focus target too, which the slow path leaves to the target's lock-in.
+    # a 20 nm focus target, which the slow path leaves to the target's lock-in, or a 10 nm
+    # probe, which adds back its response outside the slow path's modes.
     text = (CONFIGS / "sphere-dtts-sim.toml").read_text()
-    text = text.replace("slow_stack_frames = 50", "slow_stack_frames = 4", 1)
+    added = {
+        "none": "",
+        "target": "\ntarget_modes_nm = { 4 = 20.0 }",
+        "probe": "\nprobe_rms_nm = 10.0",
+    }
+    text = text.replace("slow_stack_frames = 50", "slow_stack_frames = 4" + added[wrapper], 1)
     assert "slow_stack_frames = 4" in text
-    if target:
-        text += "\n[ff.target_modes_nm]\n4 = 20.0\n"
     path = tmp_path / "sphere.toml"
     path.write_text(text)
     cfg = load_config(path)
-    assert bool(cfg.ff.target_modes_nm) == target
+    assert bool(cfg.ff.target_modes_nm) == (wrapper == "target")
+    assert (cfg.ff.probe_rms_nm > 0) == (wrapper == "probe")
     record_closed_loop(cfg, 13, tmp_path / "rec", text)
     rec = Recording.open(tmp_path / "rec")
     result = replay(rec, rec.config())
     assert result.same_config and len(result.steps) == 13
     assert all(s.baseline_vs_recorded_rad < 1e-12 for s in result.steps)
-    # Without the slow path, or without the target, the same frames give other commands:
-    # the replay above ran the loop's own wrappers, not fewer.
-    others = [["ff.slow_stack_frames=0"]] + ([["ff.target_modes_nm={}"]] if target else [])
-    for overrides in others:
+    # Without the slow path, or without the other wrapper, the same frames give other
+    # commands: the replay above ran the loop's own wrappers, not fewer.
+    without = {"none": [], "target": [["ff.target_modes_nm={}"]], "probe": [["ff.probe_rms_nm=0"]]}
+    for overrides in [["ff.slow_stack_frames=0"], *without[wrapper]]:
         other = replay(rec, rec.config(overrides), rec.config())
         assert all(s.baseline_vs_recorded_rad < 1e-12 for s in other.steps)
         assert min(s.trial_vs_recorded_rad for s in other.steps) > 1e-6
