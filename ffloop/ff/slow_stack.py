@@ -19,8 +19,11 @@ A wrapper outside that holds a direction of its own (the target's ``t``,
 :mod:`ffloop.ff.target`) says so through :meth:`SlowStackedEngine.hold_out`: the slow path
 then works in its modes' part orthogonal to that direction (the span of ``e_i - t_i t`` over
 the slow modes ``i``), both in what it corrects and in what it keeps the fast engine out of.
-Each direction of the modes is then held by one controller and its estimate added back once
-(docs/control.md, "The slow path and a target").
+Each direction of the modes is then held by one controller and its estimate added back once.
+A wrapper outside that adds back a response of its own in every mode (the probe's) asks
+:meth:`SlowStackedEngine.kept_out` where the slow path already adds back the whole estimate
+(docs/control.md, "A slow second estimator on stacked frames": "With a target", "With a
+probe").
 
 The fast engine is told the applied command (which holds ``u``); what it integrates excludes
 ``u``. A frame the engine refuses raises before anything is stacked.
