@@ -207,7 +207,8 @@ class FastAndFurious:
         self._centroid_window = (self.radius_px <= 0.45 * fov).astype(float)
         ref_cam = np.empty(fov * fov)
         ref_cam[self._orient_idx] = self.a2.ravel()
-        self._reference_centroid = centroid(ref_cam.reshape(fov, fov), self._centroid_window)
+        self.reference_image = ref_cam.reshape(fov, fov)  # the flat model's, as the camera sees it
+        self._reference_centroid = centroid(self.reference_image, self._centroid_window)
         self.last_recentre_px = (0.0, 0.0)
         self._shift = SubPixelShift(fov)
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))

@@ -37,6 +37,7 @@ import numpy as np
 
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.engines import Engine
+from ffloop.ff.frame import SubPixelShift
 from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
 from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
@@ -108,6 +109,58 @@ def mode_response(
     return out, model.last_cutoff_px
 
 
+class FrameRegistration:
+    """Each frame moved onto the flat model's centre, by the centroid inside the core.
+
+    The window is the core (``CORE_LOD`` lambda/D), where the light is well above the
+    noise: a centroid over the whole field would carry as much pixel noise as the jitter it
+    removes. A fixed window reads a shift short; the shortfall is measured once on the
+    model, by moving it, and divided out.
+    """
+
+    CORE_LOD = 1.5
+    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the core: the frame is kept as it is
+
+    def __init__(self, model: FastAndFurious):
+        q = model.geometry.sampling_px_per_lod
+        fov = model.fov_px
+        self._window = (model.radius_px <= self.CORE_LOD * q).astype(float)
+        self._index = np.arange(fov, dtype=float)
+        self._shift = SubPixelShift(fov)
+        self._sy, self._sx = np.empty((fov, fov)), np.empty((fov, fov))
+        self._work, self._out = np.empty((fov, fov)), np.empty((fov, fov))
+        reference = model.reference_image
+        self._centre = np.array(self._centroid(reference))
+        probe = 0.25
+        moved = self._shift.into(probe, self._sy) @ reference @ self._shift.into(probe, self._sx).T
+        self._gain = (np.array(self._centroid(moved)) - self._centre) / probe
+        self.last_shift_px = (0.0, 0.0)
+
+    def _centroid(self, image: np.ndarray) -> tuple[float, float]:
+        # Every pixel of the window counts, negative ones too: clipping the noise would
+        # pull the centroid to the window's centre.
+        w = np.multiply(image, self._window, out=self._work)
+        total = float(w.sum())
+        if not total > 0.0:
+            return float("nan"), float("nan")
+        return float(self._index @ w.sum(axis=1)) / total, float(
+            self._index @ w.sum(axis=0)
+        ) / total
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """``image`` moved onto the model's centre (a buffer of this object, overwritten at
+        the next call), or ``image`` itself when its centroid is not of a core."""
+        dy, dx = (self._centre - np.array(self._centroid(image))) / self._gain
+        if not (abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX):
+            self.last_shift_px = (0.0, 0.0)
+            return image
+        self.last_shift_px = (float(dy), float(dx))
+        sy = self._shift.into(dy, self._sy)
+        sx = self._shift.into(dx, self._sx)
+        np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=self._out)
+        return self._out
+
+
 # What the slow engine keeps of its own when the fast engine's settings change.
 _SLOW_OWN = ("noise_sigma", "filter")
 # What the slow F&F takes of a change: F&F's settings only (an FF-GS fast engine has more).
@@ -142,6 +195,12 @@ class SlowStackedEngine(EngineWrapper):
             n_modes, n * n
         )
         fov = engine.fov_px
+        # Frames of a loop that leaves global tip-tilt to another are registered before
+        # they are summed: their tilts, which vary frame to frame, would blur the block's
+        # mean, and the slow engine would read the blur as even aberration.
+        self._registration = (
+            FrameRegistration(self.slow) if engine.settings.global_tip_tilt == "ignore" else None
+        )
         self._image_sum = np.zeros((fov, fov))
         self._applied_sum = np.zeros((n, n))
         self._mean_image = np.zeros((fov, fov))
@@ -248,7 +307,7 @@ class SlowStackedEngine(EngineWrapper):
         np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
         self._engine_command += self._kept_out_map
         e.resync(self._engine_command)
-        self._image_sum += image
+        self._image_sum += image if self._registration is None else self._registration(image)
         self._applied_sum += applied_rad
         self.stacked += 1
         if self.stacked >= self.slow_settings.frames:

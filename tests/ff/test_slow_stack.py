@@ -9,7 +9,13 @@ import pytest
 from ffloop.config import ConfigError, load_config
 from ffloop.ff.configure import ff_engine
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
-from ffloop.ff.slow_stack import SlowStackedEngine, SlowStackSettings, mode_response
+from ffloop.ff.frame import SubPixelShift
+from ffloop.ff.slow_stack import (
+    FrameRegistration,
+    SlowStackedEngine,
+    SlowStackSettings,
+    mode_response,
+)
 from ffloop.optics.fourier import mft_matrix
 from ffloop.optics.pupils import make_pupil
 
@@ -210,3 +216,44 @@ def test_an_ff_gs_engine_under_the_slow_path_takes_its_own_settings_at_run_time(
     assert engine.slow.settings.gain == 0.2
     with pytest.raises(ValueError):
         engine.update(gain=-1.0)
+
+
+def _jittered_loop(engine, jitter_px: float, frames: int) -> None:
+    """A flat wavefront whose image moves by a fresh tilt every frame (a telescope's
+    vibration that another loop chases), stepped ``frames`` times."""
+    mft, pupil = mft_matrix(N, FOV, Q), engine.pupil
+    x = (np.arange(N) - N / 2 + 0.5) / N
+    rng = np.random.default_rng(1)
+    applied = np.zeros((N, N))
+    for _ in range(frames):
+        ty, tx = rng.normal(0.0, jitter_px / Q, 2)  # lambda/D
+        tilt = 2 * np.pi * (ty * x[:, None] + tx * x[None, :])
+        image = np.abs(mft @ (pupil * np.exp(1j * (applied + tilt))) @ mft.T) ** 2
+        image = image / image.max() + rng.normal(0.0, 1.0 / IMAGE_SNR, image.shape)
+        applied = engine.step(image, applied).copy()
+
+
+def test_frame_to_frame_tilt_left_to_another_loop_does_not_blur_the_block():
+    # Summed as they come, the moving frames give a blurred mean, which the slow engine
+    # reads as even aberration and corrects: 0.021 rad in the slow modes from a flat
+    # wavefront. Registered first, the block is sharp.
+    fast = FastAndFurious(
+        _geometry(), FFSettings(global_tip_tilt="ignore", noise_sigma=1.0 / FAST_SNR)
+    )
+    engine = SlowStackedEngine(fast, SlowStackSettings(frames=20, gain=0.5))
+    _jittered_loop(engine, jitter_px=0.3, frames=200)
+    slow = engine.slow_modes.astype(bool)
+    per_rad = np.sqrt(engine.pupil.sum())
+    assert np.linalg.norm(engine.u[slow]) / per_rad < 0.012
+
+
+def test_the_registration_moves_a_frame_back_onto_the_model():
+    fast = FastAndFurious(_geometry(), FFSettings(global_tip_tilt="ignore"))
+    registration = FrameRegistration(fast)
+    reference = fast.reference_image
+    shift = SubPixelShift(FOV)
+    moved = shift.into(0.6, np.empty_like(reference)) @ reference
+    moved = moved @ shift.into(-0.4, np.empty_like(reference)).T
+    back = registration(moved)
+    assert np.abs(back - reference).max() < 0.02 * reference.max()
+    assert np.allclose(registration.last_shift_px, (-0.6, 0.4), atol=0.05)
