@@ -394,6 +394,15 @@ def _modulus_change(
     return keep * (d * d), re * g, im * g  # type: ignore[return-value]
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _row_sum(lanes: np.ndarray, n: int) -> float:
+    """The float32 sum of ``lanes[:n]``, in order."""
+    part = np.float32(0.0)
+    for v in range(n):
+        part += lanes[v]
+    return float(part)
+
+
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _focal_pass(
     w_e: np.ndarray,
@@ -404,6 +413,7 @@ def _focal_pass(
     update: bool,
     x_out: np.ndarray,
     row: np.ndarray,
+    lanes: np.ndarray,
 ) -> float:
     """The focal field F (``scale`` times the transform's output ``w_e``, ``w_o``), its
     misfit ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
@@ -414,16 +424,19 @@ def _focal_pass(
     (:func:`take_ff`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
     trusts each pixel as F&F's adaptive filter does, the model keeping its own modulus
     where the filter calls the image noise. ``weight`` 0 drops a copy. ``row``: 8 na
-    floats of work space.
+    floats of work space, ``lanes`` 2 na more (another array, or another slice of one).
+
+    The misfit's terms go into ``lanes`` and are summed in order after each row's loop:
+    a sum inside it would need reassociation to vectorise (CALLEE_FASTMATH), and the
+    loop would run scalar.
     """
     if not update:
-        return _focal_misfit(w_e, w_o, scale, focal, weight)
+        return _focal_misfit(w_e, w_o, scale, focal, weight, lanes)
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
     misfit = 0.0
     for u in range(na):
-        part = np.float32(0.0)  # float32 partial sums of a row, in order (CALLEE_FASTMATH)
         # One row, its eight folds interleaved in ``row``: stores into eight rows of
         # ``x_out`` would need more run-time alias checks than LLVM vectorises with.
         for v in range(na):
@@ -441,7 +454,7 @@ def _focal_pass(
             d1, r1, i1 = _modulus_change(r1, i1, wi[1, u, v], win[1, u, v], weight[1, u, v])
             d2, r2, i2 = _modulus_change(r2, i2, wi[2, u, v], win[2, u, v], weight[2, u, v])
             d3, r3, i3 = _modulus_change(r3, i3, wi[3, u, v], win[3, u, v], weight[3, u, v])
-            part += (d0 + d1) + (d2 + d3)
+            lanes[v] = (d0 + d1) + (d2 + d3)
             folds = _fold(r0, i0, r1, i1, r2, i2, r3, i3)
             at = 8 * v
             row[at], row[at + 1], row[at + 2], row[at + 3] = folds[0], folds[1], folds[2], folds[3]
@@ -451,7 +464,7 @@ def _focal_pass(
                 folds[6],
                 folds[7],
             )
-        misfit += float(part)
+        misfit += _row_sum(lanes, na)
         for p in range(4):  # into the inverse transform's input (:func:`folded_inverse`)
             for part_im in range(2):
                 for v in range(na):
@@ -461,7 +474,12 @@ def _focal_pass(
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def _focal_misfit(
-    w_e: np.ndarray, w_o: np.ndarray, scale: float, focal: np.ndarray, weight: np.ndarray
+    w_e: np.ndarray,
+    w_o: np.ndarray,
+    scale: float,
+    focal: np.ndarray,
+    weight: np.ndarray,
+    lanes: np.ndarray,
 ) -> float:
     """:func:`_focal_pass`'s misfit alone (the measuring pass)."""
     na = weight.shape[1]
@@ -469,7 +487,6 @@ def _focal_misfit(
     wi, win = focal[0], focal[1]
     misfit = 0.0
     for u in range(na):
-        part = np.float32(0.0)
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
                 w_e[0, u, 0, v] * c,
@@ -485,10 +502,10 @@ def _focal_misfit(
             d1 = wi[1, u, v] - win[1, u, v] * (r1 * r1 + i1 * i1)
             d2 = wi[2, u, v] - win[2, u, v] * (r2 * r2 + i2 * i2)
             d3 = wi[3, u, v] - win[3, u, v] * (r3 * r3 + i3 * i3)
-            part += (weight[0, u, v] * (d0 * d0) + weight[1, u, v] * (d1 * d1)) + (
+            lanes[v] = (weight[0, u, v] * (d0 * d0) + weight[1, u, v] * (d1 * d1)) + (
                 weight[2, u, v] * (d2 * d2) + weight[3, u, v] * (d3 * d3)
             )
-        misfit += float(part)
+        misfit += _row_sum(lanes, na)
     return misfit
 
 
@@ -576,12 +593,12 @@ def _fold_field(
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
-def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
-    """sum |F|^2 over the focal pixels of a transform's output."""
+def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray, lanes: np.ndarray) -> float:
+    """sum |F|^2 over the focal pixels of a transform's output (``lanes``: 2 na floats of
+    work space, as :func:`_focal_pass`'s)."""
     na = weight.shape[1]
     flux = 0.0
     for u in range(na):
-        row = np.float32(0.0)
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
                 w_e[0, u, 0, v],
@@ -593,8 +610,14 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
                 w_o[1, u, 0, v],
                 w_o[1, u, 1, v],
             )
-            row += weight[0, u, v] * (r0 * r0 + i0 * i0) + weight[1, u, v] * (r1 * r1 + i1 * i1)
-            row += weight[2, u, v] * (r2 * r2 + i2 * i2) + weight[3, u, v] * (r3 * r3 + i3 * i3)
+            lanes[v] = weight[0, u, v] * (r0 * r0 + i0 * i0) + weight[1, u, v] * (r1 * r1 + i1 * i1)
+            lanes[na + v] = weight[2, u, v] * (r2 * r2 + i2 * i2) + weight[3, u, v] * (
+                r3 * r3 + i3 * i3
+            )
+        row = np.float32(0.0)
+        for v in range(na):  # in the order the terms were summed before: the same bits
+            row += lanes[v]
+            row += lanes[na + v]
         flux += float(row)
     return flux
 
@@ -602,7 +625,7 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray) -> float:
 def work_size(n_half_pupil: int, n_half_focal: int) -> int:
     """Floats of work space :func:`retrieve` needs."""
     nh, na = n_half_pupil, n_half_focal
-    return 48 * nh * nh + 24 * na * na + 16 * na * nh + 8 * na
+    return 48 * nh * nh + 24 * na * na + 16 * na * nh + 10 * na
 
 
 @njit(cache=True, nogil=True)
@@ -673,6 +696,7 @@ def retrieve(
     z = work[off : off + 16 * na * nh]
     off += 16 * na * nh
     row = work[off : off + 8 * na]
+    lanes = work[off + 8 * na : off + 10 * na]
     prepare(
         natural[PHI],
         natural[TILT],
@@ -693,7 +717,7 @@ def retrieve(
         st[1, k] *= am[k]
     _fold_field(start, pupil_weight, False, rot, x_p)
     folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
-    model_flux = _model_flux(q_e, q_o, focal_weight)
+    model_flux = _model_flux(q_e, q_o, focal_weight, lanes)
     if not (model_flux > 0.0 and image_flux > 0.0):
         return False, 0.0, 0.0, 0.0
     # The image is normalised to the assumed pupil's flux: scale the model to it.
@@ -712,13 +736,14 @@ def retrieve(
             _fold_field(field, pupil_weight, False, rot, x_2[:, :, : 2 * nh])
             _fold_field(field, pupil_weight, True, rot, x_2[:, :, 2 * nh :])
             folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
-            misfit = _focal_misfit(q2_e[:, :, :2], q2_o[:, :, :2], 1.0, focal, focal_weight)
-            misfit += _focal_misfit(q2_e[:, :, 2:], q2_o[:, :, 2:], 1.0, focal_prev, focal_weight)
+            q_cur, q_prev = (q2_e[:, :, :2], q2_o[:, :, :2]), (q2_e[:, :, 2:], q2_o[:, :, 2:])
+            misfit = _focal_misfit(*q_cur, 1.0, focal, focal_weight, lanes)
+            misfit += _focal_misfit(*q_prev, 1.0, focal_prev, focal_weight, lanes)
             break
         if it > 0:
             folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
-        misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row)
+        misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row, lanes)
         if update:
             folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
         # Then the previous image, through the diversity: E exp(-i delta).
@@ -728,7 +753,7 @@ def retrieve(
         else:  # the measuring pass: E stays the retrieved field
             _fold_field(field, pupil_weight, True, rot, x_p)
         folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
-        misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row)
+        misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row, lanes)
         if update:
             folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
