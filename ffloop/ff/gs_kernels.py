@@ -561,35 +561,36 @@ def _pupil_pass(
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
-def _fold_field(
-    field: np.ndarray, weight: np.ndarray, rotate: bool, rot: np.ndarray, x_out: np.ndarray
-) -> None:
-    """Fold a quadrant-layout field (2, 4, h, h), weighted, and with ``rotate`` times
-    ``rot``, into :func:`folded_transform`'s input."""
-    h = weight.shape[1]
-    f_re, f_im, c_re, c_im = field[0], field[1], rot[0], rot[1]
-    one, zero = np.float32(1.0), np.float32(0.0)
+def _fold_field(field: np.ndarray, x_out: np.ndarray) -> None:
+    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input.
+
+    Unweighted: a copy of weight 0 holds zero in every field folded here, since
+    :func:`prepare` weights the start field and the rotation, and the pupil pass ends
+    with the rotation. Two arrays and no arithmetic but the fold's: LLVM vectorises it
+    (with the weights and the rotation it ran scalar, too many run-time alias checks)."""
+    h = field.shape[2]
+    f_re, f_im = field[0], field[1]
     for j in range(h):
         for i in range(h):
-            w0, w1, w2, w3 = weight[0, j, i], weight[1, j, i], weight[2, j, i], weight[3, j, i]
-            a0, b0, a1, b1 = f_re[0, j, i], f_im[0, j, i], f_re[1, j, i], f_im[1, j, i]
-            a2, b2, a3, b3 = f_re[2, j, i], f_im[2, j, i], f_re[3, j, i], f_im[3, j, i]
-            if rotate:
-                c0, s0, c1, s1 = c_re[0, j, i], c_im[0, j, i], c_re[1, j, i], c_im[1, j, i]
-                c2, s2, c3, s3 = c_re[2, j, i], c_im[2, j, i], c_re[3, j, i], c_im[3, j, i]
-            else:
-                c0 = c1 = c2 = c3 = one
-                s0 = s1 = s2 = s3 = zero
             eer, eei, eor, eoi, oer, oei, oor, ooi = _fold(
-                w0 * (a0 * c0 - b0 * s0), w0 * (a0 * s0 + b0 * c0),
-                w1 * (a1 * c1 - b1 * s1), w1 * (a1 * s1 + b1 * c1),
-                w2 * (a2 * c2 - b2 * s2), w2 * (a2 * s2 + b2 * c2),
-                w3 * (a3 * c3 - b3 * s3), w3 * (a3 * s3 + b3 * c3),
+                f_re[0, j, i], f_im[0, j, i], f_re[1, j, i], f_im[1, j, i],
+                f_re[2, j, i], f_im[2, j, i], f_re[3, j, i], f_im[3, j, i],
             )  # fmt: skip
             x_out[0, j, i], x_out[0, j, h + i] = eer, eei
             x_out[1, j, i], x_out[1, j, h + i] = eor, eoi
             x_out[2, j, i], x_out[2, j, h + i] = oer, oei
             x_out[3, j, i], x_out[3, j, h + i] = oor, ooi
+
+
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
+def _rotate(field: np.ndarray, rot: np.ndarray, out: np.ndarray) -> None:
+    """out = field * rot, quadrant layout (2, 4, h, h) each (real and imaginary parts)."""
+    size = field.size // 2
+    f, c, o = field.reshape((2, size)), rot.reshape((2, size)), out.reshape((2, size))
+    for k in range(size):
+        a, b, cr, ci = f[0, k], f[1, k], c[0, k], c[1, k]
+        o[0, k] = a * cr - b * ci
+        o[1, k] = a * ci + b * cr
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
@@ -678,6 +679,7 @@ def retrieve(
     support, pupil_weight = pupil[SUPPORT], pupil[WEIGHT]
     p8, f8 = 8 * nh * nh, 8 * na * na
     trig = work[: 2 * p8].reshape((4, 4 * nh * nh))  # prepare's angles
+    rotated = work[:p8].reshape((2, 4, nh, nh))  # then E exp(-i delta) of the measuring pass
     off = 2 * p8
     x_p = work[off : off + p8].reshape((4, nh, 2 * nh))  # a forward transform's input
     off += p8
@@ -715,7 +717,7 @@ def retrieve(
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
         st[0, k] *= am[k]
         st[1, k] *= am[k]
-    _fold_field(start, pupil_weight, False, rot, x_p)
+    _fold_field(start, x_p)
     folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
     model_flux = _model_flux(q_e, q_o, focal_weight, lanes)
     if not (model_flux > 0.0 and image_flux > 0.0):
@@ -733,8 +735,9 @@ def retrieve(
         update = it < n_iter  # the last pass only measures the retrieved field
         if not update and it > 0:
             # E and E exp(-i delta) do not depend on each other here: one product
-            _fold_field(field, pupil_weight, False, rot, x_2[:, :, : 2 * nh])
-            _fold_field(field, pupil_weight, True, rot, x_2[:, :, 2 * nh :])
+            _fold_field(field, x_2[:, :, : 2 * nh])
+            _rotate(field, rot, rotated)
+            _fold_field(rotated, x_2[:, :, 2 * nh :])
             folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
             q_cur, q_prev = (q2_e[:, :, :2], q2_o[:, :, :2]), (q2_e[:, :, 2:], q2_o[:, :, 2:])
             misfit = _focal_misfit(*q_cur, 1.0, focal, focal_weight, lanes)
@@ -749,16 +752,17 @@ def retrieve(
         # Then the previous image, through the diversity: E exp(-i delta).
         if update:
             _pupil_pass(d_b, False, field, support, amplitude, sample, rot, 1.0)
-            _fold_field(field, pupil_weight, False, rot, x_p)
+            _fold_field(field, x_p)
         else:  # the measuring pass: E stays the retrieved field
-            _fold_field(field, pupil_weight, True, rot, x_p)
+            _rotate(field, rot, rotated)
+            _fold_field(rotated, x_p)
         folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
         misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row, lanes)
         if update:
             folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
             if it + 1 < n_iter:  # (the measuring pass folds its own)
-                _fold_field(field, pupil_weight, False, rot, x_p)
+                _fold_field(field, x_p)
         if it == 0:
             misfit_start = misfit
     return True, misfit_start, misfit, signal
