@@ -220,7 +220,7 @@ def sincos(x: float) -> tuple[float, float]:
     return sign_s * (c if swap else s), sign_c * (s if swap else c)
 
 
-@njit(cache=True, nogil=True, fastmath=True)
+@njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
 def prepare(
     phi: np.ndarray,
     tilt: np.ndarray,
