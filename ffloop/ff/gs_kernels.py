@@ -565,9 +565,10 @@ def _fold_field(field: np.ndarray, x_out: np.ndarray) -> None:
     """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input.
 
     Unweighted: a copy of weight 0 holds zero in every field folded here, since
-    :func:`prepare` weights the start field and the rotation, and the pupil pass ends
-    with the rotation. Two arrays and no arithmetic but the fold's: LLVM vectorises it
-    (with the weights and the rotation it ran scalar, too many run-time alias checks)."""
+    :func:`prepare` weights the start field (through the amplitude) and the rotation, and
+    the pupil pass multiplies by the support, weighted too (``ffgs.FFGS``), and by the
+    rotation. Two arrays and no arithmetic but the fold's: LLVM vectorises it (with the
+    weights and the rotation it ran scalar, too many run-time alias checks)."""
     h = field.shape[2]
     f_re, f_im = field[0], field[1]
     for j in range(h):
