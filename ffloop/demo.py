@@ -17,7 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ __all__ = ["DemoResult", "run_demo"]
 
 STREHL_TARGET = 0.9
 START_TIMEOUT_S = 60.0
+STALL_TIMEOUT_S = 30.0  # the longest the loop may go without an iteration
 EXIT_TIMEOUT_S = 15.0
 
 
@@ -37,11 +38,14 @@ EXIT_TIMEOUT_S = 15.0
 class DemoResult:
     """What the demo saw."""
 
-    iterations: int = 0
+    iterations: int = 0  # the table's rows: the daemon's iterations from the loop's start
+    unmeasured: int = 0  # rows without a true Strehl (the bench's truth skipped them)
     initial_strehl: float = math.nan
-    final_strehl: float = math.nan
+    final_strehl: float = math.nan  # the last measured row's
     final_estimate: float = math.nan
     iterations_to_target: int | None = None
+    opened_after: int | None = None  # iterations done when the loop was opened
+    strehl_when_opened: float = math.nan
     exit_code: int | None = None
     frames_dropped: int | None = None
     rows: list[dict[str, Any]] = field(default_factory=list)
@@ -142,8 +146,9 @@ def run_demo(
                 if cfg.web.enabled:
                     # The daemon goes on without the page if the port is taken (daemon.log).
                     console.print(f"live page: http://{cfg.web.host}:{cfg.web.port}/")
+                first = client.start()["iteration"]
                 _closed_loop(
-                    client,
+                    _Rows(first, iterations),
                     sub,
                     process,
                     iterations,
@@ -159,11 +164,11 @@ def run_demo(
                         transient=True,
                     ),
                 )
-                client.stop()
+                # The loop went on while the table was completed: say where it opened.
+                result.opened_after = client.stop()["iteration"] - first
                 final = client.status()
                 result.frames_dropped = final.get("frames_dropped")
-                if final.get("true_strehl") is not None:
-                    result.final_strehl = final["true_strehl"]
+                result.strehl_when_opened = final.get("true_strehl") or math.nan
                 client.shutdown()
             except (ClientError, RuntimeError) as exc:
                 console.print(f"[red]demo failed:[/] {exc}")
@@ -178,8 +183,72 @@ def run_demo(
     return result
 
 
+class _Rows:
+    """The demo's table, one row per iteration in order, from ``telemetry.metrics`` (what F&F
+    estimated when it sent command c) and ``telemetry.bench`` (how good the wavefront really
+    was once c had settled).
+
+    Every iteration the daemon did gets its row, measured or not. The bench's truth is
+    computed beside the loop: when it runs late, two commands settle between two truths and
+    the first is never published. Each publisher's messages arrive in order, so a truth for
+    a later command says that c's will never come: c's row then has no true Strehl. A gap
+    in the iteration numbers is an iteration without metrics (its command refused or timed
+    out, or the message dropped): its row has neither.
+    """
+
+    def __init__(self, first_iteration: int, iterations: int) -> None:
+        self._first = first_iteration
+        self._iterations = iterations
+        self._metrics: dict[int, tuple[int, float, float]] = {}  # iteration -> (c, S est, ms)
+        self._truth: dict[int, float] = {}  # command id -> true Strehl
+        self._latest_truth_id = -1
+        self._latest_iteration = 0  # the last one the daemon reported, from its start
+        self._next = 1
+
+    def metrics(self, header: Mapping[str, Any]) -> None:
+        iteration = header["iteration"] - self._first
+        if iteration < 1:
+            return  # a step from before the loop was closed
+        self._latest_iteration = max(self._latest_iteration, iteration)
+        latency_ms = header["latencies_us"]["frame_to_applied"] / 1e3
+        self._metrics[iteration] = (header["command_id"], header["strehl_estimate"], latency_ms)
+
+    def bench(self, header: Mapping[str, Any]) -> None:
+        command_id = header["command_id"]
+        self._truth[command_id] = header["true_strehl"]
+        self._latest_truth_id = max(self._latest_truth_id, command_id)
+
+    @property
+    def complete(self) -> bool:
+        return self._next > self._iterations
+
+    @property
+    def latest_iteration(self) -> int:
+        return self._latest_iteration
+
+    def ready(self) -> Iterator[dict[str, Any]]:
+        """The rows that can be made now, in order."""
+        while not self.complete:
+            iteration = self._next
+            measured = self._metrics.get(iteration)
+            row: dict[str, float | None]
+            if measured is None:
+                if self._latest_iteration <= iteration:
+                    return  # not done yet
+                row = {"strehl_estimate": None, "latency_ms": None, "true_strehl": None}
+            else:
+                command_id, estimate, latency_ms = measured
+                strehl = self._truth.get(command_id)
+                if strehl is None and self._latest_truth_id <= command_id:
+                    return  # its truth may still come
+                row = {"strehl_estimate": estimate, "latency_ms": latency_ms, "true_strehl": strehl}
+                del self._metrics[iteration]
+            self._next += 1
+            yield {"iteration": iteration, **row}
+
+
 def _closed_loop(
-    client: Client,
+    rows: _Rows,
     sub: TelemetrySubscriber,
     process: subprocess.Popen[bytes],
     iterations: int,
@@ -187,53 +256,60 @@ def _closed_loop(
     console: Any,
     progress: Any,
 ) -> None:
-    # A metrics message says what F&F estimated when it sent command c; the bench message
-    # for c says how good the wavefront really was once c had settled. Rows need both.
-    metrics: dict[int, tuple[int, float, float]] = {}  # command id -> (iteration, S est, ms)
-    truth: dict[int, float] = {}  # command id -> true Strehl
-    first = client.start()["iteration"]
     console.print(f"{'iter':>4}  {'true S':>7}  {'S est':>6}  {'frame->applied':>14}")
     with progress:
         task = progress.add_task("loop", total=iterations, strehl="-")
-        deadline = time.monotonic() + 30.0 + iterations
-        while len(result.rows) < iterations:
-            if time.monotonic() > deadline or process.poll() is not None:
-                raise RuntimeError(f"only {len(result.rows)} of {iterations} iterations seen")
+        stalled_at = time.monotonic() + STALL_TIMEOUT_S
+        while not rows.complete:
+            if process.poll() is not None:
+                raise RuntimeError(f"the daemon exited with status {process.returncode}")
+            if time.monotonic() > stalled_at:
+                raise RuntimeError(
+                    f"the daemon did no iteration for {STALL_TIMEOUT_S:g} s "
+                    f"({rows.latest_iteration} of {iterations} done)"
+                )
             try:
                 message = sub.recv(timeout_s=2.0)
             except ClientTimeout:
                 continue
-            header = message.header
-            if message.topic == bus.TOPIC_METRICS and header["iteration"] > first:
-                latency_ms = header["latencies_us"]["frame_to_applied"] / 1e3
-                metrics[header["command_id"]] = (
-                    header["iteration"] - first,
-                    header["strehl_estimate"],
-                    latency_ms,
-                )
+            before = rows.latest_iteration
+            if message.topic == bus.TOPIC_METRICS:
+                rows.metrics(message.header)
             elif message.topic == bus.TOPIC_BENCH:
-                truth[header["command_id"]] = header["true_strehl"]
-            for command_id in sorted(set(metrics) & set(truth)):
-                iteration, estimate, latency_ms = metrics.pop(command_id)
-                if iteration > iterations:
-                    continue
-                strehl = truth[command_id]
-                result.rows.append(
-                    {
-                        "iteration": iteration,
-                        "true_strehl": strehl,
-                        "strehl_estimate": estimate,
-                        "latency_ms": latency_ms,
-                    }
-                )
-                if strehl >= STREHL_TARGET and result.iterations_to_target is None:
-                    result.iterations_to_target = iteration
-                result.iterations = iteration
-                result.final_strehl, result.final_estimate = strehl, estimate
-                progress.console.print(
-                    f"{iteration:>4}  {strehl:7.3f}  {estimate:6.3f}  {latency_ms:11.1f} ms"
-                )
-                progress.update(task, advance=1, strehl=f"{strehl:.3f}")
+                rows.bench(message.header)
+            if rows.latest_iteration > before:
+                stalled_at = time.monotonic() + STALL_TIMEOUT_S
+            for row in rows.ready():
+                _add_row(row, result)
+                progress.console.print(_format_row(row))
+                strehl = row["true_strehl"]
+                progress.update(task, advance=1, strehl="-" if strehl is None else f"{strehl:.3f}")
+
+
+def _add_row(row: dict[str, Any], result: DemoResult) -> None:
+    result.rows.append(row)
+    result.iterations = row["iteration"]
+    strehl, estimate = row["true_strehl"], row["strehl_estimate"]
+    if strehl is None:
+        result.unmeasured += 1
+        return
+    result.final_strehl = strehl
+    if estimate is not None:
+        result.final_estimate = estimate
+    if strehl >= STREHL_TARGET and result.iterations_to_target is None:
+        result.iterations_to_target = row["iteration"]
+
+
+def _format_row(row: dict[str, Any]) -> str:
+    def cell(key: str, form: str, unit: str = "") -> str:
+        value = row[key]
+        width = len(format(0.0, form) + unit)
+        return "-".rjust(width) if value is None else format(value, form) + unit
+
+    return (
+        f"{row['iteration']:>4}  {cell('true_strehl', '7.3f')}  "
+        f"{cell('strehl_estimate', '6.3f')}  {cell('latency_ms', '11.1f', ' ms')}"
+    )
 
 
 def _summary(result: DemoResult, console: Any) -> None:
@@ -242,8 +318,14 @@ def _summary(result: DemoResult, console: Any) -> None:
         if result.iterations_to_target is not None
         else "90% never reached"
     )
+    unmeasured = (
+        f"; no true Strehl for {result.unmeasured} of them (the bench ran late)"
+        if result.unmeasured
+        else ""
+    )
     console.print(
         f"true Strehl {result.initial_strehl:.3f} -> {result.final_strehl:.3f} in "
-        f"{result.iterations} iterations ({reached}); frames dropped: "
-        f"{result.frames_dropped}; daemon exit status {result.exit_code}"
+        f"{result.iterations} iterations ({reached}{unmeasured}); loop opened after "
+        f"{result.opened_after} iterations at true Strehl {result.strehl_when_opened:.3f}; "
+        f"frames dropped: {result.frames_dropped}; daemon exit status {result.exit_code}"
     )

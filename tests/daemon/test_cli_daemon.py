@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from ffloop.ctl import EXIT_NO_REPLY, format_result, parse_args, run_ctl
+from ffloop.demo import _Rows
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -51,6 +52,39 @@ def test_ctl_usage_errors_and_no_daemon_give_distinct_exit_statuses(tmp_path):
 def test_ctl_prints_nested_results_readably():
     text = format_result({"loop": "closed", "latency_us": {"median": 1.5}, "x": None})
     assert text.splitlines() == ["loop: closed", "latency_us:", "  median: 1.5", "x: null"]
+
+
+def _metrics(iteration, command_id):
+    return {
+        "iteration": iteration,
+        "command_id": command_id,
+        "strehl_estimate": 0.5,
+        "latencies_us": {"frame_to_applied": 2000.0},
+    }
+
+
+def _bench(command_id):
+    return {"command_id": command_id, "true_strehl": command_id / 100}
+
+
+def test_the_demo_rows_every_iteration_the_daemon_did_with_or_without_its_truth():
+    rows = _Rows(first_iteration=10, iterations=4)
+    rows.metrics(_metrics(10, 20))  # from before the start: no row
+    rows.metrics(_metrics(11, 21))
+    assert list(rows.ready()) == []  # its truth may still come
+    rows.bench(_bench(21))
+    assert [r["true_strehl"] for r in rows.ready()] == [0.21]
+    # Iteration 12 brought no metrics (a refused command) and the bench, running late,
+    # never published command 23's truth: both are known once later ones arrive.
+    rows.metrics(_metrics(13, 23))
+    rows.metrics(_metrics(14, 24))
+    assert list(rows.ready()) == [
+        {"iteration": 2, "strehl_estimate": None, "latency_ms": None, "true_strehl": None}
+    ]
+    rows.bench(_bench(24))
+    late = list(rows.ready())
+    assert [(r["iteration"], r["true_strehl"]) for r in late] == [(3, None), (4, 0.24)]
+    assert late[1]["latency_ms"] == 2.0 and rows.complete
 
 
 def test_the_demo_runs_the_daemon_closes_the_loop_and_stops_it_cleanly():
