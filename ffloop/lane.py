@@ -268,15 +268,17 @@ class LaneSender:
         return True
 
     def close(self) -> None:
-        for peer in self._peers:
-            peer.close()
-        self._peers = []
+        # The listener first: a receiver that hears its connection end reconnects at once,
+        # and must not reach a listener about to close (a second disconnect, counted).
         if self._listener is not None:
             self._listener.close()
             self._listener = None
             with contextlib.suppress(OSError):
                 if os.stat(self.path).st_ino == self._inode:
                     os.unlink(self.path)  # ours, not a successor's
+        for peer in self._peers:
+            peer.close()
+        self._peers = []
 
 
 class LaneReceiver:

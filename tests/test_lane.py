@@ -162,6 +162,35 @@ def test_a_restarted_sender_is_connected_to_again_at_once(path):
         successor.close()
 
 
+def test_a_closing_sender_takes_no_receiver_after_its_own_have_heard_it_go(path):
+    sender = LaneSender(path)
+    receiver = LaneReceiver(path)
+    sender.accept()
+    reconnected = []
+
+    class HeardAtOnce:
+        """The connection, whose receiver hears its end and reconnects as soon as it closes:
+        a worker's loop thread can, while the camera's thread is still in close()."""
+
+        def __init__(self, peer: socket.socket) -> None:
+            self.peer = peer
+
+        def close(self) -> None:
+            self.peer.close()
+            with pytest.raises(zmq.Again):
+                receiver.recv_multipart(zmq.NOBLOCK)
+            reconnected.append(receiver.reconnect())
+
+    sender._peers = [HeardAtOnce(peer) for peer in sender._peers]
+    try:
+        sender.close()
+        # Connecting to a listener about to close would count a second disconnect.
+        assert reconnected == [False]
+        assert receiver.connects == 1 and receiver.disconnects == 1
+    finally:
+        receiver.close()
+
+
 def test_a_full_receiver_loses_whole_messages_counted_and_the_sender_never_blocks(pair):
     sender, receiver = pair
     payload = bytes(60_000)
