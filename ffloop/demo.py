@@ -29,7 +29,11 @@ from ffloop.config import Config
 __all__ = ["DemoResult", "run_demo"]
 
 STREHL_TARGET = 0.9
-START_TIMEOUT_S = 60.0
+# The daemon bounds each node's start itself and exits when one is late: this only catches a
+# daemon hung elsewhere. A first start compiles the F&F kernels: minutes on a busy machine.
+START_TIMEOUT_S = 600.0
+SLOW_START_S = 15.0  # then the demo says why it still waits
+TELEMETRY_TIMEOUT_S = 60.0  # the worker publishes its state every [worker] heartbeat_s
 STALL_TIMEOUT_S = 30.0  # the longest the loop may go without an iteration
 EXIT_TIMEOUT_S = 15.0
 
@@ -76,24 +80,34 @@ def _daemon(config: str, overrides: list[str], workdir: Path) -> Iterator[subpro
                 process.wait()
 
 
-def _wait_for_daemon(client: Client, process: subprocess.Popen[bytes]) -> dict[str, Any]:
-    deadline = time.monotonic() + START_TIMEOUT_S
+def _wait_for_daemon(
+    client: Client, process: subprocess.Popen[bytes], console: Any
+) -> dict[str, Any]:
+    started = time.monotonic()
+    told = False
     while True:
         if process.poll() is not None:
             raise RuntimeError(f"the daemon exited with status {process.returncode} at start-up")
         try:
             return client.status()
         except ClientTimeout:
-            if time.monotonic() > deadline:
+            waited_s = time.monotonic() - started
+            if waited_s > START_TIMEOUT_S:
                 raise RuntimeError(
-                    f"the daemon did not answer within {START_TIMEOUT_S} s"
+                    f"the daemon did not answer within {START_TIMEOUT_S:g} s"
                 ) from None
+            if waited_s > SLOW_START_S and not told:
+                told = True
+                console.print(
+                    "still starting: the first start compiles the F&F kernels (numba caches "
+                    "them for the next), which takes a minute or more"
+                )
 
 
 def _wait_for_telemetry(sub: TelemetrySubscriber, process: subprocess.Popen[bytes]) -> None:
     # ZeroMQ loses what is published before a subscription is connected: wait for the
     # worker's periodic state event before closing the loop, so no iteration is missed.
-    deadline = time.monotonic() + START_TIMEOUT_S
+    deadline = time.monotonic() + TELEMETRY_TIMEOUT_S
     while time.monotonic() < deadline:
         if process.poll() is not None:
             raise RuntimeError(f"the daemon exited with status {process.returncode}")
@@ -136,7 +150,7 @@ def run_demo(
             ) as sub,
         ):
             try:
-                status = _wait_for_daemon(client, process)
+                status = _wait_for_daemon(client, process, console)
                 _wait_for_telemetry(sub, process)
                 result.initial_strehl = status.get("true_strehl") or math.nan
                 console.print(

@@ -97,6 +97,7 @@ def test_the_demo_runs_the_daemon_closes_the_loop_and_stops_it_cleanly():
         "camera.frame_rate_hz=50",
         "--set",
         "actuator.settle_time_s=0.02",
+        timeout=280,  # a first start compiles the kernels: minutes on a busy machine
     )
     assert run.returncode == 0, run.stdout + run.stderr
     assert "in 4 iterations" in run.stdout and "daemon exit status 0" in run.stdout
