@@ -42,10 +42,11 @@ EXIT_TIMEOUT_S = 15.0
 class DemoResult:
     """What the demo saw."""
 
-    iterations: int = 0  # the table's rows: the daemon's iterations from the loop's start
-    unmeasured: int = 0  # rows without a true Strehl (the bench's truth skipped them)
+    iterations: int = 0  # the table's rows, one per iteration of the daemon's
+    unmeasured: int = 0  # rows with metrics but no true Strehl (the bench's truth skipped them)
+    unreported: int = 0  # rows without metrics (no confirmed command, or the message lost)
     initial_strehl: float = math.nan
-    final_strehl: float = math.nan  # the last measured row's
+    final_strehl: float = math.nan  # the last row with both, as final_estimate
     final_estimate: float = math.nan
     iterations_to_target: int | None = None
     opened_after: int | None = None  # iterations done when the loop was opened
@@ -304,12 +305,13 @@ def _add_row(row: dict[str, Any], result: DemoResult) -> None:
     result.rows.append(row)
     result.iterations = row["iteration"]
     strehl, estimate = row["true_strehl"], row["strehl_estimate"]
+    if estimate is None:
+        result.unreported += 1
+        return
     if strehl is None:
         result.unmeasured += 1
         return
-    result.final_strehl = strehl
-    if estimate is not None:
-        result.final_estimate = estimate
+    result.final_strehl, result.final_estimate = strehl, estimate
     if strehl >= STREHL_TARGET and result.iterations_to_target is None:
         result.iterations_to_target = row["iteration"]
 
@@ -332,14 +334,14 @@ def _summary(result: DemoResult, console: Any) -> None:
         if result.iterations_to_target is not None
         else "90% never reached"
     )
-    unmeasured = (
-        f"; no true Strehl for {result.unmeasured} of them (the bench ran late)"
-        if result.unmeasured
-        else ""
-    )
+    missing = ""
+    if result.unmeasured:
+        missing += f"; {result.unmeasured} without a true Strehl (the bench's truth ran late)"
+    if result.unreported:
+        missing += f"; {result.unreported} without metrics"
     console.print(
         f"true Strehl {result.initial_strehl:.3f} -> {result.final_strehl:.3f} in "
-        f"{result.iterations} iterations ({reached}{unmeasured}); loop opened after "
+        f"{result.iterations} iterations ({reached}{missing}); loop opened after "
         f"{result.opened_after} iterations at true Strehl {result.strehl_when_opened:.3f}; "
         f"frames dropped: {result.frames_dropped}; daemon exit status {result.exit_code}"
     )

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from ffloop.ctl import EXIT_NO_REPLY, format_result, parse_args, run_ctl
-from ffloop.demo import _Rows
+from ffloop.demo import DemoResult, _add_row, _Rows
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -73,18 +73,25 @@ def test_the_demo_rows_every_iteration_the_daemon_did_with_or_without_its_truth(
     rows.metrics(_metrics(11, 21))
     assert list(rows.ready()) == []  # its truth may still come
     rows.bench(_bench(21))
-    assert [r["true_strehl"] for r in rows.ready()] == [0.21]
+    first = list(rows.ready())
+    assert [r["true_strehl"] for r in first] == [0.21]
     # Iteration 12 brought no metrics (a refused command) and the bench, running late,
     # never published command 23's truth: both are known once later ones arrive.
     rows.metrics(_metrics(13, 23))
     rows.metrics(_metrics(14, 24))
-    assert list(rows.ready()) == [
+    gap = list(rows.ready())
+    assert gap == [
         {"iteration": 2, "strehl_estimate": None, "latency_ms": None, "true_strehl": None}
     ]
     rows.bench(_bench(24))
     late = list(rows.ready())
     assert [(r["iteration"], r["true_strehl"]) for r in late] == [(3, None), (4, 0.24)]
     assert late[1]["latency_ms"] == 2.0 and rows.complete
+    result = DemoResult()
+    for row in first + gap + late:
+        _add_row(row, result)
+    assert (result.iterations, result.unreported, result.unmeasured) == (4, 1, 1)
+    assert result.final_strehl == 0.24
 
 
 def test_the_demo_runs_the_daemon_closes_the_loop_and_stops_it_cleanly():
