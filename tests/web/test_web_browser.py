@@ -27,9 +27,7 @@ def page(tmp_path):
     view = WebView(publisher.endpoint, port=0, ctx=ctx, heartbeat_s=0.5)
     view.start()
     try:
-        # Once the subscription is up, messages arrive in order, once each (no repeats).
-        heartbeat = {"kind": "event", "event": "state", "node": "worker", "iteration": 0}
-        publisher.send_until(lambda: view.state.worker_message_s, bus.TOPIC_EVENT, heartbeat)
+        publisher.join(view.state)
         driver.get(view.url)
         yield driver, view, publisher
     finally:

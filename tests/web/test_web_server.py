@@ -51,11 +51,9 @@ def live(ctx, tmp_path):
 
 
 def _publish_metrics(view: WebView, publisher: Publisher, iteration: int, strehl: float) -> None:
-    publisher.send_until(
-        lambda: view.state.iteration == iteration,
-        bus.TOPIC_METRICS,
-        metrics_header(iteration, strehl, loop="closed"),
-    )
+    publisher.join(view.state)
+    publisher.send(bus.TOPIC_METRICS, metrics_header(iteration, strehl, loop="closed"))
+    wait_until(lambda: view.state.iteration == iteration, 30.0, f"metrics of iteration {iteration}")
 
 
 def test_the_page_and_its_assets_are_served_with_a_strict_policy(live):

@@ -91,6 +91,16 @@ class Publisher:
     def __init__(self, ctx: zmq.Context, endpoint: str) -> None:
         self.sock = bus.make_pub(ctx, endpoint, 1000)
         self.endpoint = bus.last_endpoint(self.sock)
+        self.joined = False
+
+    def join(self, state: Any) -> None:
+        """Repeat a bare worker heartbeat (no iteration, no loop: it changes nothing shown)
+        until the view's ``state`` has it. From then on messages arrive in order, once each:
+        send each once, since the view folds a repeated one in twice."""
+        if not self.joined:
+            heartbeat = {"kind": "event", "event": "state", "node": "worker"}
+            self.send_until(lambda: state.worker_message_s, bus.TOPIC_EVENT, heartbeat)
+            self.joined = True
 
     def send(self, topic: str, header: dict[str, Any], *arrays: np.ndarray) -> None:
         bus.send(self.sock, topic, header, *arrays)
