@@ -43,8 +43,19 @@ def test_one_process_closes_the_loop_and_shuts_down_on_command(tmp_path):
             before = client.status()
             assert before["loop"] == "open" and before["true_strehl"] < 0.8
             client.start()
+            fifth = wait_until(
+                lambda: (s := client.status())["iteration"] >= 5 and s, 30.0, "5 iterations"
+            )
+            # status serves the latest truth the bench computed, which a busy machine leaves
+            # commands behind: wait for one of a command applied from then on.
             status = wait_until(
-                lambda: (s := client.status())["iteration"] >= 5 and s, 10.0, "5 iterations"
+                lambda: (
+                    (s := client.status())["nodes"]["camera"]["bench_command_id"]
+                    >= fifth["command_id"]
+                    and s
+                ),
+                30.0,
+                "the truth of the fifth iteration's command",
             )
             assert status["true_strehl"] > before["true_strehl"] + 0.1
             assert status["commands_applied"] >= status["iteration"] - 1  # one may be in flight
