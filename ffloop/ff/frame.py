@@ -93,21 +93,21 @@ def centroid(
 
 
 class SubPixelShift:
-    """:func:`ffloop.optics.fourier.shift_matrix` for a new shift each frame, from transforms
-    made once: S(s) = Re(F^-1 diag(exp(-2 pi i k s)) F)."""
+    """:func:`ffloop.optics.fourier.shift_matrix` for a new shift each frame. S(s) =
+    Re(F^-1 diag(exp(-2 pi i k s)) F) is circulant, S[m, j] = c[(m - j) mod n] with c the
+    real part of the inverse transform of the phase ramp: one transform of n points a
+    frame instead of a product of n x n complex matrices."""
 
     def __init__(self, n: int):
-        eye = np.eye(n)
-        self._forward = np.fft.fft(eye, axis=0)
-        self._inverse = np.fft.ifft(eye, axis=0)
         self._k = np.fft.fftfreq(n)
         self._phase = np.empty(n, dtype=complex)
-        self._spectrum = np.empty((n, n), dtype=complex)
-        self._product = np.empty((n, n), dtype=complex)
+        self._inverse = np.fft.ifft(np.eye(n), axis=0)  # a product: n = 32 is below FFT's overhead
+        self._kernel = np.empty(n, dtype=complex)
+        i = np.arange(n)
+        self._circulant = (i[:, None] - i[None, :]) % n
 
     def into(self, shift_px: float, out: np.ndarray) -> np.ndarray:
         np.exp(-2j * np.pi * shift_px * self._k, out=self._phase)
-        np.multiply(self._forward, self._phase[:, None], out=self._spectrum)
-        np.matmul(self._inverse, self._spectrum, out=self._product)
-        np.copyto(out, self._product.real)
+        np.matmul(self._inverse, self._phase, out=self._kernel)
+        np.take(self._kernel.real, self._circulant, out=out)
         return out
