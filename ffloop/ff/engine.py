@@ -20,9 +20,9 @@ import numpy as np
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
 from ffloop.ff.frame import (
+    CoreCentroid,
     SubPixelShift,
     cell_slots,
-    centroid,
     corner_runs,
     focal_slots,
     orientation_index,
@@ -202,17 +202,15 @@ class FastAndFurious:
         self._recentre = None
         if oy or ox:
             self._recentre = (shift_matrix(fov, -oy), shift_matrix(fov, -ox).T.copy())
-        # global_tip_tilt = "ignore" recentres each image where the reference has its
-        # centroid, measured inside the inscribed disc.
-        self._centroid_window = (self.radius_px <= 0.45 * fov).astype(float)
+        # global_tip_tilt = "ignore" recentres each image onto the reference, by the
+        # centroid inside the core (CoreCentroid).
         ref_cam = np.empty(fov * fov)
         ref_cam[self._orient_idx] = self.a2.ravel()
         self.reference_image = ref_cam.reshape(fov, fov)  # the flat model's, as the camera sees it
-        self._reference_centroid = centroid(self.reference_image, self._centroid_window)
-        self.last_recentre_px = (0.0, 0.0)
         self._shift = SubPixelShift(fov)
+        self._core_centroid = CoreCentroid(self.reference_image, self.radius_px, q, self._shift)
+        self.last_recentre_px = (0.0, 0.0)
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
-        self._centroid_work = np.empty((fov, fov))
 
         # Focal-plane state [image, v, y]: the image as normalise() leaves it, v and y on
         # the grid for the no-basis path. The step does not copy its frame: it keeps the
@@ -511,10 +509,7 @@ class FastAndFurious:
         src = np.ascontiguousarray(image, dtype=float).ravel()
         recentre = self._recentre
         if self.settings.global_tip_tilt == "ignore":
-            img = src.reshape(self._tmp.shape)
-            cy, cx = centroid(img, self._centroid_window, self._centroid_work)
-            ty, tx = self._reference_centroid
-            dy, dx = ty - cy, tx - cx
+            dy, dx = self._core_centroid.offset(src.reshape(self._tmp.shape))
             self.last_recentre_px = (dy, dx)
             recentre = (self._shift.into(dy, self._shift_y), self._shift.into(dx, self._shift_x).T)
         if recentre is not None:

@@ -9,9 +9,9 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "CoreCentroid",
     "SubPixelShift",
     "cell_slots",
-    "centroid",
     "corner_runs",
     "focal_slots",
     "orientation_index",
@@ -78,18 +78,52 @@ def corner_runs(pairs: np.ndarray) -> np.ndarray:
     return np.array([[r[0], r.size, offsets[0]] for r in starts], dtype=np.int32)
 
 
-def centroid(
-    image: np.ndarray, window: np.ndarray, work: np.ndarray | None = None
-) -> tuple[float, float]:
-    """(y, x) centroid of the positive part of ``image`` inside ``window`` (0/1); ``work``,
-    an array of the image's shape, spares the step an allocation."""
-    w = np.clip(image, 0.0, None, out=work)
-    w *= window
-    total = float(w.sum())
-    if not total > 0.0:
-        return (image.shape[0] // 2, image.shape[1] // 2)
-    iy = np.arange(image.shape[0])
-    return float(iy @ w.sum(axis=1) / total), float(iy @ w.sum(axis=0) / total)
+class CoreCentroid:
+    """The shift that moves an image's core onto a reference's, in pixels (y, x).
+
+    The centroid is taken inside the core (``CORE_LOD`` lambda/D), where the light is well
+    above the noise: over the whole field it would carry as much pixel noise as a frame's
+    jitter. Every pixel of the window counts, negative ones too: clipping the noise would pull
+    the centroid to the window's centre. A fixed window reads a shift short; the shortfall is
+    measured once on the reference, by moving it, and divided out.
+    """
+
+    CORE_LOD = 1.5
+    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the core: no shift
+
+    def __init__(
+        self,
+        reference: np.ndarray,
+        radius_px: np.ndarray,
+        sampling_px_per_lod: float,
+        shift: SubPixelShift,
+    ):
+        n = reference.shape[0]
+        self._window = (radius_px <= self.CORE_LOD * sampling_px_per_lod).astype(float)
+        self._index = np.arange(n, dtype=float)
+        self._work = np.empty((n, n))
+        self._centre = np.array(self._centroid(reference))
+        probe = 0.25
+        a, b = np.empty((n, n)), np.empty((n, n))
+        moved = shift.into(probe, a) @ reference @ shift.into(probe, b).T
+        self._gain = (np.array(self._centroid(moved)) - self._centre) / probe
+
+    def _centroid(self, image: np.ndarray) -> tuple[float, float]:
+        w = np.multiply(image, self._window, out=self._work)
+        total = float(w.sum())
+        if not total > 0.0:
+            return float("nan"), float("nan")
+        return (
+            float(self._index @ w.sum(axis=1)) / total,
+            float(self._index @ w.sum(axis=0)) / total,
+        )
+
+    def offset(self, image: np.ndarray) -> tuple[float, float]:
+        """The shift onto the reference; (0, 0) for an image without a core."""
+        dy, dx = (self._centre - np.array(self._centroid(image))) / self._gain
+        if not (abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX):
+            return 0.0, 0.0
+        return float(dy), float(dx)
 
 
 class SubPixelShift:

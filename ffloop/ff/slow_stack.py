@@ -37,7 +37,7 @@ import numpy as np
 
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.engines import Engine
-from ffloop.ff.frame import SubPixelShift
+from ffloop.ff.frame import CoreCentroid, SubPixelShift
 from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
 from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
@@ -110,51 +110,22 @@ def mode_response(
 
 
 class FrameRegistration:
-    """Each frame moved onto the flat model's centre, by the centroid inside the core.
-
-    The window is the core (``CORE_LOD`` lambda/D), where the light is well above the
-    noise: a centroid over the whole field would carry as much pixel noise as the jitter it
-    removes. A fixed window reads a shift short; the shortfall is measured once on the
-    model, by moving it, and divided out.
-    """
-
-    CORE_LOD = 1.5
-    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the core: the frame is kept as it is
+    """Each frame moved onto the flat model's centre (:class:`~ffloop.ff.frame.CoreCentroid`)."""
 
     def __init__(self, model: FastAndFurious):
-        q = model.geometry.sampling_px_per_lod
         fov = model.fov_px
-        self._window = (model.radius_px <= self.CORE_LOD * q).astype(float)
-        self._index = np.arange(fov, dtype=float)
         self._shift = SubPixelShift(fov)
+        self._offset = CoreCentroid(
+            model.reference_image, model.radius_px, model.geometry.sampling_px_per_lod, self._shift
+        ).offset
         self._sy, self._sx = np.empty((fov, fov)), np.empty((fov, fov))
         self._work, self._out = np.empty((fov, fov)), np.empty((fov, fov))
-        reference = model.reference_image
-        self._centre = np.array(self._centroid(reference))
-        probe = 0.25
-        moved = self._shift.into(probe, self._sy) @ reference @ self._shift.into(probe, self._sx).T
-        self._gain = (np.array(self._centroid(moved)) - self._centre) / probe
         self.last_shift_px = (0.0, 0.0)
-
-    def _centroid(self, image: np.ndarray) -> tuple[float, float]:
-        # Every pixel of the window counts, negative ones too: clipping the noise would
-        # pull the centroid to the window's centre.
-        w = np.multiply(image, self._window, out=self._work)
-        total = float(w.sum())
-        if not total > 0.0:
-            return float("nan"), float("nan")
-        return float(self._index @ w.sum(axis=1)) / total, float(
-            self._index @ w.sum(axis=0)
-        ) / total
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """``image`` moved onto the model's centre (a buffer of this object, overwritten at
-        the next call), or ``image`` itself when its centroid is not of a core."""
-        dy, dx = (self._centre - np.array(self._centroid(image))) / self._gain
-        if not (abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX):
-            self.last_shift_px = (0.0, 0.0)
-            return image
-        self.last_shift_px = (float(dy), float(dx))
+        the next call)."""
+        dy, dx = self.last_shift_px = self._offset(image)
         sy = self._shift.into(dy, self._sy)
         sx = self._shift.into(dx, self._sx)
         np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=self._out)
