@@ -20,8 +20,8 @@ import numpy as np
 from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
 from ffloop.ff.frame import (
-    CoreCentroid,
     SubPixelShift,
+    WindowedCentroid,
     cell_slots,
     corner_runs,
     focal_slots,
@@ -67,6 +67,9 @@ _REJECTED = {
     kernels.NO_FLUX: "image has no positive flux",
     kernels.LOW_FLUX: "image flux too low for a reliable normalisation",
 }
+
+
+RECENTRE_CORE_LOD = 1.5  # lambda/D: the smallest disc the recentring centroid reads
 
 
 class FastAndFurious:
@@ -203,12 +206,14 @@ class FastAndFurious:
         if oy or ox:
             self._recentre = (shift_matrix(fov, -oy), shift_matrix(fov, -ox).T.copy())
         # global_tip_tilt = "ignore" recentres each image onto the reference, by the
-        # centroid inside the core (CoreCentroid).
+        # centroid inside what the last step's filter trusted (_recentre_radius_px).
         ref_cam = np.empty(fov * fov)
         ref_cam[self._orient_idx] = self.a2.ravel()
         self.reference_image = ref_cam.reshape(fov, fov)  # the flat model's, as the camera sees it
         self._shift = SubPixelShift(fov)
-        self._core_centroid = CoreCentroid(self.reference_image, self.radius_px, q, self._shift)
+        self._centroid = WindowedCentroid(self.reference_image, self.radius_px, self._shift)
+        self._core_px = RECENTRE_CORE_LOD * q
+        self._disc_px = 0.45 * fov
         self.last_recentre_px = (0.0, 0.0)
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
 
@@ -509,7 +514,7 @@ class FastAndFurious:
         src = np.ascontiguousarray(image, dtype=float).ravel()
         recentre = self._recentre
         if self.settings.global_tip_tilt == "ignore":
-            dy, dx = self._core_centroid.offset(src.reshape(self._tmp.shape))
+            dy, dx = self._centroid.offset(src.reshape(self._tmp.shape), self._recentre_radius_px())
             self.last_recentre_px = (dy, dx)
             recentre = (self._shift.into(dy, self._shift_y), self._shift.into(dx, self._shift_x).T)
         if recentre is not None:
@@ -518,6 +523,15 @@ class FastAndFurious:
             np.matmul(np.matmul(sy, img, out=self._tmp), sx_t, out=self._shifted)
             src = self._shifted.ravel()
         return src
+
+    def _recentre_radius_px(self) -> float:
+        """The disc the recentring centroid reads: what the last step's adaptive filter
+        trusted, at least the core, at most the inscribed disc (the whole disc without a
+        filter or before a step)."""
+        cutoff = self.last_cutoff_px
+        if not np.isfinite(cutoff):
+            return self._disc_px
+        return float(min(max(cutoff, self._core_px), self._disc_px))
 
     def normalise(self, image: np.ndarray) -> float:
         """Copy ``image`` into the F&F frame (``self.image``) and normalise it.

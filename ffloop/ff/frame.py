@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "CoreCentroid",
     "SubPixelShift",
+    "WindowedCentroid",
     "cell_slots",
     "corner_runs",
     "focal_slots",
@@ -78,49 +78,57 @@ def corner_runs(pairs: np.ndarray) -> np.ndarray:
     return np.array([[r[0], r.size, offsets[0]] for r in starts], dtype=np.int32)
 
 
-class CoreCentroid:
-    """The shift that moves an image's core onto a reference's, in pixels (y, x).
+class WindowedCentroid:
+    """The shift that moves an image onto a reference, in pixels (y, x), by their centroids
+    inside a disc about the axis.
 
-    The centroid is taken inside the core (``CORE_LOD`` lambda/D), where the light is well
-    above the noise: over the whole field it would carry as much pixel noise as a frame's
-    jitter. Every pixel of the window counts, negative ones too: clipping the noise would pull
-    the centroid to the window's centre. A fixed window reads a shift short; the shortfall is
-    measured once on the reference, by moving it, and divided out.
+    The disc is the part of the image the caller trusts: at low S/N the core, where the
+    light is well above the noise (over the whole field the centroid would carry as much
+    pixel noise as a frame's jitter); at high S/N the whole field, whose centroid is the
+    pupil's mean tilt (a core's also moves with the segments' differential tilts). Every
+    pixel inside counts, negative ones too: clipping the noise would pull the centroid to
+    the disc's centre. A fixed disc reads a shift short; the shortfall is measured once per
+    disc on the reference, by moving it, and divided out.
     """
 
-    CORE_LOD = 1.5
-    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the core: no shift
+    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the image's core: no shift
+    STEP_PX = 0.5  # discs are taken in steps of this radius (each measured once)
 
-    def __init__(
-        self,
-        reference: np.ndarray,
-        radius_px: np.ndarray,
-        sampling_px_per_lod: float,
-        shift: SubPixelShift,
-    ):
+    def __init__(self, reference: np.ndarray, radius_px: np.ndarray, shift: SubPixelShift):
         n = reference.shape[0]
-        self._window = (radius_px <= self.CORE_LOD * sampling_px_per_lod).astype(float)
+        self._reference = reference
+        self._radius_px = radius_px
+        self._shift = shift
         self._index = np.arange(n, dtype=float)
         self._work = np.empty((n, n))
-        self._centre = np.array(self._centroid(reference))
-        probe = 0.25
-        a, b = np.empty((n, n)), np.empty((n, n))
-        moved = shift.into(probe, a) @ reference @ shift.into(probe, b).T
-        self._gain = (np.array(self._centroid(moved)) - self._centre) / probe
+        self._discs: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def _centroid(self, image: np.ndarray) -> tuple[float, float]:
-        w = np.multiply(image, self._window, out=self._work)
+    def _disc(self, radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        key = round(radius_px / self.STEP_PX)
+        disc = self._discs.get(key)
+        if disc is None:
+            n = self._reference.shape[0]
+            window = (self._radius_px <= key * self.STEP_PX).astype(float)
+            centre = self._centroid(self._reference, window)
+            probe = 0.25
+            a, b = np.empty((n, n)), np.empty((n, n))
+            moved = self._shift.into(probe, a) @ self._reference @ self._shift.into(probe, b).T
+            gain = (self._centroid(moved, window) - centre) / probe
+            disc = self._discs[key] = (window, centre, gain)
+        return disc
+
+    def _centroid(self, image: np.ndarray, window: np.ndarray) -> np.ndarray:
+        w = np.multiply(image, window, out=self._work)
         total = float(w.sum())
         if not total > 0.0:
-            return float("nan"), float("nan")
-        return (
-            float(self._index @ w.sum(axis=1)) / total,
-            float(self._index @ w.sum(axis=0)) / total,
-        )
+            return np.full(2, np.nan)
+        return np.array([self._index @ w.sum(axis=1), self._index @ w.sum(axis=0)]) / total
 
-    def offset(self, image: np.ndarray) -> tuple[float, float]:
-        """The shift onto the reference; (0, 0) for an image without a core."""
-        dy, dx = (self._centre - np.array(self._centroid(image))) / self._gain
+    def offset(self, image: np.ndarray, radius_px: float) -> tuple[float, float]:
+        """The shift onto the reference by the centroids inside ``radius_px`` of the axis;
+        (0, 0) for an image without a core there."""
+        window, centre, gain = self._disc(radius_px)
+        dy, dx = (centre - self._centroid(image, window)) / gain
         if not (abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX):
             return 0.0, 0.0
         return float(dy), float(dx)

@@ -37,7 +37,7 @@ import numpy as np
 
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.engines import Engine
-from ffloop.ff.frame import CoreCentroid, SubPixelShift
+from ffloop.ff.frame import SubPixelShift, WindowedCentroid
 from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
 from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
@@ -110,14 +110,17 @@ def mode_response(
 
 
 class FrameRegistration:
-    """Each frame moved onto the flat model's centre (:class:`~ffloop.ff.frame.CoreCentroid`)."""
+    """Each frame moved onto the flat model's centre, by the centroid inside the core
+    (:class:`~ffloop.ff.frame.WindowedCentroid`): the frames a slow path stacks are the
+    noisy ones."""
+
+    CORE_LOD = 1.5
 
     def __init__(self, model: FastAndFurious):
         fov = model.fov_px
         self._shift = SubPixelShift(fov)
-        self._offset = CoreCentroid(
-            model.reference_image, model.radius_px, model.geometry.sampling_px_per_lod, self._shift
-        ).offset
+        self._centroid = WindowedCentroid(model.reference_image, model.radius_px, self._shift)
+        self._radius_px = self.CORE_LOD * model.geometry.sampling_px_per_lod
         self._sy, self._sx = np.empty((fov, fov)), np.empty((fov, fov))
         self._work, self._out = np.empty((fov, fov)), np.empty((fov, fov))
         self.last_shift_px = (0.0, 0.0)
@@ -125,7 +128,7 @@ class FrameRegistration:
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """``image`` moved onto the model's centre (a buffer of this object, overwritten at
         the next call)."""
-        dy, dx = self.last_shift_px = self._offset(image)
+        dy, dx = self.last_shift_px = self._centroid.offset(image, self._radius_px)
         sy = self._shift.into(dy, self._sy)
         sx = self._shift.into(dx, self._sx)
         np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=self._out)

@@ -143,17 +143,18 @@ def test_global_tip_tilt_is_validated():
 
 def test_an_image_left_to_another_loop_is_recentred_to_a_twentieth_of_a_pixel(vlt):
     """Recentring by the centroid over the whole inscribed disc, with the noise clipped,
-    left 0.135 px RMS of each frame's tilt at S/N 50 (the SPHERE case): a tilt F&F does not
-    correct, but whose cross terms bias every other mode. Inside the core: 0.046 px."""
+    left 0.146 px RMS of each frame's tilt at S/N 50 (the SPHERE case): a tilt F&F does not
+    correct, but whose cross terms bias every other mode. Inside what the filter trusts
+    (the core at S/N 50): 0.046 px."""
     geometry, image_of = vlt
     engine = FastAndFurious(geometry, FFSettings(global_tip_tilt="ignore"))
     y, x = pupil_coordinates(N)
     lod = 2 * np.pi * (x.max() - x.min() + 1.0 / N)  # phase of a 1 lambda/D tilt, per unit x
     rng = np.random.default_rng(3)
-    flat = image_of(np.zeros((N, N)))
+    sigma = image_of(np.zeros((N, N))).max() / 50
     errors = []
     for ty, tx in rng.normal(0.0, 0.25 / Q, (300, 2)):  # lambda/D
-        image = image_of(lod * (tx * x + ty * y))
-        engine.normalise(image + rng.normal(0.0, flat.max() / 50, image.shape))
-        errors.append(np.array(engine.last_recentre_px) + (ty * Q, tx * Q))
-    assert np.sqrt(np.mean(np.square(errors))) < 0.07
+        image = image_of(lod * (tx * x + ty * y)) + rng.normal(0.0, sigma, (FOV, FOV))
+        engine.step(image, np.zeros((N, N)))  # the step's filter sets the next disc
+        errors.append(np.array(engine.last_recentre_px) + np.array([ty, tx]) * Q)
+    assert np.sqrt(np.mean(np.square(errors[1:]))) < 0.07
