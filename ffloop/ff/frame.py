@@ -122,7 +122,8 @@ class WindowedCentroid:
         total = float(w.sum())
         if not total > 0.0:
             return np.full(2, np.nan)
-        return np.array([self._index @ w.sum(axis=1), self._index @ w.sum(axis=0)]) / total
+        c: np.ndarray = np.array([self._index @ w.sum(axis=1), self._index @ w.sum(axis=0)])
+        return c / total
 
     def offset(self, image: np.ndarray, radius_px: float) -> tuple[float, float]:
         """The shift onto the reference by the centroids inside ``radius_px`` of the axis;
