@@ -123,7 +123,8 @@ class WindowedCentroid:
         if not total > 0.0:
             return np.full(2, np.nan)
         c: np.ndarray = np.array([self._index @ w.sum(axis=1), self._index @ w.sum(axis=0)])
-        return c / total
+        c /= total
+        return c
 
     def offset(self, image: np.ndarray, radius_px: float) -> tuple[float, float]:
         """The shift onto the reference by the centroids inside ``radius_px`` of the axis;
