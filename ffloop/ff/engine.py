@@ -21,8 +21,8 @@ from ffloop.ff import kernels, modal_kernels
 from ffloop.ff.focal_filter import RC_STEP_PX, AdaptiveFilter
 from ffloop.ff.frame import (
     SubPixelShift,
+    WindowedCentroid,
     cell_slots,
-    centroid,
     corner_runs,
     focal_slots,
     orientation_index,
@@ -67,6 +67,9 @@ _REJECTED = {
     kernels.NO_FLUX: "image has no positive flux",
     kernels.LOW_FLUX: "image flux too low for a reliable normalisation",
 }
+
+
+RECENTRE_CORE_LOD = 1.5  # lambda/D: the smallest disc the recentring centroid reads
 
 
 class FastAndFurious:
@@ -202,16 +205,17 @@ class FastAndFurious:
         self._recentre = None
         if oy or ox:
             self._recentre = (shift_matrix(fov, -oy), shift_matrix(fov, -ox).T.copy())
-        # global_tip_tilt = "ignore" recentres each image where the reference has its
-        # centroid, measured inside the inscribed disc.
-        self._centroid_window = (self.radius_px <= 0.45 * fov).astype(float)
+        # global_tip_tilt = "ignore" recentres each image onto the reference, by the
+        # centroid inside what the last step's filter trusted (_recentre_radius_px).
         ref_cam = np.empty(fov * fov)
         ref_cam[self._orient_idx] = self.a2.ravel()
-        self._reference_centroid = centroid(ref_cam.reshape(fov, fov), self._centroid_window)
-        self.last_recentre_px = (0.0, 0.0)
+        self.reference_image = ref_cam.reshape(fov, fov)  # the flat model's, as the camera sees it
         self._shift = SubPixelShift(fov)
+        self._centroid = WindowedCentroid(self.reference_image, self.radius_px, self._shift)
+        self._core_px = RECENTRE_CORE_LOD * q
+        self._disc_px = 0.45 * fov
+        self.last_recentre_px = (0.0, 0.0)
         self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
-        self._centroid_work = np.empty((fov, fov))
 
         # Focal-plane state [image, v, y]: the image as normalise() leaves it, v and y on
         # the grid for the no-basis path. The step does not copy its frame: it keeps the
@@ -510,10 +514,7 @@ class FastAndFurious:
         src = np.ascontiguousarray(image, dtype=float).ravel()
         recentre = self._recentre
         if self.settings.global_tip_tilt == "ignore":
-            img = src.reshape(self._tmp.shape)
-            cy, cx = centroid(img, self._centroid_window, self._centroid_work)
-            ty, tx = self._reference_centroid
-            dy, dx = ty - cy, tx - cx
+            dy, dx = self._centroid.offset(src.reshape(self._tmp.shape), self._recentre_radius_px())
             self.last_recentre_px = (dy, dx)
             recentre = (self._shift.into(dy, self._shift_y), self._shift.into(dx, self._shift_x).T)
         if recentre is not None:
@@ -522,6 +523,15 @@ class FastAndFurious:
             np.matmul(np.matmul(sy, img, out=self._tmp), sx_t, out=self._shifted)
             src = self._shifted.ravel()
         return src
+
+    def _recentre_radius_px(self) -> float:
+        """The disc the recentring centroid reads: what the last step's adaptive filter
+        trusted, at least the core, at most the inscribed disc (the whole disc without a
+        filter or before a step)."""
+        cutoff = self.last_cutoff_px
+        if not np.isfinite(cutoff):
+            return self._disc_px
+        return float(min(max(cutoff, self._core_px), self._disc_px))
 
     def normalise(self, image: np.ndarray) -> float:
         """Copy ``image`` into the F&F frame (``self.image``) and normalise it.

@@ -37,6 +37,7 @@ import numpy as np
 
 from ffloop.ff.engine import FastAndFurious
 from ffloop.ff.engines import Engine
+from ffloop.ff.frame import SubPixelShift, WindowedCentroid
 from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
 from ffloop.ff.smoothing import smooth_maps
 from ffloop.ff.wrapper import EngineWrapper
@@ -108,6 +109,32 @@ def mode_response(
     return out, model.last_cutoff_px
 
 
+class FrameRegistration:
+    """Each frame moved onto the flat model's centre, by the centroid inside the core
+    (:class:`~ffloop.ff.frame.WindowedCentroid`): the frames a slow path stacks are the
+    noisy ones."""
+
+    CORE_LOD = 1.5
+
+    def __init__(self, model: FastAndFurious):
+        fov = model.fov_px
+        self._shift = SubPixelShift(fov)
+        self._centroid = WindowedCentroid(model.reference_image, model.radius_px, self._shift)
+        self._radius_px = self.CORE_LOD * model.geometry.sampling_px_per_lod
+        self._sy, self._sx = np.empty((fov, fov)), np.empty((fov, fov))
+        self._work, self._out = np.empty((fov, fov)), np.empty((fov, fov))
+        self.last_shift_px = (0.0, 0.0)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        """``image`` moved onto the model's centre (a buffer of this object, overwritten at
+        the next call)."""
+        dy, dx = self.last_shift_px = self._centroid.offset(image, self._radius_px)
+        sy = self._shift.into(dy, self._sy)
+        sx = self._shift.into(dx, self._sx)
+        np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=self._out)
+        return self._out
+
+
 # What the slow engine keeps of its own when the fast engine's settings change.
 _SLOW_OWN = ("noise_sigma", "filter")
 # What the slow F&F takes of a change: F&F's settings only (an FF-GS fast engine has more).
@@ -142,6 +169,12 @@ class SlowStackedEngine(EngineWrapper):
             n_modes, n * n
         )
         fov = engine.fov_px
+        # Frames of a loop that leaves global tip-tilt to another are registered before
+        # they are summed: their tilts, which vary frame to frame, would blur the block's
+        # mean, and the slow engine would read the blur as even aberration.
+        self._registration = (
+            FrameRegistration(self.slow) if engine.settings.global_tip_tilt == "ignore" else None
+        )
         self._image_sum = np.zeros((fov, fov))
         self._applied_sum = np.zeros((n, n))
         self._mean_image = np.zeros((fov, fov))
@@ -248,7 +281,7 @@ class SlowStackedEngine(EngineWrapper):
         np.matmul(self._keep_out, self._synthesis, out=self._kept_out_map.ravel())
         self._engine_command += self._kept_out_map
         e.resync(self._engine_command)
-        self._image_sum += image
+        self._image_sum += image if self._registration is None else self._registration(image)
         self._applied_sum += applied_rad
         self.stacked += 1
         if self.stacked >= self.slow_settings.frames:
