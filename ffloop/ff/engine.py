@@ -514,7 +514,9 @@ class FastAndFurious:
         src = np.ascontiguousarray(image, dtype=float).ravel()
         recentre = self._recentre
         if self.settings.global_tip_tilt == "ignore":
-            dy, dx = self._centroid.offset(src.reshape(self._tmp.shape), self._recentre_radius_px())
+            dy, dx = self._centroid.offset(
+                src.reshape(self._tmp.shape), self._recentre_radius_px(), self._disc_px
+            )
             self.last_recentre_px = (dy, dx)
             recentre = (self._shift.into(dy, self._shift_y), self._shift.into(dx, self._shift_x).T)
         if recentre is not None:

@@ -91,7 +91,7 @@ class WindowedCentroid:
     disc on the reference, by moving it, and divided out.
     """
 
-    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the image's core: no shift
+    MAX_SHIFT_PX = 3.0  # beyond it the centroid is not of the image's core
     STEP_PX = 0.5  # discs are taken in steps of this radius (each measured once)
 
     def __init__(self, reference: np.ndarray, radius_px: np.ndarray, shift: SubPixelShift):
@@ -126,14 +126,23 @@ class WindowedCentroid:
         c /= total
         return c
 
-    def offset(self, image: np.ndarray, radius_px: float) -> tuple[float, float]:
-        """The shift onto the reference by the centroids inside ``radius_px`` of the axis;
-        (0, 0) for an image without a core there."""
+    def offset(
+        self, image: np.ndarray, radius_px: float, fallback_px: float | None = None
+    ) -> tuple[float, float]:
+        """The shift onto the reference by the centroids inside ``radius_px`` of the axis.
+        An image whose core is not there (the shift would exceed ``MAX_SHIFT_PX``) is read
+        again inside ``fallback_px`` when given, whatever the shift then; (0, 0) when that
+        fails too, or for an image without light inside."""
         window, centre, gain = self._disc(radius_px)
         dy, dx = (centre - self._centroid(image, window)) / gain
-        if not (abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX):
-            return 0.0, 0.0
-        return float(dy), float(dx)
+        if abs(dy) <= self.MAX_SHIFT_PX and abs(dx) <= self.MAX_SHIFT_PX:
+            return float(dy), float(dx)
+        if fallback_px is not None:
+            window, centre, gain = self._disc(fallback_px)
+            dy, dx = (centre - self._centroid(image, window)) / gain
+            if np.isfinite(dy) and np.isfinite(dx):
+                return float(dy), float(dx)
+        return 0.0, 0.0
 
 
 class SubPixelShift:

@@ -158,3 +158,17 @@ def test_an_image_left_to_another_loop_is_recentred_to_a_twentieth_of_a_pixel(vl
         engine.step(image, np.zeros((N, N)))  # the step's filter sets the next disc
         errors.append(np.array(engine.last_recentre_px) + np.array([ty, tx]) * Q)
     assert np.sqrt(np.mean(np.square(errors[1:]))) < 0.07
+
+
+def test_an_image_far_off_the_axis_is_still_recentred(vlt):
+    # Its core is outside the core's disc: the whole disc's centroid reads it.
+    geometry, image_of = vlt
+    engine = FastAndFurious(geometry, FFSettings(global_tip_tilt="ignore"))
+    _, x = pupil_coordinates(N)
+    lod = 2 * np.pi * (x.max() - x.min() + 1.0 / N)
+    flat = image_of(np.zeros((N, N)))
+    noise = np.random.default_rng(4).normal(0.0, flat.max() / 50, (2, FOV, FOV))
+    engine.step(flat + noise[0], np.zeros((N, N)))  # at S/N 50 the filter trusts the core
+    engine.normalise(image_of(lod * (5.0 / Q) * x) + noise[1])
+    dy, dx = engine.last_recentre_px
+    assert abs(dx + 5.0) < 0.5 and abs(dy) < 0.5
