@@ -215,7 +215,6 @@ class FastAndFurious:
         self._core_px = RECENTRE_CORE_LOD * q
         self._disc_px = 0.45 * fov
         self.last_recentre_px = (0.0, 0.0)
-        self._shift_y, self._shift_x = np.empty((fov, fov)), np.empty((fov, fov))
 
         # Focal-plane state [image, v, y]: the image as normalise() leaves it, v and y on
         # the grid for the no-basis path. The step does not copy its frame: it keeps the
@@ -518,7 +517,7 @@ class FastAndFurious:
                 src.reshape(self._tmp.shape), self._recentre_radius_px(), self._disc_px
             )
             self.last_recentre_px = (dy, dx)
-            recentre = (self._shift.into(dy, self._shift_y), self._shift.into(dx, self._shift_x).T)
+            return self._shift.move(src.reshape(self._tmp.shape), dy, dx, self._shifted).ravel()
         if recentre is not None:
             sy, sx_t = recentre
             img = src.reshape(self._tmp.shape)

@@ -111,8 +111,7 @@ class WindowedCentroid:
             window = (self._radius_px <= key * self.STEP_PX).astype(float)
             centre = self._centroid(self._reference, window)
             probe = 0.25
-            a, b = np.empty((n, n)), np.empty((n, n))
-            moved = self._shift.into(probe, a) @ self._reference @ self._shift.into(probe, b).T
+            moved = self._shift.move(self._reference, probe, probe, np.empty((n, n)))
             gain = (self._centroid(moved, window) - centre) / probe
             disc = self._discs[key] = (window, centre, gain)
         return disc
@@ -158,9 +157,15 @@ class SubPixelShift:
         self._kernel = np.empty(n, dtype=complex)
         i = np.arange(n)
         self._circulant = (i[:, None] - i[None, :]) % n
+        self._sy, self._sx, self._work = (np.empty((n, n)) for _ in range(3))
 
     def into(self, shift_px: float, out: np.ndarray) -> np.ndarray:
         np.exp(-2j * np.pi * shift_px * self._k, out=self._phase)
         np.matmul(self._inverse, self._phase, out=self._kernel)
         np.take(self._kernel.real, self._circulant, out=out)
         return out
+
+    def move(self, image: np.ndarray, dy: float, dx: float, out: np.ndarray) -> np.ndarray:
+        """``image`` (n, n) shifted by (dy, dx) pixels into ``out``: S(dy) image S(dx)^T."""
+        sy, sx = self.into(dy, self._sy), self.into(dx, self._sx)
+        return np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=out)

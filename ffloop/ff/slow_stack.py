@@ -35,7 +35,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ffloop.ff.engine import FastAndFurious
+from ffloop.ff.engine import RECENTRE_CORE_LOD, FastAndFurious
 from ffloop.ff.engines import Engine
 from ffloop.ff.frame import SubPixelShift, WindowedCentroid
 from ffloop.ff.settings import FILTER_NAMES, FFGeometry, FFSettings
@@ -111,28 +111,22 @@ def mode_response(
 
 class FrameRegistration:
     """Each frame moved onto the flat model's centre, by the centroid inside the core
-    (:class:`~ffloop.ff.frame.WindowedCentroid`): the frames a slow path stacks are the
-    noisy ones."""
-
-    CORE_LOD = 1.5
+    (:class:`~ffloop.ff.frame.WindowedCentroid`), whatever the S/N: the frames a slow path
+    stacks are the noisy ones."""
 
     def __init__(self, model: FastAndFurious):
         fov = model.fov_px
         self._shift = SubPixelShift(fov)
         self._centroid = WindowedCentroid(model.reference_image, model.radius_px, self._shift)
-        self._radius_px = self.CORE_LOD * model.geometry.sampling_px_per_lod
-        self._sy, self._sx = np.empty((fov, fov)), np.empty((fov, fov))
-        self._work, self._out = np.empty((fov, fov)), np.empty((fov, fov))
+        self._radius_px = RECENTRE_CORE_LOD * model.geometry.sampling_px_per_lod
+        self._out = np.empty((fov, fov))
         self.last_shift_px = (0.0, 0.0)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """``image`` moved onto the model's centre (a buffer of this object, overwritten at
         the next call)."""
         dy, dx = self.last_shift_px = self._centroid.offset(image, self._radius_px)
-        sy = self._shift.into(dy, self._sy)
-        sx = self._shift.into(dx, self._sx)
-        np.matmul(np.matmul(sy, image, out=self._work), sx.T, out=self._out)
-        return self._out
+        return self._shift.move(image, dy, dx, self._out)
 
 
 # What the slow engine keeps of its own when the fast engine's settings change.
