@@ -29,6 +29,7 @@ from numba import njit
 
 from ffloop.ff.kernels import filtered_image
 from ffloop.ff.modal_kernels import rows_combine, rows_dot
+from ffloop.ff.sgemm import product
 
 __all__ = [
     "AMPLITUDE",
@@ -305,16 +306,16 @@ def folded_transform(
     """
     n_out, n_in = a.shape
     width = x.shape[2]  # 2 k n_in
-    m = 2 * n_out * width
+    block, half = n_in * width, n_out * width  # floats of an input block, of a z block
+    m = 2 * half
     rows = m // n_in
-    z_e = z[:m].reshape((2, n_out, width))  # [A X_ee, B X_oe]
-    z_o = z[m : 2 * m].reshape((2, n_out, width))  # [A X_eo, B X_oo]
-    np.dot(a, x[0], z_e[0])
-    np.dot(b, x[2], z_e[1])
-    np.dot(a, x[1], z_o[0])
-    np.dot(b, x[3], z_o[1])
-    np.dot(z_e.reshape((rows, n_in)), a_t, w_e.reshape((rows, n_out)))
-    np.dot(z_o.reshape((rows, n_in)), b_t, w_o.reshape((rows, n_out)))
+    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo]
+    product(a, 0, x, 0, z, 0, n_out, n_in, width)
+    product(b, 0, x, 2 * block, z, half, n_out, n_in, width)
+    product(a, 0, x, block, z, m, n_out, n_in, width)
+    product(b, 0, x, 3 * block, z, m + half, n_out, n_in, width)
+    product(z, 0, a_t, 0, w_e, 0, rows, n_in, n_out)
+    product(z, m, b_t, 0, w_o, 0, rows, n_in, n_out)
 
 
 @njit(cache=True, nogil=True)
@@ -333,16 +334,16 @@ def folded_inverse(
     :func:`_pupil_pass` reads). Ten products: eight along y, one per block and part, so
     that their outputs are in the order the two along x leave flat."""
     n_out, n_in = a.shape
-    m = 4 * n_out * n_in
-    z_e = z[:m].reshape((2, 2, n_out, n_in))  # [A X_ee, B X_oe], each part
-    z_o = z[m : 2 * m].reshape((2, 2, n_out, n_in))  # [A X_eo, B X_oo]
+    plane, zp = n_in * n_in, n_out * n_in  # floats of an input plane, of a z plane
+    m = 4 * zp
+    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo], each real then imaginary part
     for c in range(2):
-        np.dot(a, x[0, c], z_e[0, c])
-        np.dot(b, x[2, c], z_e[1, c])
-        np.dot(a, x[1, c], z_o[0, c])
-        np.dot(b, x[3, c], z_o[1, c])
-    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, out[:4].reshape((4 * n_out, n_out)))
-    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, out[4:].reshape((4 * n_out, n_out)))
+        product(a, 0, x, c * plane, z, c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (4 + c) * plane, z, (2 + c) * zp, n_out, n_in, n_in)
+        product(a, 0, x, (2 + c) * plane, z, m + c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (6 + c) * plane, z, m + (2 + c) * zp, n_out, n_in, n_in)
+    product(z, 0, a_t, 0, out, 0, 4 * n_out, n_in, n_out)
+    product(z, m, b_t, 0, out, 4 * n_out * n_out, 4 * n_out, n_in, n_out)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -431,7 +432,7 @@ def _focal_pass(
     loop would run scalar.
     """
     if not update:
-        return _focal_misfit(w_e, w_o, scale, focal, weight, lanes)
+        return _focal_misfit(w_e, w_o, 0, scale, focal, weight, lanes)
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
@@ -476,12 +477,16 @@ def _focal_pass(
 def _focal_misfit(
     w_e: np.ndarray,
     w_o: np.ndarray,
+    at: int,
     scale: float,
     focal: np.ndarray,
     weight: np.ndarray,
     lanes: np.ndarray,
 ) -> float:
-    """:func:`_focal_pass`'s misfit alone (the measuring pass)."""
+    """:func:`_focal_pass`'s misfit alone (the measuring pass), of the field whose real
+    part is at ``at`` along the transform output's third axis: the measuring pass's
+    transform holds two fields, and a slice of it (not C-contiguous) made this loop index
+    by strides, four times slower."""
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
@@ -489,14 +494,14 @@ def _focal_misfit(
     for u in range(na):
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v] * c,
-                w_e[0, u, 1, v] * c,
-                w_e[1, u, 0, v] * c,
-                w_e[1, u, 1, v] * c,
-                w_o[0, u, 0, v] * c,
-                w_o[0, u, 1, v] * c,
-                w_o[1, u, 0, v] * c,
-                w_o[1, u, 1, v] * c,
+                w_e[0, u, at, v] * c,
+                w_e[0, u, at + 1, v] * c,
+                w_e[1, u, at, v] * c,
+                w_e[1, u, at + 1, v] * c,
+                w_o[0, u, at, v] * c,
+                w_o[0, u, at + 1, v] * c,
+                w_o[1, u, at, v] * c,
+                w_o[1, u, at + 1, v] * c,
             )
             d0 = wi[0, u, v] - win[0, u, v] * (r0 * r0 + i0 * i0)
             d1 = wi[1, u, v] - win[1, u, v] * (r1 * r1 + i1 * i1)
@@ -740,9 +745,8 @@ def retrieve(
             _rotate(field, rot, rotated)
             _fold_field(rotated, x_2[:, :, 2 * nh :])
             folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
-            q_cur, q_prev = (q2_e[:, :, :2], q2_o[:, :, :2]), (q2_e[:, :, 2:], q2_o[:, :, 2:])
-            misfit = _focal_misfit(*q_cur, 1.0, focal, focal_weight, lanes)
-            misfit += _focal_misfit(*q_prev, 1.0, focal_prev, focal_weight, lanes)
+            misfit = _focal_misfit(q2_e, q2_o, 0, 1.0, focal, focal_weight, lanes)
+            misfit += _focal_misfit(q2_e, q2_o, 2, 1.0, focal_prev, focal_weight, lanes)
             break
         if it > 0:
             folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
