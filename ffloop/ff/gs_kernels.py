@@ -49,8 +49,8 @@ __all__ = [
     "WEIGHT",
     "add_modal_change",
     "axis_map",
-    "folded_inverse",
     "folded_transform",
+    "folded_transform_x_first",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
@@ -287,39 +287,40 @@ def folded_transform(
     a_t: np.ndarray,
     b_t: np.ndarray,
     z: np.ndarray,
-    w_e: np.ndarray,
-    w_o: np.ndarray,
+    out: np.ndarray,
 ) -> None:
-    """The 2-D transform ``T X T^T`` of a complex field folded by parity, float32.
+    """The 2-D transform ``T X T^T`` of complex fields folded by parity, float32.
 
     ``T`` along one axis maps the folds of the input, even ``e`` and odd ``o``, to the
     output at sign ``s``: ``A e + i s B o`` (``a``, ``b``: (n_out, n_in)). The input ``x``
-    is (4, n_in, 2 k n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
-    row the real then the imaginary part of each of ``k`` fields side by side. Writes
-    ``w_e`` = [Q_ee, Q_oe] and ``w_o`` = [Q_eo, Q_oo], (2, n_out, 2 k, n_out) each (block,
-    row, field and real/imaginary part, column), ``Q_pq = T_p X_pq T_q^T`` (T_e = A,
-    T_o = B). The output at signs (sy, sx) is ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx
-    Q_oo``. ``z``: 8 k n_out n_in floats.
+    is (4, f, n_in, n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
+    ``f`` planes (the real and imaginary parts of f / 2 fields). Writes ``out`` (2, 2, f,
+    n_out, n_out) = [[Q_ee, Q_oe], [Q_eo, Q_oo]], ``Q_pq = T_p X_pq T_q^T`` (T_e = A,
+    T_o = B), each the same f planes. The output at signs (sy, sx) is ``Q_ee + i sx Q_eo +
+    i sy Q_oe - sy sx Q_oo``. ``z``: 4 f n_out n_in floats.
 
-    Six products and no copy: grouped by parity along x, the products along y leave,
-    row by row, the inputs of the two products along x.
+    4 f products along y, one per block and plane, grouped by parity along x, so that
+    their outputs are the inputs of the two products along x, flat. Every plane is flat,
+    so the passes that fold and unfold them vectorise without a remainder loop (rows of
+    n_in = 20 left a fifth of each row to scalar code).
     """
     n_out, n_in = a.shape
-    width = x.shape[2]  # 2 k n_in
-    block, half = n_in * width, n_out * width  # floats of an input block, of a z block
-    m = 2 * half
-    rows = m // n_in
-    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo]
-    product(a, 0, x, 0, z, 0, n_out, n_in, width)
-    product(b, 0, x, 2 * block, z, half, n_out, n_in, width)
-    product(a, 0, x, block, z, m, n_out, n_in, width)
-    product(b, 0, x, 3 * block, z, m + half, n_out, n_in, width)
-    product(z, 0, a_t, 0, w_e, 0, rows, n_in, n_out)
-    product(z, m, b_t, 0, w_o, 0, rows, n_in, n_out)
+    f = x.shape[1]
+    plane, zp = n_in * n_in, n_out * n_in  # floats of an input plane, of a z plane
+    m = 2 * f * zp
+    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo], each f planes
+    for c in range(f):
+        product(a, 0, x, c * plane, z, c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (2 * f + c) * plane, z, (f + c) * zp, n_out, n_in, n_in)
+        product(a, 0, x, (f + c) * plane, z, m + c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (3 * f + c) * plane, z, m + (f + c) * zp, n_out, n_in, n_in)
+    rows = 2 * f * n_out
+    product(z, 0, a_t, 0, out, 0, rows, n_in, n_out)
+    product(z, m, b_t, 0, out, rows * n_out, rows, n_in, n_out)
 
 
 @njit(cache=True, nogil=True)
-def folded_inverse(
+def folded_transform_x_first(
     x: np.ndarray,
     a: np.ndarray,
     b: np.ndarray,
@@ -328,22 +329,25 @@ def folded_inverse(
     z: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """:func:`folded_transform` with the input and output blocks flat: ``x`` (4, 2, n_in,
-    n_in) = [X_ee, X_eo, X_oe, X_oo], each real then imaginary part; ``out`` (8, n_out,
-    n_out) = [Q_ee, Q_oe, Q_eo, Q_oo], each real then imaginary part (what
-    :func:`_pupil_pass` reads). Ten products: eight along y, one per block and part, so
-    that their outputs are in the order the two along x leave flat."""
+    """:func:`folded_transform` along x first, from its input blocks in the order [X_ee,
+    X_oe, X_eo, X_oo] (by parity along x, then along y): the blocks of each parity along
+    x are then one product, with all their planes stacked, and the products along y, one
+    per plane, are narrow. For a pupil-side input (n_in = 20 here) this is as fast as the
+    transform along y first with the two parts side by side in each row, whose input rows
+    (20 + 20 floats) its fold could not write without a scalar remainder."""
     n_out, n_in = a.shape
-    plane, zp = n_in * n_in, n_out * n_in  # floats of an input plane, of a z plane
-    m = 4 * zp
-    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo], each real then imaginary part
-    for c in range(2):
-        product(a, 0, x, c * plane, z, c * zp, n_out, n_in, n_in)
-        product(b, 0, x, (4 + c) * plane, z, (2 + c) * zp, n_out, n_in, n_in)
-        product(a, 0, x, (2 + c) * plane, z, m + c * zp, n_out, n_in, n_in)
-        product(b, 0, x, (6 + c) * plane, z, m + (2 + c) * zp, n_out, n_in, n_in)
-    product(z, 0, a_t, 0, out, 0, 4 * n_out, n_in, n_out)
-    product(z, m, b_t, 0, out, 4 * n_out * n_out, 4 * n_out, n_in, n_out)
+    f = x.shape[1]
+    yp = n_in * n_out  # floats of a z plane
+    rows = 2 * f * n_in
+    # z = [X_ee, X_oe] A^T, then [X_eo, X_oo] B^T
+    product(x, 0, a_t, 0, z, 0, rows, n_in, n_out)
+    product(x, rows * n_in, b_t, 0, z, rows * n_out, rows, n_in, n_out)
+    q = n_out * n_out
+    for c in range(f):  # Q_ee = A z_ee, Q_oe = B z_oe, Q_eo = A z_eo, Q_oo = B z_oo
+        product(a, 0, z, c * yp, out, c * q, n_out, n_in, n_out)
+        product(b, 0, z, (f + c) * yp, out, (f + c) * q, n_out, n_in, n_out)
+        product(a, 0, z, (2 * f + c) * yp, out, (2 * f + c) * q, n_out, n_in, n_out)
+        product(b, 0, z, (3 * f + c) * yp, out, (3 * f + c) * q, n_out, n_in, n_out)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -419,7 +423,7 @@ def _focal_pass(
     """The focal field F (``scale`` times the transform's output ``w_e``, ``w_o``), its
     misfit ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
     error-reduction change ``dF = F (sqrt(I_w) / |F| - 1)`` folded into ``x_out``, the
-    inverse transform's input (:func:`folded_inverse`).
+    inverse transform's input (:func:`folded_transform`).
 
     ``focal`` is (2, 4, na, na): [w I, w] of the image in quadrant layout
     (:func:`take_ff`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
@@ -442,14 +446,14 @@ def _focal_pass(
         # ``x_out`` would need more run-time alias checks than LLVM vectorises with.
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v] * c,
-                w_e[0, u, 1, v] * c,
-                w_e[1, u, 0, v] * c,
-                w_e[1, u, 1, v] * c,
-                w_o[0, u, 0, v] * c,
-                w_o[0, u, 1, v] * c,
-                w_o[1, u, 0, v] * c,
-                w_o[1, u, 1, v] * c,
+                w_e[0, 0, u, v] * c,
+                w_e[0, 1, u, v] * c,
+                w_e[1, 0, u, v] * c,
+                w_e[1, 1, u, v] * c,
+                w_o[0, 0, u, v] * c,
+                w_o[0, 1, u, v] * c,
+                w_o[1, 0, u, v] * c,
+                w_o[1, 1, u, v] * c,
             )
             d0, r0, i0 = _modulus_change(r0, i0, wi[0, u, v], win[0, u, v], weight[0, u, v])
             d1, r1, i1 = _modulus_change(r1, i1, wi[1, u, v], win[1, u, v], weight[1, u, v])
@@ -466,7 +470,7 @@ def _focal_pass(
                 folds[7],
             )
         misfit += _row_sum(lanes, na)
-        for p in range(4):  # into the inverse transform's input (:func:`folded_inverse`)
+        for p in range(4):  # into the inverse transform's input (:func:`folded_transform`)
             for part_im in range(2):
                 for v in range(na):
                     x_out[p, part_im, u, v] = row[8 * v + 2 * p + part_im]
@@ -494,14 +498,14 @@ def _focal_misfit(
     for u in range(na):
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, at, v] * c,
-                w_e[0, u, at + 1, v] * c,
-                w_e[1, u, at, v] * c,
-                w_e[1, u, at + 1, v] * c,
-                w_o[0, u, at, v] * c,
-                w_o[0, u, at + 1, v] * c,
-                w_o[1, u, at, v] * c,
-                w_o[1, u, at + 1, v] * c,
+                w_e[0, at, u, v] * c,
+                w_e[0, at + 1, u, v] * c,
+                w_e[1, at, u, v] * c,
+                w_e[1, at + 1, u, v] * c,
+                w_o[0, at, u, v] * c,
+                w_o[0, at + 1, u, v] * c,
+                w_o[1, at, u, v] * c,
+                w_o[1, at + 1, u, v] * c,
             )
             d0 = wi[0, u, v] - win[0, u, v] * (r0 * r0 + i0 * i0)
             d1 = wi[1, u, v] - win[1, u, v] * (r1 * r1 + i1 * i1)
@@ -527,7 +531,7 @@ def _pupil_pass(
 ) -> None:
     """The pupil field's update, in place (quadrant layout; ``field`` and ``rot`` are
     (2, 4, nh, nh): real and imaginary parts): ``E = (E + dE) on the support`` (``dE``
-    the inverse transform's output as :func:`folded_inverse` leaves it), then with ``constrain`` its
+    the inverse transform's output as :func:`folded_transform` leaves it), then with ``constrain`` its
     modulus saved in ``sample`` and replaced by ``amplitude`` (the pupil constraint);
     then ``E *= rot`` (``rot_sign`` -1: by its conjugate).
 
@@ -566,26 +570,30 @@ def _pupil_pass(
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
-def _fold_field(field: np.ndarray, x_out: np.ndarray) -> None:
-    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input.
+def _fold_field(field: np.ndarray, x_out: np.ndarray, at: int) -> None:
+    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input
+    ``x_out`` (4, f, h, h), its real and imaginary parts into planes ``at`` and ``at + 1``.
 
     Unweighted: a copy of weight 0 holds zero in every field folded here, since
     :func:`prepare` weights the start field (through the amplitude) and the rotation, and
     the pupil pass multiplies by the support, weighted too (``ffgs.FFGS``), and by the
-    rotation. Two arrays and no arithmetic but the fold's: LLVM vectorises it (with the
+    rotation. Flat planes, four streams in and four out: LLVM vectorises it (with the
     weights and the rotation it ran scalar, too many run-time alias checks)."""
-    h = field.shape[2]
-    f_re, f_im = field[0], field[1]
-    for j in range(h):
-        for i in range(h):
-            eer, eei, eor, eoi, oer, oei, oor, ooi = _fold(
-                f_re[0, j, i], f_im[0, j, i], f_re[1, j, i], f_im[1, j, i],
-                f_re[2, j, i], f_im[2, j, i], f_re[3, j, i], f_im[3, j, i],
-            )  # fmt: skip
-            x_out[0, j, i], x_out[0, j, h + i] = eer, eei
-            x_out[1, j, i], x_out[1, j, h + i] = eor, eoi
-            x_out[2, j, i], x_out[2, j, h + i] = oer, oei
-            x_out[3, j, i], x_out[3, j, h + i] = oor, ooi
+    size = field.shape[2] * field.shape[3]
+    fq = field.reshape((2, 4, size))
+    xq = x_out.reshape((4, x_out.shape[1], size))
+    for part in range(2):
+        for k in range(size):
+            p, m, q, n = (
+                fq[part, 0, k] + fq[part, 1, k],
+                fq[part, 0, k] - fq[part, 1, k],
+                fq[part, 2, k] + fq[part, 3, k],
+                fq[part, 2, k] - fq[part, 3, k],
+            )
+            xq[0, at + part, k] = p + q  # ee
+            xq[1, at + part, k] = p - q  # oe
+            xq[2, at + part, k] = m + n  # eo
+            xq[3, at + part, k] = m - n  # oo
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
@@ -608,14 +616,14 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray, lanes: np.
     for u in range(na):
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v],
-                w_e[0, u, 1, v],
-                w_e[1, u, 0, v],
-                w_e[1, u, 1, v],
-                w_o[0, u, 0, v],
-                w_o[0, u, 1, v],
-                w_o[1, u, 0, v],
-                w_o[1, u, 1, v],
+                w_e[0, 0, u, v],
+                w_e[0, 1, u, v],
+                w_e[1, 0, u, v],
+                w_e[1, 1, u, v],
+                w_o[0, 0, u, v],
+                w_o[0, 1, u, v],
+                w_o[1, 0, u, v],
+                w_o[1, 1, u, v],
             )
             lanes[v] = weight[0, u, v] * (r0 * r0 + i0 * i0) + weight[1, u, v] * (r1 * r1 + i1 * i1)
             lanes[na + v] = weight[2, u, v] * (r2 * r2 + i2 * i2) + weight[3, u, v] * (
@@ -687,19 +695,19 @@ def retrieve(
     trig = work[: 2 * p8].reshape((4, 4 * nh * nh))  # prepare's angles
     rotated = work[:p8].reshape((2, 4, nh, nh))  # then E exp(-i delta) of the measuring pass
     off = 2 * p8
-    x_p = work[off : off + p8].reshape((4, nh, 2 * nh))  # a forward transform's input
+    x_p = work[off : off + p8].reshape((4, 2, nh, nh))  # a forward transform's input
     off += p8
     x_f = work[off : off + f8].reshape((4, 2, na, na))  # an inverse transform's input
     off += f8
-    q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
-    q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
+    q = work[off : off + f8].reshape((2, 2, 2, na, na))  # a forward transform's output
+    q_e, q_o = q[0], q[1]
     # the measuring pass's two forward transforms as one: input and output twice as wide
-    q2_e = work[off : off + f8].reshape((2, na, 4, na))
-    q2_o = work[off + f8 : off + 2 * f8].reshape((2, na, 4, na))
+    q2 = work[off : off + 2 * f8].reshape((2, 2, 4, na, na))
+    q2_e, q2_o = q2[0], q2[1]
     off += 2 * f8
-    d_b = work[off : off + p8].reshape((8, nh, nh))  # an inverse transform's output
+    d_b = work[off : off + p8].reshape((2, 2, 2, nh, nh))  # an inverse transform's output
     off += p8
-    x_2 = work[off : off + 2 * p8].reshape((4, nh, 4 * nh))
+    x_2 = work[off : off + 2 * p8].reshape((4, 4, nh, nh))
     off += 2 * p8
     z = work[off : off + 16 * na * nh]
     off += 16 * na * nh
@@ -723,8 +731,8 @@ def retrieve(
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
         st[0, k] *= am[k]
         st[1, k] *= am[k]
-    _fold_field(start, x_p)
-    folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+    _fold_field(start, x_p, 0)
+    folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
     model_flux = _model_flux(q_e, q_o, focal_weight, lanes)
     if not (model_flux > 0.0 and image_flux > 0.0):
         return False, 0.0, 0.0, 0.0
@@ -741,33 +749,33 @@ def retrieve(
         update = it < n_iter  # the last pass only measures the retrieved field
         if not update and it > 0:
             # E and E exp(-i delta) do not depend on each other here: one product
-            _fold_field(field, x_2[:, :, : 2 * nh])
+            _fold_field(field, x_2, 0)
             _rotate(field, rot, rotated)
-            _fold_field(rotated, x_2[:, :, 2 * nh :])
-            folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
+            _fold_field(rotated, x_2, 2)
+            folded_transform_x_first(x_2, a_f, b_f, af_t, bf_t, z, q2)
             misfit = _focal_misfit(q2_e, q2_o, 0, 1.0, focal, focal_weight, lanes)
             misfit += _focal_misfit(q2_e, q2_o, 2, 1.0, focal_prev, focal_weight, lanes)
             break
         if it > 0:
-            folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+            folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
         misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row, lanes)
         if update:
-            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
         # Then the previous image, through the diversity: E exp(-i delta).
         if update:
             _pupil_pass(d_b, False, field, support, amplitude, sample, rot, 1.0)
-            _fold_field(field, x_p)
+            _fold_field(field, x_p, 0)
         else:  # the measuring pass: E stays the retrieved field
             _rotate(field, rot, rotated)
-            _fold_field(rotated, x_p)
-        folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+            _fold_field(rotated, x_p, 0)
+        folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
         misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row, lanes)
         if update:
-            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
             if it + 1 < n_iter:  # (the measuring pass folds its own)
-                _fold_field(field, x_p)
+                _fold_field(field, x_p, 0)
         if it == 0:
             misfit_start = misfit
     return True, misfit_start, misfit, signal
