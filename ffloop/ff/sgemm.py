@@ -114,7 +114,7 @@ def _sgemm(
     return sig, codegen
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def product(
     a: np.ndarray,
     a_at: int,
