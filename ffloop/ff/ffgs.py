@@ -259,18 +259,10 @@ class FFGS:
         self._pupil_weight[...] = pupil_weight
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
 
-        # This step's image and the previous one's, swapped each step: [filtered image,
-        # window] (fov, fov), its two planes, and [w I, w] in quadrant layout
-        # (gs_kernels.take_ff). The views are made once: unpacking an array into its
-        # planes at every step took microseconds.
-        def image_slot() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            filtered = f64((2, fov, fov))
-            return filtered, filtered[0], filtered[1], f32(2, 4, na, na)
-
-        self._slot, self._prev_slot = image_slot(), image_slot()
-        self._filtered, self._image, self._window, self._focal = self._slot
-        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
-        self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
+        # This step's image and the previous one's, swapped each step: [w I, w] in quadrant
+        # layout (gs_kernels.take_ff), and (flux, sum (w I)^2).
+        self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
+        self._image_stats = self._prev_image_stats = (0.0, 0.0)
         self._gs_work = f32(gs_kernels.work_size(nh, na))
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
@@ -366,7 +358,7 @@ class FFGS:
 
     def _ff_estimate(self, image: np.ndarray, applied: np.ndarray) -> None:
         """Run the inner F&F step; leaves its estimate in ``_phi_ff`` and ``_estimate``
-        and its filtered image and window in ``_image`` and ``_window`` (raises
+        and its image as GS reads it in ``_focal`` (raises
         ValueError, changing nothing here, for an image F&F refuses)."""
         ff = self._ff
         if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
@@ -396,7 +388,6 @@ class FFGS:
             self._focal_weight,
             self._phi_ff,
             self._estimate,
-            self._filtered,
             self._focal,
         )
 
@@ -412,7 +403,7 @@ class FFGS:
         self.last_misfit_ff = self.last_misfit_gs = float("nan")
         self.coefficients[:] = self._ff.coefficients
         if self._have_prev and self.gs.n_gs_iterations > 0 and self._trusted_far_enough():
-            self._retrieve(applied, self._image, self._window)
+            self._retrieve(applied)
         # F&F's control law, the one kernel (it also keeps ``applied`` for the diversity).
         modal_kernels.integrate(
             applied.ravel(),
@@ -425,9 +416,7 @@ class FFGS:
         )
         self._from_applied = False
         # this image is the next step's previous one
-        self._slot, self._prev_slot = self._prev_slot, self._slot
-        self._filtered, self._image, self._window, self._focal = self._slot
-        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
+        self._focal, self._prev_focal = self._prev_focal, self._focal
         self._prev_image_stats = self._image_stats
         self._have_prev = True
         return self._command
@@ -438,19 +427,13 @@ class FFGS:
         reach_lod = self.last_trusted_radius_px / self.geometry.sampling_px_per_lod
         return bool(reach_lod >= self.gs.min_trusted_radius_lod)
 
-    def _gs(
-        self,
-        applied: np.ndarray,
-        image: np.ndarray,
-        window: np.ndarray,
-        prev_image: np.ndarray,
-        prev_window: np.ndarray,
-    ) -> tuple[bool, float, float, float]:
+    def _gs(self, applied: np.ndarray, primed: bool) -> tuple[bool, float, float, float]:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
-        (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
-        :meth:`_retrieved` gives the amplitude sample and the change of phase."""
+        (ran, misfit of the start field, misfit of the retrieved one, their scale). With
+        ``primed`` (:meth:`prime`) the previous image stands in for the current one too.
+        After a run, :meth:`_retrieved` gives the amplitude sample and the change of phase."""
         focal, (flux, signal) = self._focal, self._image_stats
-        if image is not self._image:  # prime(): the previous image in both places
+        if primed:
             focal, (flux, signal) = self._prev_focal, self._prev_image_stats
         ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
@@ -487,15 +470,11 @@ class FFGS:
         np.multiply(w32, self._support, out=self._pwork)
         return self._amp_sample, self._pwork
 
-    def _retrieve(
-        self, applied: np.ndarray, image: np.ndarray, window: np.ndarray, commit: bool = True
-    ) -> None:
+    def _retrieve(self, applied: np.ndarray, commit: bool = True) -> None:
         """The GS iterations from F&F's estimate. With ``commit``, a reliable result
-        updates the estimate (``_estimate``, from F&F's) and the amplitude estimate."""
-        prev_image, prev_window = self._prev_image, self._prev_window
-        ran, misfit_start, misfit, signal = self._gs(
-            applied, image, window, prev_image, prev_window
-        )
+        updates the estimate (``_estimate``, from F&F's) and the amplitude estimate;
+        without, the previous image stands in for the current one (:meth:`prime`)."""
+        ran, misfit_start, misfit, signal = self._gs(applied, primed=not commit)
         if not ran or not commit:
             return
         self.last_misfit_ff = misfit_start / max(signal, 1e-300)
@@ -601,4 +580,4 @@ class FFGS:
         self._ff.prime(applied_rad)
         if self._have_prev and self.gs.n_gs_iterations > 0:
             applied = np.ascontiguousarray(applied_rad, dtype=float)
-            self._retrieve(applied, self._prev_image, self._prev_window, commit=False)
+            self._retrieve(applied, commit=False)

@@ -27,7 +27,6 @@ import math
 import numpy as np
 from numba import njit
 
-from ffloop.ff.kernels import filtered_image
 from ffloop.ff.modal_kernels import rows_combine, rows_dot
 from ffloop.ff.sgemm import product
 
@@ -145,60 +144,41 @@ def take_ff(
     weight: np.ndarray,
     phi: np.ndarray,
     estimate: np.ndarray,
-    filtered: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, float]:
     """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
     from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
-    what the next inner step integrates from), and its image: the filtered image
-    ``a^2 + w (I - a^2)`` and the window ``w`` into ``filtered`` ((2, fov, fov), from the
-    step's frame as F&F's ``kernels.filtered_image`` reads it: ``frame`` to
-    ``windowed``, ``FastAndFurious.step_image_source``), and as :func:`retrieve` reads
-    them, ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32 (``axis``: the
-    frame's :func:`axis_map`, ``weight`` its copies'). Returns the filtered image's flux
-    and ``sum (w I)^2`` (its part of :func:`retrieve`'s misfit scale). One call for
-    both: numba's dispatch costs per call."""
-    filtered_image(
-        frame,
-        orient,
-        flux_scale,
-        window_table,
-        radius_class.ravel(),
-        a2.ravel(),
-        windowed,
-        filtered[0].ravel(),
-        filtered[1].ravel(),
-    )
+    what the next inner step integrates from), and its image as :func:`retrieve` reads
+    it: ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32, of the filtered
+    image ``a^2 + w (I - a^2)`` and its window ``w`` (``axis``: the frame's
+    :func:`axis_map`, ``weight`` its copies'). The image is read from the step's frame as
+    F&F's fields read it (``kernels.filtered_image``: ``frame`` to ``windowed``,
+    ``FastAndFurious.step_image_source``), straight into the quadrant layout. Returns the
+    filtered image's flux and ``sum (w I)^2`` (its part of :func:`retrieve`'s misfit
+    scale). One call for both: numba's dispatch costs per call."""
     c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
     for k in range(c.size):
         ph[k] = -c[k]
         es[k] = -c[k]
         c[k] = 0.0
-    image, window, ref = filtered[0].ravel(), filtered[1].ravel(), a2.ravel()
-    size = filtered.shape[1]
-    for q in range(4):  # row by row: reads along a row (or back along it) vectorise
+    camera, index, ref, radius = frame.ravel(), orient.ravel(), a2.ravel(), radius_class.ravel()
+    size = a2.shape[1]
+    flux = signal = 0.0
+    for q in range(4):  # row by row: reads along a row (or back along it)
         r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
         c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
         o_wi, o_w, wt = out[0, q], out[1, q], weight[q]
         for u in range(wt.shape[0]):
             base = (r0 + r_step * u) * size + c0
-            if c_step > 0:
-                for v in range(wt.shape[1]):
-                    p = base + v
-                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
-                    o_w[u, v] = window[p] * wt[u, v]
-            else:
-                for v in range(wt.shape[1]):
-                    p = base - v
-                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
-                    o_w[u, v] = window[p] * wt[u, v]
-    flux = 0.0
-    for p in range(image.size):
-        flux += image[p]
-    signal = 0.0
-    o_wi, wt = out[0].ravel(), weight.ravel()
-    for k in range(wt.size):
-        signal += wt[k] * np.float64(o_wi[k]) ** 2
+            for v in range(wt.shape[1]):
+                p = base + c_step * v
+                value = camera[index[p]] / flux_scale
+                w = window_table[radius[p]] if windowed else 1.0
+                image = ref[p] + w * (value - ref[p]) if windowed else value
+                o_wi[u, v] = (image - (1.0 - w) * ref[p]) * wt[u, v]
+                o_w[u, v] = w * wt[u, v]
+                flux += wt[u, v] * image
+                signal += wt[u, v] * np.float64(o_wi[u, v]) ** 2
     return flux, signal
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ffloop.atomicfile import write_atomic
+from ffloop.ff import gs_kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.optics.fourier import mft_matrix, point_reflect
@@ -194,26 +195,30 @@ class ReferenceFFGS(FFGS):
         n, fov, q = self.n_pupil_px, self.fov_px, geometry.sampling_px_per_lod
         self._fwd = mft_matrix(n, fov, q) / np.sqrt(self._a0)
         self._inv_m = mft_matrix(n, fov, q, inverse=True) * np.sqrt(self._a0)
+        self._focal_index = gs_kernels.quadrant_index(fov, focal=True)[0]
 
-    def _gs(
-        self,
-        applied: np.ndarray,
-        image: np.ndarray,
-        window: np.ndarray,
-        prev_image: np.ndarray,
-        prev_window: np.ndarray,
-    ) -> tuple[bool, float, float, float]:
+    def _natural_image(self, focal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """[w I, w] of one image (gs_kernels.take_ff's quadrant layout) on the frame's grid."""
+        out = np.zeros((2, self.fov_px**2))
+        keep = self._focal_weight.ravel() > 0
+        out[:, self._focal_index.ravel()[keep]] = focal.reshape(2, -1)[:, keep]
+        wi, w = out.reshape(2, self.fov_px, self.fov_px)
+        return wi, w
+
+    def _gs(self, applied: np.ndarray, primed: bool) -> tuple[bool, float, float, float]:
         m, inv, support = self._fwd, self._inv_m, self._support
+        wi, window = self._natural_image(self._prev_focal if primed else self._focal)
+        prev_wi, prev_window = self._natural_image(self._prev_focal)
 
         def focal(field: np.ndarray) -> np.ndarray:
             out: np.ndarray = m @ field @ m.T
             return out
 
         def modulus_change(
-            f: np.ndarray, img: np.ndarray, w: np.ndarray
+            f: np.ndarray, img_w: np.ndarray, w: np.ndarray
         ) -> tuple[float, np.ndarray]:
             m2 = np.abs(f) ** 2
-            d = img - (1 - w) * self.a2 - w * m2  # w (I - |F|^2)
+            d = img_w - w * m2  # w (I - |F|^2)
             mod = np.sqrt(m2)
             with np.errstate(divide="ignore", invalid="ignore"):
                 g = np.where(mod > 1e-12, np.sqrt(np.maximum(m2 + d, 0)) / mod - 1, 0.0)
@@ -222,7 +227,8 @@ class ReferenceFFGS(FFGS):
         start = self.amplitude_estimate * np.exp(1j * self._phi_ff)
         rot = np.exp(-1j * (applied - self._applied_prev))
         f = focal(start)
-        model_flux, image_flux = float((np.abs(f) ** 2).sum()), float(image.sum())
+        image_flux = float((wi + (1 - window) * self.a2).sum())  # the filtered image's
+        model_flux = float((np.abs(f) ** 2).sum())
         if not (model_flux > 0.0 and image_flux > 0.0):
             return False, 0.0, 0.0, 0.0
         scale = np.sqrt(image_flux / model_flux)
@@ -236,11 +242,11 @@ class ReferenceFFGS(FFGS):
             update = it < n_iter
             if it > 0:
                 f = focal(field)
-            misfit, df = modulus_change(f, image, window)
+            misfit, df = modulus_change(f, wi, window)
             if update:
                 field = (field + inv @ df @ inv.T) * support
             field = field * rot
-            prev_misfit, df = modulus_change(focal(field), prev_image, prev_window)
+            prev_misfit, df = modulus_change(focal(field), prev_wi, prev_window)
             misfit += prev_misfit
             if update:
                 e = (field + inv @ df @ inv.T) * support
@@ -252,10 +258,7 @@ class ReferenceFFGS(FFGS):
             if it == 0:
                 misfit_start = misfit
         self._ref_field, self._ref_start, self._ref_sample = field, start, sample
-        scale = sum(
-            float(((img - (1 - w) * self.a2) ** 2).sum())  # sum (w I)^2
-            for img, w in ((image, window), (prev_image, prev_window))
-        )
+        scale = float((wi**2).sum() + (prev_wi**2).sum())  # sum (w I)^2
         return True, misfit_start, misfit, scale
 
     def _retrieved(self) -> tuple[np.ndarray, np.ndarray]:

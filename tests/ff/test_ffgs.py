@@ -257,9 +257,13 @@ def test_without_the_filter_gs_trusts_the_image_as_the_filter_would(images):
         engine.step(noisy, np.zeros((N, N)))
     assert off.last_trusted_radius_px == pytest.approx(adaptive.last_cutoff_px, rel=1e-9)
     assert 0.0 < off.last_trusted_radius_px < FOV / 2
-    np.testing.assert_allclose(off._window, adaptive._window, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(off._image, adaptive._image, rtol=0, atol=1e-9)
-    assert off._window.min() < 0.01
+    # the step's image as GS reads it, [w I, w] (now the next step's previous one)
+    read_off, read_adaptive = off._prev_focal, adaptive._prev_focal
+    np.testing.assert_allclose(read_off[1], read_adaptive[1], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(
+        read_off[0], read_adaptive[0], rtol=0, atol=1e-6 * read_adaptive[0].max()
+    )
+    assert read_off[1].min() < 0.01
 
 
 def test_its_settings_are_validated_and_named(images):
