@@ -194,10 +194,14 @@ def sincos(x: float) -> tuple[float, float]:
     s = s * z * r + r
     c = (np.float32(2.4433157e-05) * z - np.float32(1.3887316e-03)) * z + np.float32(0.041666646)
     c = c * z * z - np.float32(0.5) * z + np.float32(1.0)
-    n = int(k) & 3
-    swap = (n & 1) == 1
-    sign_s = np.float32(1 - (n & 2))
-    sign_c = np.float32(1 - ((n + 1) & 2))
+    # k mod 4 as a quarter's fraction, in float32 (exact while |k| < 2^22): an int
+    # conversion here kept the loop around it from vectorising fully
+    quarter = k * np.float32(0.25)
+    f = quarter - np.floor(quarter)  # 0, 1/4, 1/2, 3/4
+    swap = (f == np.float32(0.25)) | (f == np.float32(0.75))
+    one = np.float32(1.0)
+    sign_s = -one if f >= np.float32(0.5) else one
+    sign_c = -one if (f == np.float32(0.25)) | (f == np.float32(0.5)) else one
     return sign_s * (c if swap else s), sign_c * (s if swap else c)
 
 
