@@ -196,9 +196,15 @@ class FFGS:
         nh, na = (n + 1) // 2, (fov + 1) // 2
         self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, focal=False)
         self._pupil_axis = gs_kernels.axis_map(n, focal=False)
-        focal_weight = gs_kernels.quadrant_index(fov, focal=True)[1]
+        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
         self._focal_weight = focal_weight.astype(np.float32)
-        self._focal_axis = gs_kernels.axis_map(fov, focal=True)
+        self._focal_weight_flat = self._focal_weight.ravel()
+        # take_ff's tables: each quadrant pixel's frame index (from the inner step's
+        # frame orientation, the first time it reads a frame), radius class and a^2
+        self._focal_source_of: np.ndarray | None = None
+        self._focal_source = np.zeros(self._focal_index.size, dtype=np.int64)
+        self._focal_radius = ff.filter.radius_class.ravel()[self._focal_index.ravel()]
+        self._focal_ref = ff.a2.ravel()[self._focal_index.ravel()]
         # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
         # coordinates are shifted by half a pixel, and the field carries the tilt that
         # undoes the shift, added to the start's phase.
@@ -374,18 +380,20 @@ class FFGS:
             self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, self._noise_sigma())
             f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
             windowed = True  # that window, applied as take_ff reads the frame
+        if orient is not self._focal_source_of:
+            self._focal_source[:] = orient[self._focal_index.ravel()]
+            self._focal_source_of = orient
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
         self._image_stats = gs_kernels.take_ff(
             command,
             frame,
-            orient,
             flux_scale,
             f.table,
-            f.radius_class,
             windowed,
-            self.a2,
-            self._focal_axis,
-            self._focal_weight,
+            self._focal_source,
+            self._focal_radius,
+            self._focal_ref,
+            self._focal_weight_flat,
             self._phi_ff,
             self._estimate,
             self._focal,

@@ -134,13 +134,12 @@ def quadrant_gather(
 def take_ff(
     command: np.ndarray,
     frame: np.ndarray,
-    orient: np.ndarray,
     flux_scale: float,
     window_table: np.ndarray,
-    radius_class: np.ndarray,
     windowed: bool,
-    a2: np.ndarray,
-    axis: np.ndarray,
+    source: np.ndarray,
+    radius_class: np.ndarray,
+    ref: np.ndarray,
     weight: np.ndarray,
     phi: np.ndarray,
     estimate: np.ndarray,
@@ -150,35 +149,30 @@ def take_ff(
     from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
     what the next inner step integrates from), and its image as :func:`retrieve` reads
     it: ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32, of the filtered
-    image ``a^2 + w (I - a^2)`` and its window ``w`` (``axis``: the frame's
-    :func:`axis_map`, ``weight`` its copies'). The image is read from the step's frame as
-    F&F's fields read it (``kernels.filtered_image``: ``frame`` to ``windowed``,
-    ``FastAndFurious.step_image_source``), straight into the quadrant layout. Returns the
-    filtered image's flux and ``sum (w I)^2`` (its part of :func:`retrieve`'s misfit
-    scale). One call for both: numba's dispatch costs per call."""
+    image ``a^2 + w (I - a^2)`` and its window ``w``. The image is read from the step's
+    frame as F&F's fields read it (``kernels.filtered_image``: ``frame`` divided by
+    ``flux_scale``, the window ``window_table[radius_class]`` to ``windowed``;
+    ``FastAndFurious.step_image_source``), each quadrant pixel straight from the frame:
+    ``source``, ``radius_class``, ``ref`` (a^2) and ``weight`` are the frame index, the
+    radius class, the reference and the copy's weight of each quadrant pixel (flat, in
+    quadrant order; ``ffgs.FFGS``). Returns the filtered image's flux and ``sum (w I)^2``
+    (its part of :func:`retrieve`'s misfit scale). One call for both: numba's dispatch
+    costs per call."""
     c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
     for k in range(c.size):
         ph[k] = -c[k]
         es[k] = -c[k]
         c[k] = 0.0
-    camera, index, ref, radius = frame.ravel(), orient.ravel(), a2.ravel(), radius_class.ravel()
-    size = a2.shape[1]
+    o = out.reshape((2, source.size))
     flux = signal = 0.0
-    for q in range(4):  # row by row: reads along a row (or back along it)
-        r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
-        c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
-        o_wi, o_w, wt = out[0, q], out[1, q], weight[q]
-        for u in range(wt.shape[0]):
-            base = (r0 + r_step * u) * size + c0
-            for v in range(wt.shape[1]):
-                p = base + c_step * v
-                value = camera[index[p]] / flux_scale
-                w = window_table[radius[p]] if windowed else 1.0
-                image = ref[p] + w * (value - ref[p]) if windowed else value
-                o_wi[u, v] = (image - (1.0 - w) * ref[p]) * wt[u, v]
-                o_w[u, v] = w * wt[u, v]
-                flux += wt[u, v] * image
-                signal += wt[u, v] * np.float64(o_wi[u, v]) ** 2
+    for k in range(source.size):
+        value = frame[source[k]] / flux_scale
+        w = window_table[radius_class[k]] if windowed else 1.0
+        image = ref[k] + w * (value - ref[k]) if windowed else value
+        o[0, k] = (image - (1.0 - w) * ref[k]) * weight[k]
+        o[1, k] = w * weight[k]
+        flux += weight[k] * image
+        signal += weight[k] * np.float64(o[0, k]) ** 2
     return flux, signal
 
 

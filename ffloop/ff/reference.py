@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from ffloop.atomicfile import write_atomic
-from ffloop.ff import gs_kernels
 from ffloop.ff.engine import FastAndFurious, FFGeometry, FFSettings
 from ffloop.ff.ffgs import FFGS, GSSettings
 from ffloop.optics.fourier import mft_matrix, point_reflect
@@ -195,7 +194,6 @@ class ReferenceFFGS(FFGS):
         n, fov, q = self.n_pupil_px, self.fov_px, geometry.sampling_px_per_lod
         self._fwd = mft_matrix(n, fov, q) / np.sqrt(self._a0)
         self._inv_m = mft_matrix(n, fov, q, inverse=True) * np.sqrt(self._a0)
-        self._focal_index = gs_kernels.quadrant_index(fov, focal=True)[0]
 
     def _natural_image(self, focal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """[w I, w] of one image (gs_kernels.take_ff's quadrant layout) on the frame's grid."""
