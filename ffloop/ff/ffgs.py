@@ -233,6 +233,7 @@ class FFGS:
             self._zonal_tt = zonal_tip_tilt(self.pupil)
             self._zonal_tt_w = self._zonal_tt * self.pupil.ravel()
         self._pupil_w = w / w.sum()
+        self._pupil_w_grid = self._pupil_w.reshape(n, n)
 
         f64 = np.zeros
         # gs_kernels.retrieve's pupil-grid inputs, packed (views below)
@@ -491,8 +492,9 @@ class FFGS:
             return  # GS explains the images no better than F&F: F&F's estimate stands
         sample, change = self._retrieved()
         self._add_projected(change)
-        diversity_even = self._even_rms(np.subtract(applied, self._applied_prev, out=self._pwork))
-        change_even = self._even_rms(np.subtract(self._estimate, self._phi_ff, out=self._pwork))
+        w = self._pupil_w_grid
+        diversity_even = gs_kernels.even_rms(applied, self._applied_prev, w)
+        change_even = gs_kernels.even_rms(self._estimate, self._phi_ff, w)
         if diversity_even < self.gs.min_even_diversity_ratio * change_even:
             # the pair cannot tell GS's even change from its twin: F&F's estimate stands
             np.copyto(self._estimate, self._phi_ff)
@@ -520,26 +522,9 @@ class FFGS:
     def _weigh_change(self, weight: float) -> None:
         """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""
         weight = min(max(weight, 0.0), 1.0)
-        est = self._estimate
-        est -= self._phi_ff
-        est *= weight
-        est += self._phi_ff
-        c = self.coefficients
-        c -= self._ff.coefficients
-        c *= weight
-        c += self._ff.coefficients
+        gs_kernels.blend(self._estimate_flat, self._phi_ff.ravel(), weight)
+        gs_kernels.blend(self.coefficients, self._ff.coefficients, weight)
         self.last_gs_weight = weight
-
-    def _even_rms(self, phase: np.ndarray) -> float:
-        """Pupil-weighted RMS of the even part of ``phase`` (piston removed); uses
-        ``_pwork2``."""
-        even = self._pwork2
-        np.add(phase, phase[::-1, ::-1], out=even)
-        even *= 0.5
-        w = self._pupil_w.reshape(even.shape)
-        mean = float(np.vdot(even, w))
-        np.square(even, out=even)
-        return float(np.sqrt(max(float(np.vdot(even, w)) - mean * mean, 0.0)))
 
     def _add_projected(self, change: np.ndarray) -> None:
         """Add the smoothed modal (or zonal) synthesis of the phase ``change`` to the

@@ -48,6 +48,8 @@ __all__ = [
     "WEIGHT",
     "add_modal_change",
     "axis_map",
+    "blend",
+    "even_rms",
     "folded_transform",
     "folded_transform_x_first",
     "prepare",
@@ -874,3 +876,26 @@ def add_modal_change(
     rows_combine(c, synth, flat)
     for k in range(flat.size):
         estimate[k] += flat[k]
+
+
+@njit(cache=True, nogil=True)
+def even_rms(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> float:
+    """The RMS, weighted by ``weight`` (summing to 1), of the even part of ``a - b``, its
+    piston removed: ``e = ((a - b) + (a - b) point-reflected) / 2`` over the (n, n) grid.
+    In one pass, without the difference, its mirror and their squares as arrays."""
+    n, m = a.shape
+    mean = square = 0.0
+    for j in range(n):
+        for i in range(m):
+            d, mirror = a[j, i] - b[j, i], a[n - 1 - j, m - 1 - i] - b[n - 1 - j, m - 1 - i]
+            e = 0.5 * (d + mirror)
+            mean += weight[j, i] * e
+            square += weight[j, i] * e * e
+    return math.sqrt(max(square - mean * mean, 0.0))
+
+
+@njit(cache=True, nogil=True)
+def blend(x: np.ndarray, base: np.ndarray, weight: float) -> None:
+    """x = base + weight (x - base), in place (1-D)."""
+    for k in range(x.size):
+        x[k] = (x[k] - base[k]) * weight + base[k]
