@@ -196,9 +196,15 @@ class FFGS:
         nh, na = (n + 1) // 2, (fov + 1) // 2
         self._pupil_index, pupil_weight = gs_kernels.quadrant_index(n, focal=False)
         self._pupil_axis = gs_kernels.axis_map(n, focal=False)
-        focal_weight = gs_kernels.quadrant_index(fov, focal=True)[1]
+        self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
         self._focal_weight = focal_weight.astype(np.float32)
-        self._focal_axis = gs_kernels.axis_map(fov, focal=True)
+        self._focal_weight_flat = self._focal_weight.ravel()
+        # take_ff's tables: each quadrant pixel's frame index (from the inner step's
+        # frame orientation, the first time it reads a frame), radius class and a^2
+        self._focal_source_of: np.ndarray | None = None
+        self._focal_source = np.zeros(self._focal_index.size, dtype=np.int64)
+        self._focal_radius = ff.filter.radius_class.ravel()[self._focal_index.ravel()]
+        self._focal_ref = ff.a2.ravel()[self._focal_index.ravel()]
         # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
         # coordinates are shifted by half a pixel, and the field carries the tilt that
         # undoes the shift, added to the start's phase.
@@ -227,6 +233,7 @@ class FFGS:
             self._zonal_tt = zonal_tip_tilt(self.pupil)
             self._zonal_tt_w = self._zonal_tt * self.pupil.ravel()
         self._pupil_w = w / w.sum()
+        self._pupil_w_grid = self._pupil_w.reshape(n, n)
 
         f64 = np.zeros
         # gs_kernels.retrieve's pupil-grid inputs, packed (views below)
@@ -259,18 +266,10 @@ class FFGS:
         self._pupil_weight[...] = pupil_weight
         gs_kernels.quadrant_gather(self._support, self._pupil_index, pupil_weight, self._support_q)
 
-        # This step's image and the previous one's, swapped each step: [filtered image,
-        # window] (fov, fov), its two planes, and [w I, w] in quadrant layout
-        # (gs_kernels.take_ff). The views are made once: unpacking an array into its
-        # planes at every step took microseconds.
-        def image_slot() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-            filtered = f64((2, fov, fov))
-            return filtered, filtered[0], filtered[1], f32(2, 4, na, na)
-
-        self._slot, self._prev_slot = image_slot(), image_slot()
-        self._filtered, self._image, self._window, self._focal = self._slot
-        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
-        self._image_stats = self._prev_image_stats = (0.0, 0.0)  # flux, sum (w I)^2
+        # This step's image and the previous one's, swapped each step: [w I, w] in quadrant
+        # layout (gs_kernels.take_ff), and (flux, sum (w I)^2).
+        self._focal, self._prev_focal = f32(2, 4, na, na), f32(2, 4, na, na)
+        self._image_stats = self._prev_image_stats = (0.0, 0.0)
         self._gs_work = f32(gs_kernels.work_size(nh, na))
         self._product = f32(2, n * n)  # E conj(start), natural layout
         self._pwork, self._pwork2 = f64((n, n)), f64((n, n))
@@ -366,7 +365,7 @@ class FFGS:
 
     def _ff_estimate(self, image: np.ndarray, applied: np.ndarray) -> None:
         """Run the inner F&F step; leaves its estimate in ``_phi_ff`` and ``_estimate``
-        and its filtered image and window in ``_image`` and ``_window`` (raises
+        and its image as GS reads it in ``_focal`` (raises
         ValueError, changing nothing here, for an image F&F refuses)."""
         ff = self._ff
         if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
@@ -382,21 +381,22 @@ class FFGS:
             self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, self._noise_sigma())
             f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
             windowed = True  # that window, applied as take_ff reads the frame
+        if orient is not self._focal_source_of:
+            self._focal_source[:] = orient[self._focal_index.ravel()]
+            self._focal_source_of = orient
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
         self._image_stats = gs_kernels.take_ff(
             command,
             frame,
-            orient,
             flux_scale,
             f.table,
-            f.radius_class,
             windowed,
-            self.a2,
-            self._focal_axis,
-            self._focal_weight,
+            self._focal_source,
+            self._focal_radius,
+            self._focal_ref,
+            self._focal_weight_flat,
             self._phi_ff,
             self._estimate,
-            self._filtered,
             self._focal,
         )
 
@@ -412,7 +412,7 @@ class FFGS:
         self.last_misfit_ff = self.last_misfit_gs = float("nan")
         self.coefficients[:] = self._ff.coefficients
         if self._have_prev and self.gs.n_gs_iterations > 0 and self._trusted_far_enough():
-            self._retrieve(applied, self._image, self._window)
+            self._retrieve(applied)
         # F&F's control law, the one kernel (it also keeps ``applied`` for the diversity).
         modal_kernels.integrate(
             applied.ravel(),
@@ -425,9 +425,7 @@ class FFGS:
         )
         self._from_applied = False
         # this image is the next step's previous one
-        self._slot, self._prev_slot = self._prev_slot, self._slot
-        self._filtered, self._image, self._window, self._focal = self._slot
-        self._prev_filtered, self._prev_image, self._prev_window, self._prev_focal = self._prev_slot
+        self._focal, self._prev_focal = self._prev_focal, self._focal
         self._prev_image_stats = self._image_stats
         self._have_prev = True
         return self._command
@@ -438,19 +436,13 @@ class FFGS:
         reach_lod = self.last_trusted_radius_px / self.geometry.sampling_px_per_lod
         return bool(reach_lod >= self.gs.min_trusted_radius_lod)
 
-    def _gs(
-        self,
-        applied: np.ndarray,
-        image: np.ndarray,
-        window: np.ndarray,
-        prev_image: np.ndarray,
-        prev_window: np.ndarray,
-    ) -> tuple[bool, float, float, float]:
+    def _gs(self, applied: np.ndarray, primed: bool) -> tuple[bool, float, float, float]:
         """The GS iterations from ``A exp(i phi_ff)`` on the two images (gs_kernels.retrieve):
-        (ran, misfit of the start field, misfit of the retrieved one, their scale). After a run,
-        :meth:`_retrieved` gives the amplitude sample and the change of phase."""
+        (ran, misfit of the start field, misfit of the retrieved one, their scale). With
+        ``primed`` (:meth:`prime`) the previous image stands in for the current one too.
+        After a run, :meth:`_retrieved` gives the amplitude sample and the change of phase."""
         focal, (flux, signal) = self._focal, self._image_stats
-        if image is not self._image:  # prime(): the previous image in both places
+        if primed:
             focal, (flux, signal) = self._prev_focal, self._prev_image_stats
         ran, misfit_start, misfit, scale = gs_kernels.retrieve(
             self.gs.n_gs_iterations,
@@ -487,15 +479,11 @@ class FFGS:
         np.multiply(w32, self._support, out=self._pwork)
         return self._amp_sample, self._pwork
 
-    def _retrieve(
-        self, applied: np.ndarray, image: np.ndarray, window: np.ndarray, commit: bool = True
-    ) -> None:
+    def _retrieve(self, applied: np.ndarray, commit: bool = True) -> None:
         """The GS iterations from F&F's estimate. With ``commit``, a reliable result
-        updates the estimate (``_estimate``, from F&F's) and the amplitude estimate."""
-        prev_image, prev_window = self._prev_image, self._prev_window
-        ran, misfit_start, misfit, signal = self._gs(
-            applied, image, window, prev_image, prev_window
-        )
+        updates the estimate (``_estimate``, from F&F's) and the amplitude estimate;
+        without, the previous image stands in for the current one (:meth:`prime`)."""
+        ran, misfit_start, misfit, signal = self._gs(applied, primed=not commit)
         if not ran or not commit:
             return
         self.last_misfit_ff = misfit_start / max(signal, 1e-300)
@@ -504,8 +492,9 @@ class FFGS:
             return  # GS explains the images no better than F&F: F&F's estimate stands
         sample, change = self._retrieved()
         self._add_projected(change)
-        diversity_even = self._even_rms(np.subtract(applied, self._applied_prev, out=self._pwork))
-        change_even = self._even_rms(np.subtract(self._estimate, self._phi_ff, out=self._pwork))
+        w = self._pupil_w_grid
+        diversity_even = gs_kernels.even_rms(applied, self._applied_prev, w)
+        change_even = gs_kernels.even_rms(self._estimate, self._phi_ff, w)
         if diversity_even < self.gs.min_even_diversity_ratio * change_even:
             # the pair cannot tell GS's even change from its twin: F&F's estimate stands
             np.copyto(self._estimate, self._phi_ff)
@@ -533,26 +522,9 @@ class FFGS:
     def _weigh_change(self, weight: float) -> None:
         """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""
         weight = min(max(weight, 0.0), 1.0)
-        est = self._estimate
-        est -= self._phi_ff
-        est *= weight
-        est += self._phi_ff
-        c = self.coefficients
-        c -= self._ff.coefficients
-        c *= weight
-        c += self._ff.coefficients
+        gs_kernels.blend(self._estimate_flat, self._phi_ff.ravel(), weight)
+        gs_kernels.blend(self.coefficients, self._ff.coefficients, weight)
         self.last_gs_weight = weight
-
-    def _even_rms(self, phase: np.ndarray) -> float:
-        """Pupil-weighted RMS of the even part of ``phase`` (piston removed); uses
-        ``_pwork2``."""
-        even = self._pwork2
-        np.add(phase, phase[::-1, ::-1], out=even)
-        even *= 0.5
-        w = self._pupil_w.reshape(even.shape)
-        mean = float(np.vdot(even, w))
-        np.square(even, out=even)
-        return float(np.sqrt(max(float(np.vdot(even, w)) - mean * mean, 0.0)))
 
     def _add_projected(self, change: np.ndarray) -> None:
         """Add the smoothed modal (or zonal) synthesis of the phase ``change`` to the
@@ -601,4 +573,4 @@ class FFGS:
         self._ff.prime(applied_rad)
         if self._have_prev and self.gs.n_gs_iterations > 0:
             applied = np.ascontiguousarray(applied_rad, dtype=float)
-            self._retrieve(applied, self._prev_image, self._prev_window, commit=False)
+            self._retrieve(applied, commit=False)

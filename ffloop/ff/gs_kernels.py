@@ -27,8 +27,8 @@ import math
 import numpy as np
 from numba import njit
 
-from ffloop.ff.kernels import filtered_image
 from ffloop.ff.modal_kernels import rows_combine, rows_dot
+from ffloop.ff.sgemm import product
 
 __all__ = [
     "AMPLITUDE",
@@ -48,8 +48,10 @@ __all__ = [
     "WEIGHT",
     "add_modal_change",
     "axis_map",
-    "folded_inverse",
+    "blend",
+    "even_rms",
     "folded_transform",
+    "folded_transform_x_first",
     "prepare",
     "quadrant_gather",
     "quadrant_index",
@@ -134,70 +136,45 @@ def quadrant_gather(
 def take_ff(
     command: np.ndarray,
     frame: np.ndarray,
-    orient: np.ndarray,
     flux_scale: float,
     window_table: np.ndarray,
-    radius_class: np.ndarray,
     windowed: bool,
-    a2: np.ndarray,
-    axis: np.ndarray,
+    source: np.ndarray,
+    radius_class: np.ndarray,
+    ref: np.ndarray,
     weight: np.ndarray,
     phi: np.ndarray,
     estimate: np.ndarray,
-    filtered: np.ndarray,
     out: np.ndarray,
 ) -> tuple[float, float]:
     """What GS takes from the inner F&F step: its estimate ``phi = -command`` (its command
     from zero with unit gain), copied into ``estimate`` too (``command`` is then zeroed:
-    what the next inner step integrates from), and its image: the filtered image
-    ``a^2 + w (I - a^2)`` and the window ``w`` into ``filtered`` ((2, fov, fov), from the
-    step's frame as F&F's ``kernels.filtered_image`` reads it: ``frame`` to
-    ``windowed``, ``FastAndFurious.step_image_source``), and as :func:`retrieve` reads
-    them, ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32 (``axis``: the
-    frame's :func:`axis_map`, ``weight`` its copies'). Returns the filtered image's flux
-    and ``sum (w I)^2`` (its part of :func:`retrieve`'s misfit scale). One call for
-    both: numba's dispatch costs per call."""
-    filtered_image(
-        frame,
-        orient,
-        flux_scale,
-        window_table,
-        radius_class.ravel(),
-        a2.ravel(),
-        windowed,
-        filtered[0].ravel(),
-        filtered[1].ravel(),
-    )
+    what the next inner step integrates from), and its image as :func:`retrieve` reads
+    it: ``out`` = [w I, w] in quadrant layout (2, 4, na, na), float32, of the filtered
+    image ``a^2 + w (I - a^2)`` and its window ``w``. The image is read from the step's
+    frame as F&F's fields read it (``kernels.filtered_image``: ``frame`` divided by
+    ``flux_scale``, the window ``window_table[radius_class]`` to ``windowed``;
+    ``FastAndFurious.step_image_source``), each quadrant pixel straight from the frame:
+    ``source``, ``radius_class``, ``ref`` (a^2) and ``weight`` are the frame index, the
+    radius class, the reference and the copy's weight of each quadrant pixel (flat, in
+    quadrant order; ``ffgs.FFGS``). Returns the filtered image's flux and ``sum (w I)^2``
+    (its part of :func:`retrieve`'s misfit scale). One call for both: numba's dispatch
+    costs per call."""
     c, ph, es = command.ravel(), phi.ravel(), estimate.ravel()
     for k in range(c.size):
         ph[k] = -c[k]
         es[k] = -c[k]
         c[k] = 0.0
-    image, window, ref = filtered[0].ravel(), filtered[1].ravel(), a2.ravel()
-    size = filtered.shape[1]
-    for q in range(4):  # row by row: reads along a row (or back along it) vectorise
-        r0, r_step = axis[q >> 1, 0], axis[q >> 1, 1]
-        c0, c_step = axis[q & 1, 0], axis[q & 1, 1]
-        o_wi, o_w, wt = out[0, q], out[1, q], weight[q]
-        for u in range(wt.shape[0]):
-            base = (r0 + r_step * u) * size + c0
-            if c_step > 0:
-                for v in range(wt.shape[1]):
-                    p = base + v
-                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
-                    o_w[u, v] = window[p] * wt[u, v]
-            else:
-                for v in range(wt.shape[1]):
-                    p = base - v
-                    o_wi[u, v] = (image[p] - (1.0 - window[p]) * ref[p]) * wt[u, v]
-                    o_w[u, v] = window[p] * wt[u, v]
-    flux = 0.0
-    for p in range(image.size):
-        flux += image[p]
-    signal = 0.0
-    o_wi, wt = out[0].ravel(), weight.ravel()
-    for k in range(wt.size):
-        signal += wt[k] * np.float64(o_wi[k]) ** 2
+    o = out.reshape((2, source.size))
+    flux = signal = 0.0
+    for k in range(source.size):
+        value = frame[source[k]] / flux_scale
+        w = window_table[radius_class[k]] if windowed else 1.0
+        image = ref[k] + w * (value - ref[k]) if windowed else value
+        o[0, k] = (image - (1.0 - w) * ref[k]) * weight[k]
+        o[1, k] = w * weight[k]
+        flux += weight[k] * image
+        signal += weight[k] * np.float64(o[0, k]) ** 2
     return flux, signal
 
 
@@ -213,10 +190,14 @@ def sincos(x: float) -> tuple[float, float]:
     s = s * z * r + r
     c = (np.float32(2.4433157e-05) * z - np.float32(1.3887316e-03)) * z + np.float32(0.041666646)
     c = c * z * z - np.float32(0.5) * z + np.float32(1.0)
-    n = int(k) & 3
-    swap = (n & 1) == 1
-    sign_s = np.float32(1 - (n & 2))
-    sign_c = np.float32(1 - ((n + 1) & 2))
+    # k mod 4 as a quarter's fraction, in float32 (exact while |k| < 2^22): an int
+    # conversion here kept the loop around it from vectorising fully
+    quarter = k * np.float32(0.25)
+    f = quarter - np.floor(quarter)  # 0, 1/4, 1/2, 3/4
+    swap = (f == np.float32(0.25)) | (f == np.float32(0.75))
+    one = np.float32(1.0)
+    sign_s = -one if f >= np.float32(0.5) else one
+    sign_c = -one if (f == np.float32(0.25)) | (f == np.float32(0.5)) else one
     return sign_s * (c if swap else s), sign_c * (s if swap else c)
 
 
@@ -286,39 +267,40 @@ def folded_transform(
     a_t: np.ndarray,
     b_t: np.ndarray,
     z: np.ndarray,
-    w_e: np.ndarray,
-    w_o: np.ndarray,
+    out: np.ndarray,
 ) -> None:
-    """The 2-D transform ``T X T^T`` of a complex field folded by parity, float32.
+    """The 2-D transform ``T X T^T`` of complex fields folded by parity, float32.
 
     ``T`` along one axis maps the folds of the input, even ``e`` and odd ``o``, to the
     output at sign ``s``: ``A e + i s B o`` (``a``, ``b``: (n_out, n_in)). The input ``x``
-    is (4, n_in, 2 k n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
-    row the real then the imaginary part of each of ``k`` fields side by side. Writes
-    ``w_e`` = [Q_ee, Q_oe] and ``w_o`` = [Q_eo, Q_oo], (2, n_out, 2 k, n_out) each (block,
-    row, field and real/imaginary part, column), ``Q_pq = T_p X_pq T_q^T`` (T_e = A,
-    T_o = B). The output at signs (sy, sx) is ``Q_ee + i sx Q_eo + i sy Q_oe - sy sx
-    Q_oo``. ``z``: 8 k n_out n_in floats.
+    is (4, f, n_in, n_in): [X_ee, X_eo, X_oe, X_oo] (parity along y, then along x), each
+    ``f`` planes (the real and imaginary parts of f / 2 fields). Writes ``out`` (2, 2, f,
+    n_out, n_out) = [[Q_ee, Q_oe], [Q_eo, Q_oo]], ``Q_pq = T_p X_pq T_q^T`` (T_e = A,
+    T_o = B), each the same f planes. The output at signs (sy, sx) is ``Q_ee + i sx Q_eo +
+    i sy Q_oe - sy sx Q_oo``. ``z``: 4 f n_out n_in floats.
 
-    Six products and no copy: grouped by parity along x, the products along y leave,
-    row by row, the inputs of the two products along x.
+    4 f products along y, one per block and plane, grouped by parity along x, so that
+    their outputs are the inputs of the two products along x, flat. Every plane is flat,
+    so the passes that fold and unfold them vectorise without a remainder loop (rows of
+    n_in = 20 left a fifth of each row to scalar code).
     """
     n_out, n_in = a.shape
-    width = x.shape[2]  # 2 k n_in
-    m = 2 * n_out * width
-    rows = m // n_in
-    z_e = z[:m].reshape((2, n_out, width))  # [A X_ee, B X_oe]
-    z_o = z[m : 2 * m].reshape((2, n_out, width))  # [A X_eo, B X_oo]
-    np.dot(a, x[0], z_e[0])
-    np.dot(b, x[2], z_e[1])
-    np.dot(a, x[1], z_o[0])
-    np.dot(b, x[3], z_o[1])
-    np.dot(z_e.reshape((rows, n_in)), a_t, w_e.reshape((rows, n_out)))
-    np.dot(z_o.reshape((rows, n_in)), b_t, w_o.reshape((rows, n_out)))
+    f = x.shape[1]
+    plane, zp = n_in * n_in, n_out * n_in  # floats of an input plane, of a z plane
+    m = 2 * f * zp
+    # z = [A X_ee, B X_oe], then [A X_eo, B X_oo], each f planes
+    for c in range(f):
+        product(a, 0, x, c * plane, z, c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (2 * f + c) * plane, z, (f + c) * zp, n_out, n_in, n_in)
+        product(a, 0, x, (f + c) * plane, z, m + c * zp, n_out, n_in, n_in)
+        product(b, 0, x, (3 * f + c) * plane, z, m + (f + c) * zp, n_out, n_in, n_in)
+    rows = 2 * f * n_out
+    product(z, 0, a_t, 0, out, 0, rows, n_in, n_out)
+    product(z, m, b_t, 0, out, rows * n_out, rows, n_in, n_out)
 
 
 @njit(cache=True, nogil=True)
-def folded_inverse(
+def folded_transform_x_first(
     x: np.ndarray,
     a: np.ndarray,
     b: np.ndarray,
@@ -327,22 +309,25 @@ def folded_inverse(
     z: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """:func:`folded_transform` with the input and output blocks flat: ``x`` (4, 2, n_in,
-    n_in) = [X_ee, X_eo, X_oe, X_oo], each real then imaginary part; ``out`` (8, n_out,
-    n_out) = [Q_ee, Q_oe, Q_eo, Q_oo], each real then imaginary part (what
-    :func:`_pupil_pass` reads). Ten products: eight along y, one per block and part, so
-    that their outputs are in the order the two along x leave flat."""
+    """:func:`folded_transform` along x first, from its input blocks in the order [X_ee,
+    X_oe, X_eo, X_oo] (by parity along x, then along y): the blocks of each parity along
+    x are then one product, with all their planes stacked, and the products along y, one
+    per plane, are narrow. For a pupil-side input (n_in = 20 here) this is as fast as the
+    transform along y first with the two parts side by side in each row, whose input rows
+    (20 + 20 floats) its fold could not write without a scalar remainder."""
     n_out, n_in = a.shape
-    m = 4 * n_out * n_in
-    z_e = z[:m].reshape((2, 2, n_out, n_in))  # [A X_ee, B X_oe], each part
-    z_o = z[m : 2 * m].reshape((2, 2, n_out, n_in))  # [A X_eo, B X_oo]
-    for c in range(2):
-        np.dot(a, x[0, c], z_e[0, c])
-        np.dot(b, x[2, c], z_e[1, c])
-        np.dot(a, x[1, c], z_o[0, c])
-        np.dot(b, x[3, c], z_o[1, c])
-    np.dot(z_e.reshape((4 * n_out, n_in)), a_t, out[:4].reshape((4 * n_out, n_out)))
-    np.dot(z_o.reshape((4 * n_out, n_in)), b_t, out[4:].reshape((4 * n_out, n_out)))
+    f = x.shape[1]
+    yp = n_in * n_out  # floats of a z plane
+    rows = 2 * f * n_in
+    # z = [X_ee, X_oe] A^T, then [X_eo, X_oo] B^T
+    product(x, 0, a_t, 0, z, 0, rows, n_in, n_out)
+    product(x, rows * n_in, b_t, 0, z, rows * n_out, rows, n_in, n_out)
+    q = n_out * n_out
+    for c in range(f):  # Q_ee = A z_ee, Q_oe = B z_oe, Q_eo = A z_eo, Q_oo = B z_oo
+        product(a, 0, z, c * yp, out, c * q, n_out, n_in, n_out)
+        product(b, 0, z, (f + c) * yp, out, (f + c) * q, n_out, n_in, n_out)
+        product(a, 0, z, (2 * f + c) * yp, out, (2 * f + c) * q, n_out, n_in, n_out)
+        product(b, 0, z, (3 * f + c) * yp, out, (3 * f + c) * q, n_out, n_in, n_out)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -418,7 +403,7 @@ def _focal_pass(
     """The focal field F (``scale`` times the transform's output ``w_e``, ``w_o``), its
     misfit ``sum (w (I - |F|^2))^2`` of one image, returned, and with ``update`` the
     error-reduction change ``dF = F (sqrt(I_w) / |F| - 1)`` folded into ``x_out``, the
-    inverse transform's input (:func:`folded_inverse`).
+    inverse transform's input (:func:`folded_transform`).
 
     ``focal`` is (2, 4, na, na): [w I, w] of the image in quadrant layout
     (:func:`take_ff`; ``w`` F&F's window): the target ``I_w = w I + (1 - w) |F|^2``
@@ -431,7 +416,7 @@ def _focal_pass(
     loop would run scalar.
     """
     if not update:
-        return _focal_misfit(w_e, w_o, scale, focal, weight, lanes)
+        return _focal_misfit(w_e, w_o, 0, scale, focal, weight, lanes)
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
@@ -441,14 +426,14 @@ def _focal_pass(
         # ``x_out`` would need more run-time alias checks than LLVM vectorises with.
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v] * c,
-                w_e[0, u, 1, v] * c,
-                w_e[1, u, 0, v] * c,
-                w_e[1, u, 1, v] * c,
-                w_o[0, u, 0, v] * c,
-                w_o[0, u, 1, v] * c,
-                w_o[1, u, 0, v] * c,
-                w_o[1, u, 1, v] * c,
+                w_e[0, 0, u, v] * c,
+                w_e[0, 1, u, v] * c,
+                w_e[1, 0, u, v] * c,
+                w_e[1, 1, u, v] * c,
+                w_o[0, 0, u, v] * c,
+                w_o[0, 1, u, v] * c,
+                w_o[1, 0, u, v] * c,
+                w_o[1, 1, u, v] * c,
             )
             d0, r0, i0 = _modulus_change(r0, i0, wi[0, u, v], win[0, u, v], weight[0, u, v])
             d1, r1, i1 = _modulus_change(r1, i1, wi[1, u, v], win[1, u, v], weight[1, u, v])
@@ -465,7 +450,7 @@ def _focal_pass(
                 folds[7],
             )
         misfit += _row_sum(lanes, na)
-        for p in range(4):  # into the inverse transform's input (:func:`folded_inverse`)
+        for p in range(4):  # into the inverse transform's input (:func:`folded_transform`)
             for part_im in range(2):
                 for v in range(na):
                     x_out[p, part_im, u, v] = row[8 * v + 2 * p + part_im]
@@ -476,12 +461,16 @@ def _focal_pass(
 def _focal_misfit(
     w_e: np.ndarray,
     w_o: np.ndarray,
+    at: int,
     scale: float,
     focal: np.ndarray,
     weight: np.ndarray,
     lanes: np.ndarray,
 ) -> float:
-    """:func:`_focal_pass`'s misfit alone (the measuring pass)."""
+    """:func:`_focal_pass`'s misfit alone (the measuring pass), of the field whose real
+    part is at ``at`` along the transform output's third axis: the measuring pass's
+    transform holds two fields, and a slice of it (not C-contiguous) made this loop index
+    by strides, four times slower."""
     na = weight.shape[1]
     c = np.float32(scale)
     wi, win = focal[0], focal[1]
@@ -489,14 +478,14 @@ def _focal_misfit(
     for u in range(na):
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v] * c,
-                w_e[0, u, 1, v] * c,
-                w_e[1, u, 0, v] * c,
-                w_e[1, u, 1, v] * c,
-                w_o[0, u, 0, v] * c,
-                w_o[0, u, 1, v] * c,
-                w_o[1, u, 0, v] * c,
-                w_o[1, u, 1, v] * c,
+                w_e[0, at, u, v] * c,
+                w_e[0, at + 1, u, v] * c,
+                w_e[1, at, u, v] * c,
+                w_e[1, at + 1, u, v] * c,
+                w_o[0, at, u, v] * c,
+                w_o[0, at + 1, u, v] * c,
+                w_o[1, at, u, v] * c,
+                w_o[1, at + 1, u, v] * c,
             )
             d0 = wi[0, u, v] - win[0, u, v] * (r0 * r0 + i0 * i0)
             d1 = wi[1, u, v] - win[1, u, v] * (r1 * r1 + i1 * i1)
@@ -522,7 +511,7 @@ def _pupil_pass(
 ) -> None:
     """The pupil field's update, in place (quadrant layout; ``field`` and ``rot`` are
     (2, 4, nh, nh): real and imaginary parts): ``E = (E + dE) on the support`` (``dE``
-    the inverse transform's output as :func:`folded_inverse` leaves it), then with ``constrain`` its
+    the inverse transform's output as :func:`folded_transform` leaves it), then with ``constrain`` its
     modulus saved in ``sample`` and replaced by ``amplitude`` (the pupil constraint);
     then ``E *= rot`` (``rot_sign`` -1: by its conjugate).
 
@@ -561,26 +550,30 @@ def _pupil_pass(
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
-def _fold_field(field: np.ndarray, x_out: np.ndarray) -> None:
-    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input.
+def _fold_field(field: np.ndarray, x_out: np.ndarray, at: int) -> None:
+    """Fold a quadrant-layout field (2, 4, h, h) into :func:`folded_transform`'s input
+    ``x_out`` (4, f, h, h), its real and imaginary parts into planes ``at`` and ``at + 1``.
 
     Unweighted: a copy of weight 0 holds zero in every field folded here, since
     :func:`prepare` weights the start field (through the amplitude) and the rotation, and
     the pupil pass multiplies by the support, weighted too (``ffgs.FFGS``), and by the
-    rotation. Two arrays and no arithmetic but the fold's: LLVM vectorises it (with the
+    rotation. Flat planes, four streams in and four out: LLVM vectorises it (with the
     weights and the rotation it ran scalar, too many run-time alias checks)."""
-    h = field.shape[2]
-    f_re, f_im = field[0], field[1]
-    for j in range(h):
-        for i in range(h):
-            eer, eei, eor, eoi, oer, oei, oor, ooi = _fold(
-                f_re[0, j, i], f_im[0, j, i], f_re[1, j, i], f_im[1, j, i],
-                f_re[2, j, i], f_im[2, j, i], f_re[3, j, i], f_im[3, j, i],
-            )  # fmt: skip
-            x_out[0, j, i], x_out[0, j, h + i] = eer, eei
-            x_out[1, j, i], x_out[1, j, h + i] = eor, eoi
-            x_out[2, j, i], x_out[2, j, h + i] = oer, oei
-            x_out[3, j, i], x_out[3, j, h + i] = oor, ooi
+    size = field.shape[2] * field.shape[3]
+    fq = field.reshape((2, 4, size))
+    xq = x_out.reshape((4, x_out.shape[1], size))
+    for part in range(2):
+        for k in range(size):
+            p, m, q, n = (
+                fq[part, 0, k] + fq[part, 1, k],
+                fq[part, 0, k] - fq[part, 1, k],
+                fq[part, 2, k] + fq[part, 3, k],
+                fq[part, 2, k] - fq[part, 3, k],
+            )
+            xq[0, at + part, k] = p + q  # ee
+            xq[1, at + part, k] = p - q  # oe
+            xq[2, at + part, k] = m + n  # eo
+            xq[3, at + part, k] = m - n  # oo
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
@@ -603,14 +596,14 @@ def _model_flux(w_e: np.ndarray, w_o: np.ndarray, weight: np.ndarray, lanes: np.
     for u in range(na):
         for v in range(na):
             r0, i0, r1, i1, r2, i2, r3, i3 = _unfold(
-                w_e[0, u, 0, v],
-                w_e[0, u, 1, v],
-                w_e[1, u, 0, v],
-                w_e[1, u, 1, v],
-                w_o[0, u, 0, v],
-                w_o[0, u, 1, v],
-                w_o[1, u, 0, v],
-                w_o[1, u, 1, v],
+                w_e[0, 0, u, v],
+                w_e[0, 1, u, v],
+                w_e[1, 0, u, v],
+                w_e[1, 1, u, v],
+                w_o[0, 0, u, v],
+                w_o[0, 1, u, v],
+                w_o[1, 0, u, v],
+                w_o[1, 1, u, v],
             )
             lanes[v] = weight[0, u, v] * (r0 * r0 + i0 * i0) + weight[1, u, v] * (r1 * r1 + i1 * i1)
             lanes[na + v] = weight[2, u, v] * (r2 * r2 + i2 * i2) + weight[3, u, v] * (
@@ -682,19 +675,19 @@ def retrieve(
     trig = work[: 2 * p8].reshape((4, 4 * nh * nh))  # prepare's angles
     rotated = work[:p8].reshape((2, 4, nh, nh))  # then E exp(-i delta) of the measuring pass
     off = 2 * p8
-    x_p = work[off : off + p8].reshape((4, nh, 2 * nh))  # a forward transform's input
+    x_p = work[off : off + p8].reshape((4, 2, nh, nh))  # a forward transform's input
     off += p8
     x_f = work[off : off + f8].reshape((4, 2, na, na))  # an inverse transform's input
     off += f8
-    q_e = work[off : off + f8 // 2].reshape((2, na, 2, na))  # a forward transform's output
-    q_o = work[off + f8 // 2 : off + f8].reshape((2, na, 2, na))
+    q = work[off : off + f8].reshape((2, 2, 2, na, na))  # a forward transform's output
+    q_e, q_o = q[0], q[1]
     # the measuring pass's two forward transforms as one: input and output twice as wide
-    q2_e = work[off : off + f8].reshape((2, na, 4, na))
-    q2_o = work[off + f8 : off + 2 * f8].reshape((2, na, 4, na))
+    q2 = work[off : off + 2 * f8].reshape((2, 2, 4, na, na))
+    q2_e, q2_o = q2[0], q2[1]
     off += 2 * f8
-    d_b = work[off : off + p8].reshape((8, nh, nh))  # an inverse transform's output
+    d_b = work[off : off + p8].reshape((2, 2, 2, nh, nh))  # an inverse transform's output
     off += p8
-    x_2 = work[off : off + 2 * p8].reshape((4, nh, 4 * nh))
+    x_2 = work[off : off + 2 * p8].reshape((4, 4, nh, nh))
     off += 2 * p8
     z = work[off : off + 16 * na * nh]
     off += 16 * na * nh
@@ -718,8 +711,8 @@ def retrieve(
     for k in range(p4):  # start = A exp(i phi_ff), A the amplitude estimate
         st[0, k] *= am[k]
         st[1, k] *= am[k]
-    _fold_field(start, x_p)
-    folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+    _fold_field(start, x_p, 0)
+    folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
     model_flux = _model_flux(q_e, q_o, focal_weight, lanes)
     if not (model_flux > 0.0 and image_flux > 0.0):
         return False, 0.0, 0.0, 0.0
@@ -736,34 +729,33 @@ def retrieve(
         update = it < n_iter  # the last pass only measures the retrieved field
         if not update and it > 0:
             # E and E exp(-i delta) do not depend on each other here: one product
-            _fold_field(field, x_2[:, :, : 2 * nh])
+            _fold_field(field, x_2, 0)
             _rotate(field, rot, rotated)
-            _fold_field(rotated, x_2[:, :, 2 * nh :])
-            folded_transform(x_2, a_f, b_f, af_t, bf_t, z, q2_e, q2_o)
-            q_cur, q_prev = (q2_e[:, :, :2], q2_o[:, :, :2]), (q2_e[:, :, 2:], q2_o[:, :, 2:])
-            misfit = _focal_misfit(*q_cur, 1.0, focal, focal_weight, lanes)
-            misfit += _focal_misfit(*q_prev, 1.0, focal_prev, focal_weight, lanes)
+            _fold_field(rotated, x_2, 2)
+            folded_transform_x_first(x_2, a_f, b_f, af_t, bf_t, z, q2)
+            misfit = _focal_misfit(q2_e, q2_o, 0, 1.0, focal, focal_weight, lanes)
+            misfit += _focal_misfit(q2_e, q2_o, 2, 1.0, focal_prev, focal_weight, lanes)
             break
         if it > 0:
-            folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+            folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
         focal_scale = scale if it == 0 else 1.0  # the start's transform is unscaled
         misfit = _focal_pass(q_e, q_o, focal_scale, focal, focal_weight, update, x_f, row, lanes)
         if update:
-            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
         # Then the previous image, through the diversity: E exp(-i delta).
         if update:
             _pupil_pass(d_b, False, field, support, amplitude, sample, rot, 1.0)
-            _fold_field(field, x_p)
+            _fold_field(field, x_p, 0)
         else:  # the measuring pass: E stays the retrieved field
             _rotate(field, rot, rotated)
-            _fold_field(rotated, x_p)
-        folded_transform(x_p, a_f, b_f, af_t, bf_t, z, q_e, q_o)
+            _fold_field(rotated, x_p, 0)
+        folded_transform_x_first(x_p, a_f, b_f, af_t, bf_t, z, q)
         misfit += _focal_pass(q_e, q_o, 1.0, focal_prev, focal_weight, update, x_f, row, lanes)
         if update:
-            folded_inverse(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
+            folded_transform(x_f, a_i, b_i, ai_t, bi_t, z, d_b)
             _pupil_pass(d_b, True, field, support, amplitude, sample, rot, -1.0)
             if it + 1 < n_iter:  # (the measuring pass folds its own)
-                _fold_field(field, x_p)
+                _fold_field(field, x_p, 0)
         if it == 0:
             misfit_start = misfit
     return True, misfit_start, misfit, signal
@@ -884,3 +876,26 @@ def add_modal_change(
     rows_combine(c, synth, flat)
     for k in range(flat.size):
         estimate[k] += flat[k]
+
+
+@njit(cache=True, nogil=True)
+def even_rms(a: np.ndarray, b: np.ndarray, weight: np.ndarray) -> float:
+    """The RMS, weighted by ``weight`` (summing to 1), of the even part of ``a - b``, its
+    piston removed: ``e = ((a - b) + (a - b) point-reflected) / 2`` over the (n, n) grid.
+    In one pass, without the difference, its mirror and their squares as arrays."""
+    n, m = a.shape
+    mean = square = 0.0
+    for j in range(n):
+        for i in range(m):
+            d, mirror = a[j, i] - b[j, i], a[n - 1 - j, m - 1 - i] - b[n - 1 - j, m - 1 - i]
+            e = 0.5 * (d + mirror)
+            mean += weight[j, i] * e
+            square += weight[j, i] * e * e
+    return math.sqrt(max(square - mean * mean, 0.0))
+
+
+@njit(cache=True, nogil=True)
+def blend(x: np.ndarray, base: np.ndarray, weight: float) -> None:
+    """x = base + weight (x - base), in place (1-D)."""
+    for k in range(x.size):
+        x[k] = (x[k] - base[k]) * weight + base[k]
