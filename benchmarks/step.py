@@ -10,9 +10,16 @@ dtts-ffgs times FF-GS (ffloop.ff.ffgs) on the DTTS case beside the F&F engine.
 
 from __future__ import annotations
 
+import os
+
+# Before numpy loads: one BLAS thread in every BLAS library. threadpool_limits in main() only
+# reaches the libraries loaded by then, and numba's products load SciPy's at their first call:
+# it ran with two threads until FF-GS's kernels imported it earlier (docs/performance.md).
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
 import argparse
 import json
-import os
 import platform
 import time
 
