@@ -557,23 +557,21 @@ def _fold_field(field: np.ndarray, x_out: np.ndarray, at: int) -> None:
     Unweighted: a copy of weight 0 holds zero in every field folded here, since
     :func:`prepare` weights the start field (through the amplitude) and the rotation, and
     the pupil pass multiplies by the support, weighted too (``ffgs.FFGS``), and by the
-    rotation. Flat planes, four streams in and four out: LLVM vectorises it (with the
+    rotation. Flat planes and no arithmetic but the fold's: LLVM vectorises it (with the
     weights and the rotation it ran scalar, too many run-time alias checks)."""
     size = field.shape[2] * field.shape[3]
     fq = field.reshape((2, 4, size))
     xq = x_out.reshape((4, x_out.shape[1], size))
-    for part in range(2):
-        for k in range(size):
-            p, m, q, n = (
-                fq[part, 0, k] + fq[part, 1, k],
-                fq[part, 0, k] - fq[part, 1, k],
-                fq[part, 2, k] + fq[part, 3, k],
-                fq[part, 2, k] - fq[part, 3, k],
-            )
-            xq[0, at + part, k] = p + q  # ee
-            xq[1, at + part, k] = p - q  # oe
-            xq[2, at + part, k] = m + n  # eo
-            xq[3, at + part, k] = m - n  # oo
+    for k in range(size):
+        eer, eei, eor, eoi, oer, oei, oor, ooi = _fold(
+            fq[0, 0, k], fq[1, 0, k], fq[0, 1, k], fq[1, 1, k],
+            fq[0, 2, k], fq[1, 2, k], fq[0, 3, k], fq[1, 3, k],
+        )  # fmt: skip
+        # in folded_transform_x_first's block order: [ee, oe, eo, oo]
+        xq[0, at, k], xq[0, at + 1, k] = eer, eei
+        xq[1, at, k], xq[1, at + 1, k] = oer, oei
+        xq[2, at, k], xq[2, at + 1, k] = eor, eoi
+        xq[3, at, k], xq[3, at + 1, k] = oor, ooi
 
 
 @njit(cache=True, nogil=True, fastmath=CALLEE_FASTMATH)
