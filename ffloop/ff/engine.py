@@ -450,6 +450,13 @@ class FastAndFurious:
         self._pupil_flat = self.pupil.ravel()
 
     @property
+    def orientation_index(self) -> np.ndarray:
+        """(fov * fov,) flat index in the camera frame of each pixel of the F&F frame (the
+        geometry's orientation; fixed for the engine's life: the engine's own array, not to be
+        written)."""
+        return self._orient_idx
+
+    @property
     def a2_sum(self) -> float:
         """Sum of a^2 over the normalisation window (the FOV)."""
         return self._a2_sum

@@ -199,12 +199,11 @@ class FFGS:
         self._focal_index, focal_weight = gs_kernels.quadrant_index(fov, focal=True)
         self._focal_weight = focal_weight.astype(np.float32)
         self._focal_weight_flat = self._focal_weight.ravel()
-        # take_ff's tables: each quadrant pixel's frame index (from the inner step's
-        # frame orientation, the first time it reads a frame), radius class and a^2
-        self._focal_source_of: np.ndarray | None = None
-        self._focal_source = np.zeros(self._focal_index.size, dtype=np.int64)
-        self._focal_radius = ff.filter.radius_class.ravel()[self._focal_index.ravel()]
-        self._focal_ref = ff.a2.ravel()[self._focal_index.ravel()]
+        # take_ff's tables: each quadrant pixel's camera-frame index, radius class and a^2
+        focal_index = self._focal_index.ravel()
+        self._focal_source = ff.orientation_index[focal_index]
+        self._focal_radius = ff.filter.radius_class.ravel()[focal_index]
+        self._focal_ref = ff.a2.ravel()[focal_index]
         # An even frame is folded half a pixel off the axis (gs_kernels): the transforms'
         # coordinates are shifted by half a pixel, and the field carries the tilt that
         # undoes the shift, added to the start's phase.
@@ -232,13 +231,13 @@ class FFGS:
             self.coefficients = np.zeros(0)
             self._zonal_tt = zonal_tip_tilt(self.pupil)
             self._zonal_tt_w = self._zonal_tt * self.pupil.ravel()
-        self._pupil_w = w / w.sum()
-        self._pupil_w_grid = self._pupil_w.reshape(n, n)
+        self._pupil_w = (w / w.sum()).reshape(n, n)
 
         f64 = np.zeros
         # gs_kernels.retrieve's pupil-grid inputs, packed (views below)
         self._natural = f64((gs_kernels.NATURAL_PLANES, n, n))
         self._phi_ff = self._natural[gs_kernels.PHI]
+        self._phi_ff_flat = self._phi_ff.ravel()
         self._natural[gs_kernels.TILT] = tilt
         self._applied_prev = self._natural[gs_kernels.APPLIED_PREV]
         self.amplitude_estimate = self._natural[gs_kernels.AMPLITUDE_ESTIMATE]
@@ -371,7 +370,8 @@ class FFGS:
         if ff._from_applied:  # after a reset; otherwise take_ff left its command at zero
             ff.resync(self._zeros)
         command = ff.step(image, applied)
-        frame, orient, flux_scale, windowed = ff.step_image_source()
+        # (the frame's orientation is in take_ff's source table, built once)
+        frame, _, flux_scale, windowed = ff.step_image_source()
         f = ff.filter
         if self.settings.filter == "adaptive":
             self.last_trusted_radius_px = ff.last_cutoff_px
@@ -381,9 +381,6 @@ class FFGS:
             self.last_trusted_radius_px = f.cutoff_radius_px(flux_scale, self._noise_sigma())
             f.update_table(self.last_trusted_radius_px, self.settings.filter_width_px)
             windowed = True  # that window, applied as take_ff reads the frame
-        if orient is not self._focal_source_of:
-            self._focal_source[:] = orient[self._focal_index.ravel()]
-            self._focal_source_of = orient
         # phi_ff, the step's estimate until GS replaces it, and the image as GS reads it
         self._image_stats = gs_kernels.take_ff(
             command,
@@ -492,7 +489,7 @@ class FFGS:
             return  # GS explains the images no better than F&F: F&F's estimate stands
         sample, change = self._retrieved()
         self._add_projected(change)
-        w = self._pupil_w_grid
+        w = self._pupil_w
         diversity_even = gs_kernels.even_rms(applied, self._applied_prev, w)
         change_even = gs_kernels.even_rms(self._estimate, self._phi_ff, w)
         if diversity_even < self.gs.min_even_diversity_ratio * change_even:
@@ -522,7 +519,7 @@ class FFGS:
     def _weigh_change(self, weight: float) -> None:
         """Keep ``weight`` of GS's change to F&F's estimate (estimate and coefficients)."""
         weight = min(max(weight, 0.0), 1.0)
-        gs_kernels.blend(self._estimate_flat, self._phi_ff.ravel(), weight)
+        gs_kernels.blend(self._estimate_flat, self._phi_ff_flat, weight)
         gs_kernels.blend(self.coefficients, self._ff.coefficients, weight)
         self.last_gs_weight = weight
 

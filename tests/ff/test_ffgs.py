@@ -192,6 +192,30 @@ def test_the_first_step_after_a_reset_is_ffs_and_the_next_use_the_image_pair(ima
     assert not ffgs.last_used_gs
 
 
+@pytest.mark.parametrize("ops", [("transpose",), ("flip_y", "flip_x")])
+def test_a_camera_it_is_told_is_turned_reads_as_an_unturned_one(images, ops):
+    """GS reads the camera frame through F&F's orientation (its own table of it): a turned
+    camera it is told of gives the commands and GS choices of an unturned one."""
+
+    def camera(img):  # the camera's view of the F&F-frame image
+        for op in reversed(ops):
+            img = {"flip_x": img[:, ::-1], "flip_y": img[::-1, :], "transpose": img.T}[op]
+        return np.ascontiguousarray(img)
+
+    pupil = make_pupil("vlt", N)
+    told, plain = (
+        FFGS(FFGeometry(pupil=pupil, fov_px=FOV, sampling_px_per_lod=Q, n_zernike=20, **kw))
+        for kw in ({"orientation": ops}, {})
+    )
+    applied = np.zeros((N, N))
+    for image in images:
+        command = told.step(camera(image), applied).copy()
+        np.testing.assert_allclose(command, plain.step(image, applied), rtol=0, atol=1e-9)
+        assert told.last_used_gs == plain.last_used_gs
+        applied = command
+    assert plain.last_used_gs
+
+
 def converged_commands(images, **gs) -> tuple[dict, FFGS]:
     """The second step's command on the contract frames by F&F alone (``ff``), by FF-GS
     keeping all of GS's change (``whole``) and by FF-GS with the converged gate always on
